@@ -1,0 +1,103 @@
+"""``BPFCallback``: prune on a schedule inside HF ``Trainer``, TRL ``SFTTrainer`` and ``GRPOTrainer``.
+
+The callback prunes in ``on_step_end`` once ``state.global_step`` reaches an event of its stage (after the
+optimizer step and ``zero_grad``), carries the optimizer state to the kept entries (the optimizer and LR
+scheduler objects stay the same, so the scheduler keeps its position), and logs a report (``logging`` logger
+``bpf_prune`` and ``state.log_history``). Under GRPO (``args`` has ``steps_per_generation``) an event waits for
+the next generation boundary, so buffered rollouts and their old log-probs never straddle a pruning event.
+An ``rl`` callback also applies the schedule's ``post`` events when training ends. In unstructured mode the
+masks are re-applied after every optimizer step.
+
+Single process only: structure changes under DDP/FSDP/ZeRO would need re-wrapping the model.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+
+from transformers import TrainerCallback
+
+from .importance import LossFn
+from .pruner import PruneConfig, Pruner, PruneReport
+from .schedules import PruneEvent, Schedule
+
+logger = logging.getLogger("bpf_prune")
+
+CALLBACK_STAGES = ("sft", "rl")
+
+
+def at_generation_boundary(args, global_step: int) -> bool:
+    """Whether GRPO will generate fresh rollouts for the step after ``global_step`` (always True elsewhere)."""
+    per_generation = getattr(args, "steps_per_generation", None)
+    if per_generation is None:
+        return True
+    every = per_generation * getattr(args, "num_iterations", 1)
+    return global_step * args.gradient_accumulation_steps % every == 0
+
+
+class BPFCallback(TrainerCallback):
+    """Prune ``model`` during training at the events of ``schedule`` that belong to ``stage``.
+
+    ``loss_fn(model) -> loss`` scores the groups (required for Taylor importance; for RL pass e.g. the NLL of
+    recent high-reward rollouts). Other keywords are :class:`bpf_prune.PruneConfig` fields.
+    ``reports`` lists one :class:`bpf_prune.PruneReport` per event applied.
+    """
+
+    def __init__(self, schedule: Schedule, stage: str, loss_fn: LossFn | None = None, **prune_options):
+        if not isinstance(schedule, Schedule):
+            raise TypeError(f"schedule must be a bpf_prune Schedule (see bpf_prune.schedules), got {schedule!r}")
+        if stage not in CALLBACK_STAGES:
+            raise ValueError(f"stage={stage!r}: must be one of {CALLBACK_STAGES} (post events run in 'rl')")
+        self.config = PruneConfig.from_options(**prune_options)
+        if self.config.importance == "taylor" and loss_fn is None:
+            raise ValueError("importance='taylor' needs loss_fn(model) -> loss tensor")
+        self.pending: list[PruneEvent] = list(schedule.for_stage(stage))
+        self.post: list[PruneEvent] = list(schedule.for_stage("post")) if stage == "rl" else []
+        if not self.pending and not self.post:
+            raise ValueError(f"schedule {schedule.name!r} has no events in stage {stage!r}")
+        self.schedule, self.stage, self.loss_fn = schedule, stage, loss_fn
+        self.pruner: Pruner | None = None
+        self.reports: list[PruneReport] = []
+
+    def on_train_begin(self, args, state, control, model=None, **kwargs):
+        if args.world_size > 1:
+            raise NotImplementedError(
+                f"BPFCallback runs in a single process; world_size={args.world_size} would need the model "
+                "re-wrapped after every structure change"
+            )
+        late = [event for event in self.pending if event.step > state.max_steps]
+        if late:
+            raise ValueError(
+                f"schedule {self.schedule.name!r}: {', '.join(map(str, late))} is after the last step "
+                f"({state.max_steps}) of this {self.stage} run"
+            )
+        self.pruner = Pruner(model, self.loss_fn, config=self.config)
+        if self.config.mode == "unstructured":
+            self.pruner.apply_masks()
+
+    def on_optimizer_step(self, args, state, control, **kwargs):
+        if self.config.mode == "unstructured":
+            self.pruner.apply_masks()
+
+    def on_step_end(self, args, state, control, optimizer=None, **kwargs):
+        due = [event for event in self.pending if event.step <= state.global_step]
+        if due and at_generation_boundary(args, state.global_step):
+            self.pending = self.pending[len(due) :]
+            self._prune(due[-1], state, optimizer)
+
+    def on_train_end(self, args, state, control, optimizer=None, **kwargs):
+        if self.pending:
+            warnings.warn(
+                f"{', '.join(map(str, self.pending))} never reached a generation boundary; applied at the end",
+                stacklevel=2,
+            )
+        events, self.pending, self.post = self.pending + self.post, [], []
+        if events:
+            self._prune(events[-1], state, optimizer)
+
+    def _prune(self, event: PruneEvent, state, optimizer) -> None:
+        report = self.pruner.prune_to(event.ratio, optimizer=optimizer)
+        self.reports.append(report)
+        logger.info("%s %s at global step %d: %s", self.schedule.name, event, state.global_step, report.summary())
+        state.log_history.append({**report.as_log(), "step": state.global_step})

@@ -1,0 +1,65 @@
+"""Save and load pruned models.
+
+Save with the stock ``model.save_pretrained(path)``: the config carries the sizes (see
+:mod:`bpf_prune.surgery` for the contract). A model whose decoder layers all have the same sizes has a stock
+config and reloads with stock ``AutoModelForCausalLM.from_pretrained``. A model with per-layer sizes
+(``config.bpf_layer_sizes``) reloads with :func:`load_pruned`, which builds the model, shrinks each layer to
+its recorded sizes and loads the weights; stock ``from_pretrained`` refuses it with a size-mismatch error.
+A PEFT model: ``merge_and_unload()`` first, then save the merged model.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+from transformers import AutoConfig, AutoModelForCausalLM, GenerationConfig, PreTrainedModel
+
+from .groups import layer_families
+from .surgery import slice_family, sync_config
+
+
+def _state_dict(path: Path) -> dict[str, torch.Tensor]:
+    index = path / "model.safetensors.index.json"
+    if index.is_file():
+        files = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+    elif (path / "model.safetensors").is_file():
+        files = ["model.safetensors"]
+    else:
+        raise FileNotFoundError(f"{path} has no model.safetensors (save with model.save_pretrained)")
+    state = {}
+    for name in files:
+        state.update(load_file(path / name))
+    return state
+
+
+def load_pruned(path: str | Path, dtype: torch.dtype | None = None, device: str | torch.device = "cpu") -> PreTrainedModel:
+    """Load a model saved after pruning (uniform or per-layer sizes) in eval mode."""
+    path = Path(path)
+    config = AutoConfig.from_pretrained(path)
+    sizes = getattr(config, "bpf_layer_sizes", None)
+    if sizes is None:
+        return AutoModelForCausalLM.from_pretrained(path, dtype=dtype).to(device)
+    if len(sizes) != config.num_hidden_layers:
+        raise ValueError(
+            f"{path}: config.bpf_layer_sizes lists {len(sizes)} layers but num_hidden_layers is "
+            f"{config.num_hidden_layers}"
+        )
+    model = AutoModelForCausalLM.from_config(config, dtype=dtype or getattr(config, "dtype", None))
+    for index, layer in enumerate(sizes):
+        attention, mlp = layer_families(model, index)
+        for family, count in ((attention, layer["num_key_value_heads"]), (mlp, layer["intermediate_size"])):
+            if count < family.count:
+                slice_family(family, torch.arange(count))
+    state = _state_dict(path)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    params = dict(model.named_parameters(remove_duplicate=False))
+    untied = [name for name in missing if not any(params.get(name) is params[key] for key in state if key in params)]
+    if untied or unexpected:
+        raise ValueError(f"{path}: weights do not match the config (missing {untied}, unexpected {unexpected})")
+    sync_config(model)
+    if (path / "generation_config.json").is_file():
+        model.generation_config = GenerationConfig.from_pretrained(path)
+    return model.to(device).eval()

@@ -1,0 +1,351 @@
+"""How much, where: ``Pruner.prune_to(ratio)`` removes the lowest-scoring groups up to a cumulative ratio.
+
+The ratio is the fraction of *prunable* parameters removed since the dense model (the q/k/v/o and
+gate/up/down weights and biases of the prunable layers; in unstructured mode the weight matrices of those
+layers). Every report also gives it as a fraction of all parameters. Ratios are cumulative: ``prune_to(0.1)``
+then ``prune_to(0.2)`` removes 20% in total, re-scoring the model before the second event. The dense sizes
+are recorded in ``config.bpf_dense`` (see :mod:`bpf_prune.surgery`), so a model saved mid-way and pruned
+again by a new ``Pruner`` (SFT stage, then RL stage) keeps counting from the dense model.
+
+Allocation of the structured ratio:
+
+- ``uniform`` (default): every prunable layer loses the same fraction of its prunable parameters. Attention
+  is removed in whole KV groups (the nearest count to the ratio, at least one group kept), the MLP makes up
+  the rest, so all prunable layers keep equal shapes.
+- ``global``: groups of all prunable layers are ranked together by score per parameter.
+
+``mlp_align`` rounds every kept intermediate size to the nearest multiple (e.g. 256 for llama.cpp k-quants,
+64 or 32 for small models), so a deployment needs no padding.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+
+import torch
+from torch import nn
+
+from . import groups as G
+from .importance import IMPORTANCE, TAYLOR_VARIANTS, LossFn, family_scores, weight_scores
+from .optim import carry_state
+from .surgery import slice_family, sync_config
+
+MODES = ("structured", "unstructured")
+ALLOCATIONS = ("uniform", "global")
+
+
+@dataclass
+class PruneConfig:
+    """What to score and how to spread the ratio (shared by :class:`Pruner` and :class:`BPFCallback`)."""
+
+    importance: str = field(
+        default="taylor", metadata={"help": f"Importance criterion, one of {IMPORTANCE}."}
+    )
+    taylor: str = field(
+        default="param_first",
+        metadata={"help": f"Taylor variant (LLM-Pruner names), one of {TAYLOR_VARIANTS}; param_first = paper."},
+    )
+    mode: str = field(
+        default="structured",
+        metadata={"help": "'structured' removes heads/channels physically; 'unstructured' masks single weights."},
+    )
+    allocation: str = field(
+        default="uniform",
+        metadata={"help": "'uniform': same fraction in every prunable layer; 'global': rank across layers."},
+    )
+    layers: str | list[int] = field(
+        default="auto",
+        metadata={
+            "help": "Prunable decoder layers: 'auto' (the recorded ones, else all but the first 1/8 and last "
+            "1/16 of the depth), 'all', or a list of layer indices."
+        },
+    )
+    mlp_align: int = field(
+        default=1, metadata={"help": "Kept intermediate sizes are multiples of this (256 for llama.cpp k-quants)."}
+    )
+    seed: int = field(default=0, metadata={"help": "Seed of the 'random' criterion."})
+
+    def __post_init__(self):
+        choices = {"importance": IMPORTANCE, "taylor": TAYLOR_VARIANTS, "mode": MODES, "allocation": ALLOCATIONS}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}")
+        if not isinstance(self.mlp_align, int) or self.mlp_align < 1:
+            raise ValueError(f"mlp_align={self.mlp_align!r}: must be a positive integer")
+
+    @classmethod
+    def from_options(cls, **options) -> PruneConfig:
+        """Build from keyword options, naming any unknown one."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise TypeError(f"unknown pruning option(s) {unknown}; valid options are {sorted(known)}")
+        return cls(**options)
+
+
+@dataclass(frozen=True)
+class PruneReport:
+    """What one ``prune_to`` call did.
+
+    ``removed`` maps layer -> ``"attention"`` / ``"mlp"`` -> removed group indices in the numbering before the
+    event (structured mode; empty in unstructured mode, where the masks tell). Parameter counts exclude masked
+    weights and LoRA factors.
+    """
+
+    target: float
+    ratio: float
+    ratio_of_all: float
+    params_before: int
+    params_after: int
+    removed: dict[int, dict[str, list[int]]]
+    seconds: float
+
+    def summary(self) -> str:
+        kinds = {}
+        for layer in self.removed.values():
+            for kind, indices in layer.items():
+                kinds[kind] = kinds.get(kind, 0) + len(indices)
+        parts = ", ".join(f"{count} {kind}" for kind, count in sorted(kinds.items())) or "nothing"
+        return (
+            f"pruned to {self.ratio:.4f} of prunable params ({self.ratio_of_all:.4f} of all; target "
+            f"{self.target:.4f}): removed {parts}; params {self.params_before:,} -> {self.params_after:,} "
+            f"in {self.seconds:.2f} s"
+        )
+
+    def as_log(self) -> dict[str, float]:
+        logs = {
+            "prune/target": self.target,
+            "prune/ratio": self.ratio,
+            "prune/ratio_of_all": self.ratio_of_all,
+            "prune/params": float(self.params_after),
+            "prune/seconds": self.seconds,
+        }
+        for layer in self.removed.values():
+            for kind, indices in layer.items():
+                logs[f"prune/removed_{kind}"] = logs.get(f"prune/removed_{kind}", 0.0) + len(indices)
+        return logs
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Parameters of the base model (LoRA factors excluded; tied weights counted once)."""
+    return sum(p.numel() for name, p in G.base_model(model).named_parameters() if "lora_" not in name)
+
+
+def _round_half_up(value: float) -> int:
+    return math.floor(value + 0.5)
+
+
+class Pruner:
+    """Score and remove groups of a causal LM; works in any training loop.
+
+    ``loss_fn(model)`` returns the loss to score with (needed for ``importance='taylor'``). Pass the training
+    optimizer to :meth:`prune_to` so its state follows the weights; in unstructured mode call
+    :meth:`apply_masks` after every optimizer step.
+    """
+
+    def __init__(self, model: nn.Module, loss_fn: LossFn | None = None, config: PruneConfig | None = None, **options):
+        if config is not None and options:
+            raise TypeError("pass either config=PruneConfig(...) or keyword options, not both")
+        self.config = config or PruneConfig.from_options(**options)
+        if self.config.importance == "taylor" and loss_fn is None:
+            raise ValueError("importance='taylor' needs loss_fn(model) -> loss tensor")
+        self.model = model
+        self.loss_fn = loss_fn
+        self.generator = torch.Generator().manual_seed(self.config.seed)
+        self.model_config = G.base_model(model).config
+        num_layers = len(G.decoder_layers(model))
+        record = getattr(self.model_config, "bpf_dense", None)
+        if self.config.mode == "structured" and record is not None:
+            recorded = record["prunable_layers"]
+            if self.config.layers not in ("auto", recorded):
+                raise ValueError(
+                    f"layers={self.config.layers!r}, but this model was pruned with prunable layers {recorded}: "
+                    "pass layers='auto' to continue counting from its dense sizes"
+                )
+            self.layers = list(recorded)
+            self.dense = {key: record[key] for key in ("num_key_value_heads", "intermediate_size")}
+        else:
+            self.layers = G.resolve_layers(self.config.layers, num_layers)
+            self.dense = {
+                "num_key_value_heads": self.model_config.num_key_value_heads,
+                "intermediate_size": self.model_config.intermediate_size,
+            }
+        self.heads_per_kv = self.model_config.num_attention_heads // self.model_config.num_key_value_heads
+        self.masks: dict[nn.Module, torch.Tensor] = {}
+        if self.config.mode == "unstructured":
+            self.modules = [slot.module for family in G.families(model, self.layers) for slot in family.slots]
+            if any(G.lora_adapters(module) for module in self.modules):
+                raise ValueError(
+                    "unstructured mode needs full fine-tuning: LoRA deltas would refill the masked weights "
+                    "(merge the adapters first or use mode='structured')"
+                )
+            # Exact zeros count as already pruned, so an SFT-stage mask survives save/load into RL.
+            self.masks = {m: G.base_linear(m).weight.detach() != 0 for m in self.modules}
+
+    # ----------------------------------------------------------------- accounting
+    def _families(self) -> list[G.Family]:
+        return G.families(self.model, self.layers)
+
+    def _dense_count(self, family: G.Family) -> int:
+        key = "num_key_value_heads" if family.kind == "attention" else "intermediate_size"
+        return self.dense[key]
+
+    def prunable_counts(self) -> tuple[int, int]:
+        """``(dense, current)`` number of prunable parameters."""
+        if self.config.mode == "unstructured":
+            dense = sum(mask.numel() for mask in self.masks.values())
+            return dense, sum(int(mask.sum()) for mask in self.masks.values())
+        families = self._families()
+        dense = sum(self._dense_count(f) * f.params_per_group() for f in families)
+        return dense, sum(f.count * f.params_per_group() for f in families)
+
+    @property
+    def ratio(self) -> float:
+        """Cumulative fraction of prunable parameters removed so far."""
+        dense, current = self.prunable_counts()
+        return 1 - current / dense
+
+    def _remaining_parameters(self) -> int:
+        if self.config.mode == "unstructured":
+            masked = sum(int((~mask).sum()) for mask in self.masks.values())
+            return count_parameters(self.model) - masked
+        return count_parameters(self.model)
+
+    # ----------------------------------------------------------------- pruning
+    def prune_to(self, ratio: float, optimizer: torch.optim.Optimizer | None = None) -> PruneReport:
+        """Remove the lowest-scoring groups until ``ratio`` of the prunable parameters is gone (cumulative)."""
+        if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0 <= ratio < 1:
+            raise ValueError(f"ratio={ratio!r}: must be a number in [0, 1) (the fraction of prunable params removed)")
+        start = time.perf_counter()
+        before = self._remaining_parameters()
+        dense_prunable, _ = self.prunable_counts()
+        removed = {}
+        if self.config.mode == "unstructured":
+            self._mask_to(ratio)
+        else:
+            removed = self._remove_to(ratio, optimizer)
+        after = self._remaining_parameters()
+        if after == before and ratio < self.ratio - 1e-6:
+            warnings.warn(
+                f"prune_to({ratio}): the model is already pruned to {self.ratio:.4f}; nothing removed",
+                stacklevel=2,
+            )
+        dense_all = after + dense_prunable - self.prunable_counts()[1]
+        return PruneReport(
+            target=float(ratio),
+            ratio=self.ratio,
+            ratio_of_all=1 - after / dense_all,
+            params_before=before,
+            params_after=after,
+            removed=removed,
+            seconds=time.perf_counter() - start,
+        )
+
+    def _uniform_counts(self, families: list[G.Family], ratio: float) -> list[int]:
+        counts = []
+        for attention, mlp in zip(families[::2], families[1::2], strict=True):
+            att_pp, mlp_pp = attention.params_per_group(), mlp.params_per_group()
+            dense_att, dense_mlp = self._dense_count(attention), self._dense_count(mlp)
+            budget = (1 - ratio) * (dense_att * att_pp + dense_mlp * mlp_pp)
+            keep_att = min(max(_round_half_up((1 - ratio) * dense_att), 1), attention.count)
+            keep_mlp = self._align(max(budget - keep_att * att_pp, 0) / mlp_pp, mlp.count)
+            counts += [keep_att, keep_mlp]
+        return counts
+
+    def _align(self, keep: float, current: int) -> int:
+        """Round a kept MLP size to the nearest multiple of ``mlp_align``, within ``[align, current]``."""
+        align = self.config.mlp_align
+        return min(max(_round_half_up(keep / align) * align, min(align, current)), current)
+
+    def _global_counts(self, families: list[G.Family], scores: list[torch.Tensor], ratio: float) -> list[int]:
+        dense = sum(self._dense_count(f) * f.params_per_group() for f in families)
+        excess = sum(f.count * f.params_per_group() for f in families) - (1 - ratio) * dense
+        counts = [f.count for f in families]
+        minimum = [1 if f.kind == "attention" else min(self.config.mlp_align, f.count) for f in families]
+        sizes = [f.params_per_group() for f in families]
+        density = torch.cat([score / size for score, size in zip(scores, sizes, strict=True)])
+        owner = torch.cat([torch.full((f.count,), i) for i, f in enumerate(families)])
+        for index in density.argsort(stable=True).tolist():
+            if excess <= 0:
+                break
+            family = int(owner[index])
+            if counts[family] > minimum[family]:
+                counts[family] -= 1
+                excess -= sizes[family]
+        return [
+            self._align(count, family.count) if family.kind == "mlp" else count
+            for count, family in zip(counts, families, strict=True)
+        ]
+
+    def _remove_to(self, ratio: float, optimizer) -> dict[int, dict[str, list[int]]]:
+        families = self._families()
+        if self.config.allocation == "uniform":
+            counts = self._uniform_counts(families, ratio)
+            if counts == [f.count for f in families]:
+                return {}
+            scores = self._family_scores(families)
+        else:
+            dense = sum(self._dense_count(f) * f.params_per_group() for f in families)
+            if sum(f.count * f.params_per_group() for f in families) <= (1 - ratio) * dense:
+                return {}
+            scores = self._family_scores(families)
+            counts = self._global_counts(families, scores, ratio)
+        removed: dict[int, dict[str, list[int]]] = {}
+        cuts = []
+        for family, score, count in zip(families, scores, counts, strict=True):
+            if count == family.count:
+                continue
+            order = score.argsort(descending=True, stable=True)
+            keep, drop = order[:count].sort().values, order[count:].sort().values
+            removed.setdefault(family.layer, {})[family.kind] = drop.tolist()
+            cuts += slice_family(family, keep)
+        if optimizer is not None:
+            carry_state(optimizer, cuts)
+        if not hasattr(self.model_config, "bpf_dense"):
+            self.model_config.bpf_dense = {
+                "num_attention_heads": self.dense["num_key_value_heads"] * self.heads_per_kv,
+                **self.dense,
+                "prunable_layers": self.layers,
+            }
+        sync_config(self.model)
+        return removed
+
+    def _family_scores(self, families: Sequence[G.Family]) -> list[torch.Tensor]:
+        c = self.config
+        return family_scores(self.model, families, self.loss_fn, c.importance, c.taylor, self.generator)
+
+    # ----------------------------------------------------------------- unstructured
+    def _mask_to(self, ratio: float) -> None:
+        masks = list(self.masks.values())
+        zeros = [int((~mask).sum()) for mask in masks]
+        total = _round_half_up(ratio * sum(mask.numel() for mask in masks))
+        targets = [_round_half_up(ratio * mask.numel()) for mask in masks]
+        if self.config.allocation == "global" and total <= sum(zeros):
+            return
+        if self.config.allocation == "uniform" and all(t <= z for t, z in zip(targets, zeros, strict=True)):
+            return
+        c = self.config
+        scores = weight_scores(self.model, self.modules, self.loss_fn, c.importance, c.taylor, self.generator)
+        # Already-masked weights sort first, so masks only ever grow.
+        scores = [s.float().masked_fill(~m, -math.inf).flatten().cpu() for s, m in zip(scores, masks, strict=True)]
+        if self.config.allocation == "uniform":
+            for mask, score, target in zip(masks, scores, targets, strict=True):
+                mask.view(-1)[score.argsort(stable=True)[:target].to(mask.device)] = False
+        else:
+            chosen = torch.cat(scores).argsort(stable=True)[:total]
+            offset = 0
+            for mask in masks:
+                mine = chosen[(chosen >= offset) & (chosen < offset + mask.numel())] - offset
+                mask.view(-1)[mine.to(mask.device)] = False
+                offset += mask.numel()
+        self.apply_masks()
+
+    def apply_masks(self) -> None:
+        """Zero the masked weights again (unstructured mode; call after every optimizer step)."""
+        with torch.no_grad():
+            for module, mask in self.masks.items():
+                G.base_linear(module).weight.masked_fill_(~mask, 0)
