@@ -4,8 +4,9 @@ Every size comes from the tensors, not from config fields, so a pruned model who
 heads, KV heads, MLP width) exports as it is. A model whose layers all share one shape keeps its own GGUF
 architecture (``llama`` or ``qwen2``). llama.cpp builds those with layer 0's sizes for every layer, so a model
 whose layers differ is written as ``deci``: llama.cpp's Llama variant that reads head counts and MLP widths per
-layer (from arrays), made for NVIDIA's Nemotron-NAS models. It has optional Q/K/V biases, so Qwen2 models fit
-it too. The tensor-name mapping, the Q/K rope permutation of the ``llama`` and ``deci`` architectures, the
+layer (from arrays), made for NVIDIA's Nemotron-NAS models. llama.cpp's ``qwen2`` also assumes
+``heads * head_dim == hidden``, so a Qwen2 model with pruned heads is written as ``llama`` (or ``deci``): both
+have optional Q/K/V biases and compute what Qwen2 computes. The tensor-name mapping, the Q/K rope permutation of the ``llama`` and ``deci`` architectures, the
 byte-level BPE tokenizer and the chat template are written here, with the ``gguf`` package's ``GGUFWriter``;
 llama.cpp's conversion script is not needed.
 
@@ -158,14 +159,13 @@ def export_gguf(
     layers = _layer_shapes(tensors, n_layers, head_dim)
     padded = pad_mlp(tensors, layers, align_mlp) if align_mlp else {}
     layers = _layer_shapes(tensors, n_layers, head_dim)
-    if len(set(layers)) > 1:
-        arch = PER_LAYER_ARCH
+    vocab_size, hidden = tensors["token_embd.weight"].shape
+    arch = _arch_for_shapes(arch, layers, head_dim, hidden)
     if arch in _INTERLEAVED_ROPE:
         _permute_qk(tensors, layers, head_dim)
 
     np_dtype, file_type = DTYPES[dtype]
     writer = gguf.GGUFWriter(str(path), arch)
-    hidden = tensors["token_embd.weight"].shape[1]
     writer.add_name(Path(str(getattr(config, "_name_or_path", "") or "model")).name)
     writer.add_file_type(file_type)
     writer.add_quantization_version(gguf.GGML_QUANT_VERSION)
@@ -180,8 +180,8 @@ def export_gguf(
     writer.add_rope_dimension_count(head_dim)
     writer.add_rope_freq_base(_rope_theta(config))
     writer.add_layer_norm_rms_eps(config.rms_norm_eps)
-    writer.add_vocab_size(tensors["token_embd.weight"].shape[0])
-    pre = _add_tokenizer(writer, tokenizer, tensors["token_embd.weight"].shape[0])
+    writer.add_vocab_size(vocab_size)
+    pre = _add_tokenizer(writer, tokenizer, vocab_size)
     for name, tensor in tensors.items():
         array = tensor.detach().to(torch.float32).cpu().numpy()
         writer.add_tensor(name, array.astype(np_dtype) if array.ndim == 2 else array)
@@ -227,6 +227,15 @@ def gguf_arch(config) -> str:
             "architecture attends to the whole context"
         )
     return SUPPORTED_MODEL_TYPES[model_type]
+
+
+def _arch_for_shapes(native: str, layers: list[LayerShape], head_dim: int, hidden: int) -> str:
+    """``native`` if llama.cpp's build of it can hold these layer shapes, else a Llama-family arch that can."""
+    if len(set(layers)) > 1:
+        return PER_LAYER_ARCH
+    if native == "qwen2" and layers[0].n_head * head_dim != hidden:
+        return "llama"
+    return native
 
 
 def pad_mlp(tensors: dict[str, torch.Tensor], layers: list[LayerShape], multiple: int) -> dict[int, tuple[int, int]]:

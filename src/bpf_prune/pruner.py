@@ -273,7 +273,8 @@ class Pruner:
             if excess <= 0:
                 break
             family = int(owner[index])
-            if counts[family] > minimum[family]:
+            # skip a group at its family's minimum, or one that would overshoot more than it closes
+            if counts[family] > minimum[family] and sizes[family] - excess <= excess:
                 counts[family] -= 1
                 excess -= sizes[family]
         return [

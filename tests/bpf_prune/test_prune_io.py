@@ -1,0 +1,61 @@
+"""Save/load round trips: stock from_pretrained for uniform models, load_pruned for per-layer sizes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from prune_helpers import tiny_model
+from transformers import AutoModelForCausalLM
+
+from bpf_prune import Pruner, load_pruned
+
+
+def logits(model, tokens):
+    with torch.no_grad():
+        return model(tokens).logits
+
+
+def test_uniform_model_reloads_with_stock_from_pretrained(tmp_path, tokens, batch_loss):
+    model = tiny_model("qwen3")
+    Pruner(model, batch_loss, layers="all").prune_to(0.35)
+    model.save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert "bpf_layer_sizes" not in config and config["head_dim"] == 8
+    assert config["num_key_value_heads"] == 1 and config["num_attention_heads"] == 2
+    reloaded = AutoModelForCausalLM.from_pretrained(tmp_path)
+    assert torch.equal(logits(reloaded, tokens), logits(model, tokens))
+    assert torch.equal(logits(load_pruned(tmp_path), tokens), logits(model, tokens))
+
+
+@pytest.mark.parametrize("tied", [False, True], ids=["untied", "tied"])
+def test_per_layer_model_reloads_with_load_pruned(tmp_path, tokens, batch_loss, tied):
+    model = tiny_model("llama", layers=8, tie_word_embeddings=tied)
+    Pruner(model, batch_loss, allocation="global").prune_to(0.3)
+    model.save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert len(config["bpf_layer_sizes"]) == 8
+    reloaded = load_pruned(tmp_path)
+    assert torch.equal(logits(reloaded, tokens), logits(model, tokens))
+    assert reloaded.config.bpf_layer_sizes == model.config.bpf_layer_sizes
+    assert not reloaded.training
+    if tied:
+        assert reloaded.lm_head.weight is reloaded.model.embed_tokens.weight
+    # the reloaded model keeps counting from the dense sizes
+    assert Pruner(reloaded, batch_loss).ratio == pytest.approx(0.3, abs=0.03)
+    with pytest.raises(RuntimeError, match="ignore_mismatched_sizes"):  # stock loading refuses, loudly
+        AutoModelForCausalLM.from_pretrained(tmp_path)
+
+
+def test_load_pruned_names_what_is_wrong(tmp_path, batch_loss):
+    with pytest.raises(OSError):
+        load_pruned(tmp_path / "missing")
+    model = tiny_model("llama", layers=8)
+    Pruner(model, batch_loss).prune_to(0.3)
+    model.save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    config["bpf_layer_sizes"] = config["bpf_layer_sizes"][:3]
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    with pytest.raises(ValueError, match="lists 3 layers but num_hidden_layers is 8"):
+        load_pruned(tmp_path)

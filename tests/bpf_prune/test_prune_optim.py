@@ -1,0 +1,95 @@
+"""A step of the carried optimizer on the pruned model equals the original's step restricted to kept entries."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from prune_helpers import tiny_model, zero_removed
+
+from bpf_prune import Pruner
+from bpf_prune.groups import layer_families
+from bpf_prune.surgery import element_index
+
+
+def train_step(model, optimizer, loss_fn):
+    optimizer.zero_grad()
+    loss_fn(model).mean().backward()
+    optimizer.step()
+
+
+def kept_view(reference, report):
+    """The reference's parameters restricted to the entries the pruned model kept, by name."""
+    views = dict(reference.named_parameters())
+    for index, kinds in report.removed.items():
+        for family in layer_families(reference, index):
+            drop = set(kinds.get(family.kind, []))
+            keep = torch.tensor([g for g in range(family.count) if g not in drop])
+            for slot in family.slots:
+                prefix = f"model.layers.{index}.{'self_attn' if family.kind == 'attention' else 'mlp'}.{slot.name}"
+                rows = element_index(keep, slot.width)
+                views[f"{prefix}.weight"] = slot.linear.weight.index_select(slot.axis, rows)
+                if slot.axis == 0 and slot.linear.bias is not None:
+                    views[f"{prefix}.bias"] = slot.linear.bias.index_select(0, rows)
+    return views
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda p: torch.optim.AdamW(p, lr=1e-2, weight_decay=0.1),
+        lambda p: torch.optim.Adam(p, lr=1e-2, amsgrad=True),
+        lambda p: torch.optim.SGD(p, lr=1e-1, momentum=0.9),
+    ],
+    ids=["adamw", "adam-amsgrad", "sgd-momentum"],
+)
+def test_carried_step_equals_original_step_on_kept_entries(make, batch_loss):
+    model = tiny_model("qwen2", layers=3)
+    optimizer = make(model.parameters())
+    for _ in range(2):  # build up real optimizer state
+        train_step(model, optimizer, batch_loss)
+    reference = copy.deepcopy(model)
+    ref_optimizer = make(reference.parameters())
+    ref_optimizer.load_state_dict(copy.deepcopy(optimizer.state_dict()))  # step tensors are shared otherwise
+
+    report = Pruner(model, batch_loss, layers="all").prune_to(0.4, optimizer=optimizer)
+    zero_removed(reference, report.removed)  # same function as the pruned model: same grads on kept entries
+    train_step(model, optimizer, batch_loss)
+    train_step(reference, ref_optimizer, batch_loss)
+
+    views = kept_view(reference, report)
+    ref_state = {id(p): s for p, s in ref_optimizer.state.items()}
+    ref_params = dict(reference.named_parameters())
+    checked = 0
+    for name, param in model.named_parameters():
+        torch.testing.assert_close(param, views[name], atol=1e-6, rtol=1e-5, msg=name)
+        state = optimizer.state[param]
+        for key, value in state.items():
+            if torch.is_tensor(value) and value.ndim:
+                assert value.shape == param.shape
+            elif key == "step":
+                assert float(value) == float(ref_state[id(ref_params[name])][key]) == 3
+        checked += 1
+    assert checked == len(list(model.parameters()))
+
+
+def test_pruned_layers_keep_training(batch_loss):
+    model = tiny_model("llama")
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    train_step(model, optimizer, batch_loss)
+    Pruner(model, batch_loss, layers="all").prune_to(0.3, optimizer=optimizer)
+    q = model.model.layers[1].self_attn.q_proj.weight
+    down = model.model.layers[1].mlp.down_proj.weight
+    before = q.detach().clone(), down.detach().clone()
+    assert any(p is q for group in optimizer.param_groups for p in group["params"])
+    train_step(model, optimizer, batch_loss)
+    assert not torch.equal(q, before[0]) and not torch.equal(down, before[1])
+
+
+def test_optimizer_with_factored_state_is_refused(batch_loss):
+    model = tiny_model("llama")
+    optimizer = torch.optim.Adafactor(model.parameters(), lr=1e-2)
+    train_step(model, optimizer, batch_loss)
+    with pytest.raises(ValueError, match=r"Adafactor state .* cannot be carried"):
+        Pruner(model, batch_loss, layers="all").prune_to(0.3, optimizer=optimizer)

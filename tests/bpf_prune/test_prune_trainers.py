@@ -1,0 +1,160 @@
+"""BPFCallback inside real trainers: HF Trainer, TRL SFTTrainer and GRPOTrainer on a tiny model, on CPU."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from prune_helpers import tiny_model
+from transformers import TrainerCallback
+
+from bpf_prune import BPFCallback, calibration_batch, next_token_loss, schedules
+from bpf_prune.optim import unwrap_optimizer
+
+TEXTS = [
+    "The car brakes before the corner and accelerates on the straight.",
+    "Stay in the middle of the track and keep a steady speed.",
+    "Drive faster on the straight, slow down in tight corners.",
+    "Follow the racing line and avoid the walls at all times.",
+] * 4
+COMMON = dict(use_cpu=True, bf16=False, report_to="none", save_strategy="no", logging_steps=1, learning_rate=5e-3)
+
+
+@pytest.fixture(scope="module")
+def tokenizer(embedded_model_dir):
+    from transformers import AutoTokenizer
+
+    tokenizer = AutoTokenizer.from_pretrained(embedded_model_dir)
+    tokenizer.pad_token = tokenizer.pad_token or tokenizer.eos_token
+    return tokenizer
+
+
+@pytest.fixture
+def small_model(tokenizer):
+    return tiny_model("qwen2", layers=2, vocab=len(tokenizer), tie_word_embeddings=True).train()
+
+
+@pytest.fixture
+def calibration_loss(tokenizer):
+    return next_token_loss(calibration_batch(tokenizer, TEXTS, num_samples=2, seq_len=16))
+
+
+class Probe(TrainerCallback):
+    """Records a pruned weight after every step (after BPFCallback ran) and checks optimizer state shapes."""
+
+    def __init__(self):
+        self.history = {}
+
+    def on_step_end(self, args, state, control, model=None, optimizer=None, **kwargs):
+        weight = model.model.layers[1].mlp.down_proj.weight
+        self.history[state.global_step] = weight.detach().clone()
+        inner = unwrap_optimizer(optimizer)
+        assert any(weight is p for group in inner.param_groups for p in group["params"])
+        for param, entry in inner.state.items():
+            assert all(v.shape == param.shape for v in entry.values() if torch.is_tensor(v) and v.ndim)
+
+
+def check_run(trainer, bpf, probe, expected_steps):
+    """Events at ``expected_steps``; the pruned layer trains on afterwards; losses finite; config updated."""
+    trainer.train()
+    pruned = [entry for entry in trainer.state.log_history if "prune/ratio" in entry]
+    assert [entry["step"] for entry in pruned] == expected_steps
+    for step in expected_steps:
+        before, after = probe.history[step - 1], probe.history[step]
+        assert after.shape[1] < before.shape[1]  # this event removed MLP channels
+        following = probe.history[step + 1]
+        assert following.shape == after.shape and not torch.equal(following, after)  # ...and training went on
+    losses = [entry["loss"] for entry in trainer.state.log_history if "loss" in entry]
+    assert losses and all(math.isfinite(loss) for loss in losses)
+    assert bpf.reports[-1].ratio == pytest.approx(bpf.reports[-1].target, abs=0.05)
+    config = trainer.model.config
+    assert config.intermediate_size == trainer.model.model.layers[0].mlp.gate_proj.weight.shape[0] < 64
+
+
+def lm_dataset(tokenizer):
+    encoded = tokenizer(TEXTS, truncation=True, max_length=24)
+    return [{"input_ids": ids} for ids in encoded["input_ids"]]
+
+
+def test_hf_trainer_prunes_on_schedule_and_keeps_training(tmp_path, tokenizer, small_model, calibration_loss):
+    from transformers import DataCollatorForLanguageModeling, Trainer, TrainingArguments
+
+    schedule = schedules.custom([("sft", 2, 0.2), ("sft", 4, 0.4)], sft_steps=6)
+    bpf = BPFCallback(schedule, stage="sft", loss_fn=calibration_loss, layers="all")
+    probe = Probe()
+    args = TrainingArguments(tmp_path, max_steps=6, per_device_train_batch_size=4, **COMMON)
+    collator = DataCollatorForLanguageModeling(tokenizer, mlm=False)
+    trainer = Trainer(small_model, args, train_dataset=lm_dataset(tokenizer), data_collator=collator,
+                      callbacks=[bpf, probe])
+    check_run(trainer, bpf, probe, [2, 4])
+    assert trainer.lr_scheduler.last_epoch == 6  # the scheduler kept its position
+
+
+def test_sft_trainer_prunes_the_bpf_sft_share(tmp_path, tokenizer, small_model, calibration_loss):
+    from datasets import Dataset
+    from trl import SFTConfig, SFTTrainer
+
+    schedule = schedules.bpf_sft_rl(0.4, sft_steps=6, rl_steps=9)
+    bpf = BPFCallback(schedule, stage="sft", loss_fn=calibration_loss, layers="all")
+    probe = Probe()
+    args = SFTConfig(tmp_path, max_steps=6, per_device_train_batch_size=4, max_length=24,
+                     activation_checkpointing=False, **COMMON)
+    trainer = SFTTrainer(small_model, args, train_dataset=Dataset.from_dict({"text": TEXTS}),
+                         processing_class=tokenizer, callbacks=[bpf, probe])
+    check_run(trainer, bpf, probe, [3])  # BPF-SFT/RL: target/2 halfway through SFT
+    assert bpf.reports[0].target == pytest.approx(0.2)
+
+
+def test_grpo_trainer_prunes_only_at_generation_boundaries(tmp_path, tokenizer, small_model):
+    from datasets import Dataset
+    from trl import GRPOConfig, GRPOTrainer
+
+    prompts = tokenizer(TEXTS[:4], return_tensors="pt", padding=True)
+    rollout_loss = next_token_loss(dict(prompts))  # stands in for the NLL of recent high-reward rollouts
+    schedule = schedules.custom([("rl", 1, 0.2), ("rl", 3, 0.4)], rl_steps=6)
+    bpf = BPFCallback(schedule, stage="rl", loss_fn=rollout_loss, layers="all")
+    probe = Probe()
+    args = GRPOConfig(tmp_path, max_steps=6, per_device_train_batch_size=4, num_generations=2,
+                      max_completion_length=6, num_iterations=2, activation_checkpointing=False, **COMMON)
+
+    def reward(completions, **kwargs):
+        return [len(set(text)) / 10 for text in completions]
+
+    trainer = GRPOTrainer(small_model, reward_funcs=reward, args=args,
+                          train_dataset=Dataset.from_dict({"prompt": TEXTS[:8]}),
+                          processing_class=tokenizer, callbacks=[bpf, probe])
+    # num_iterations=2: rollouts are regenerated every 2 steps, so events at 1 and 3 wait for 2 and 4
+    check_run(trainer, bpf, probe, [2, 4])
+
+
+def test_unstructured_masks_are_kept_through_training(tmp_path, tokenizer, small_model, calibration_loss):
+    from transformers import DataCollatorForLanguageModeling, Trainer, TrainingArguments
+
+    bpf = BPFCallback(schedules.sft_stage(0.5, sft_steps=4), stage="sft", loss_fn=calibration_loss,
+                      layers="all", mode="unstructured")
+    args = TrainingArguments(tmp_path, max_steps=4, per_device_train_batch_size=4, **COMMON)
+    trainer = Trainer(small_model, args, train_dataset=lm_dataset(tokenizer),
+                      data_collator=DataCollatorForLanguageModeling(tokenizer, mlm=False), callbacks=[bpf])
+    trainer.train()
+    assert bpf.pruner.ratio == pytest.approx(0.5, abs=1e-3)
+    zeros = sum(int((p == 0).sum()) for n, p in small_model.named_parameters() if "proj" in n)
+    assert zeros == sum(int((~mask).sum()) for mask in bpf.pruner.masks.values())
+
+
+def test_callback_errors_are_specific(tmp_path, tokenizer, small_model, calibration_loss):
+    from transformers import Trainer, TrainingArguments
+
+    with pytest.raises(ValueError, match="has no events in stage 'sft'"):
+        BPFCallback(schedules.bpf_rl(0.3), stage="sft", loss_fn=calibration_loss)
+    with pytest.raises(ValueError, match="stage='post'"):
+        BPFCallback(schedules.post_training(0.3), stage="post", loss_fn=calibration_loss)
+    with pytest.raises(ValueError, match="needs loss_fn"):
+        BPFCallback(schedules.bpf_rl(0.3), stage="rl")
+    with pytest.raises(TypeError, match="must be a bpf_prune Schedule"):
+        BPFCallback([("rl", 1, 0.3)], stage="rl", loss_fn=calibration_loss)
+    bpf = BPFCallback(schedules.bpf_rl(0.3), stage="rl", loss_fn=calibration_loss)
+    args = TrainingArguments(tmp_path, max_steps=4, **COMMON)
+    trainer = Trainer(small_model, args, train_dataset=lm_dataset(tokenizer), callbacks=[bpf])
+    with pytest.raises(ValueError, match=r"rl step 400 -> 0.1.* is after the last step \(4\)"):
+        trainer.train()
