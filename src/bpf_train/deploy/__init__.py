@@ -1,0 +1,35 @@
+"""Deployment on llama.cpp: GGUF export and quantization, a runner, benchmarks and cascade latency.
+
+The export itself (tensor mapping, alignment pass, tokenizer) lives in :mod:`bpf_prune.export`.
+"""
+
+from bpf_train.deploy.bench import BenchResult, bench_models, format_bench_table
+from bpf_train.deploy.cascade import CascadeCase, CascadeResult, format_cascade_table, run_cascade
+from bpf_train.deploy.commands import ExportResult, bench, export_model
+from bpf_train.deploy.config import BenchConfig, ExportConfig
+from bpf_train.deploy.prompts import Prompt, as_messages
+from bpf_train.deploy.quantize import COMMON_TYPES, QuantizeResult, quantize, tensor_types
+from bpf_train.deploy.runner import Completion, LlamaCppRunner
+
+__all__ = [
+    "COMMON_TYPES",
+    "BenchConfig",
+    "BenchResult",
+    "CascadeCase",
+    "CascadeResult",
+    "Completion",
+    "ExportConfig",
+    "ExportResult",
+    "LlamaCppRunner",
+    "Prompt",
+    "QuantizeResult",
+    "as_messages",
+    "bench",
+    "bench_models",
+    "export_model",
+    "format_bench_table",
+    "format_cascade_table",
+    "quantize",
+    "run_cascade",
+    "tensor_types",
+]

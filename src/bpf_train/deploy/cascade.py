@@ -1,0 +1,66 @@
+"""Latency of the decision -> MPC cascade on llama.cpp: tokens generated and seconds per stage.
+
+A smaller model is not faster end to end if it writes more: pruning the decision module changes the text the
+MPC module receives, and pruning the MPC module can make it more verbose (the paper's Fig. 6). So each stage
+reports its generated tokens next to its seconds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from bpf_train.deploy.prompts import Prompt
+from bpf_train.deploy.runner import Completion, LlamaCppRunner
+
+
+@dataclass(frozen=True)
+class CascadeCase:
+    """One scenario: the decision prompt, and how the MPC prompt is built from the decision's text."""
+
+    name: str
+    decision_prompt: Prompt
+    build_mpc_prompt: Callable[[str], Prompt]
+
+
+@dataclass(frozen=True)
+class CascadeResult:
+    case: str
+    decision: Completion
+    mpc: Completion
+
+    @property
+    def seconds(self) -> float:
+        return self.decision.seconds + self.mpc.seconds
+
+
+def run_cascade(
+    decision: LlamaCppRunner,
+    mpc: LlamaCppRunner,
+    cases: list[CascadeCase],
+    *,
+    decision_max_tokens: int = 256,
+    mpc_max_tokens: int = 256,
+) -> list[CascadeResult]:
+    """Run every case: the decision model answers its prompt, then the MPC model answers the prompt built
+    from that answer; greedy decoding, each stage from a cold KV cache."""
+    results = []
+    for case in cases:
+        first = decision.chat(case.decision_prompt, decision_max_tokens)
+        second = mpc.chat(case.build_mpc_prompt(first.text), mpc_max_tokens)
+        results.append(CascadeResult(case=case.name, decision=first, mpc=second))
+    return results
+
+
+def format_cascade_table(results: list[CascadeResult]) -> str:
+    """A Markdown table: per case, tokens and seconds of each stage and the total."""
+    lines = [
+        "| case | decision tokens | decision s | MPC tokens | MPC s | total s |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r.case} | {r.decision.generated_tokens} | {r.decision.seconds:.2f} | {r.mpc.generated_tokens} "
+            f"| {r.mpc.seconds:.2f} | {r.seconds:.2f} |"
+        )
+    return "\n".join(lines)

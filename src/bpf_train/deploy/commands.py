@@ -1,0 +1,61 @@
+"""What ``bpf-train export`` and ``bpf-train bench`` run: plain functions over their configs."""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from bpf_prune.export import DTYPES, ExportReport, export_gguf
+from bpf_train.deploy.bench import BenchResult, bench_models
+from bpf_train.deploy.config import BenchConfig, ExportConfig
+from bpf_train.deploy.quantize import QuantizeResult, file_type, quantize
+
+
+@dataclass
+class ExportResult:
+    """The written GGUF file, the export's report and, when quantized, what llama.cpp stored."""
+
+    path: Path
+    export: ExportReport
+    quantized: QuantizeResult | None
+
+    def summary(self) -> str:
+        lines = [self.export.summary()]
+        if self.quantized is not None:
+            q = self.quantized
+            lines.append(f"{q.path}: {q.qtype}, stored types {q.type_counts()}")
+            if q.fallbacks:
+                lines.append(f"  {len(q.fallbacks)} matrices fell back from k-quants: {q.fallbacks}")
+        return "\n".join(lines)
+
+
+def export_model(config: ExportConfig, model=None, tokenizer=None) -> ExportResult:
+    """Export ``model``/``tokenizer`` (or, when not given, the model ``config.model`` names) as ``config`` says."""
+    if model is None or tokenizer is None:
+        from bpf_train.models import load_model_and_tokenizer
+
+        model, tokenizer = load_model_and_tokenizer(config.model)
+    output = Path(config.output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    dtype = config.quant.lower()
+    if dtype in DTYPES:
+        report = export_gguf(model, tokenizer, output, dtype=dtype, align_mlp=config.align_mlp)
+        return ExportResult(path=output, export=report, quantized=None)
+    file_type(config.quant)  # an unknown quant type fails before the export, not after it
+    with tempfile.TemporaryDirectory(dir=output.parent, prefix=".export-") as scratch:
+        report = export_gguf(model, tokenizer, Path(scratch) / "f16.gguf", dtype="f16", align_mlp=config.align_mlp)
+        quantized = quantize(report.path, output, config.quant, threads=config.threads)
+    return ExportResult(path=output, export=report, quantized=quantized)
+
+
+def bench(config: BenchConfig) -> list[BenchResult]:
+    """Benchmark ``config.models`` side by side (see :func:`bpf_train.deploy.bench.bench_models`)."""
+    return bench_models(
+        config.models,
+        n_prompt=config.n_prompt,
+        n_gen=config.n_gen,
+        repetitions=config.repetitions,
+        threads=config.threads,
+        seed=config.seed,
+    )

@@ -1,0 +1,45 @@
+"""Configuration of ``bpf-train export`` and ``bpf-train bench``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from bpf_prune.export import KQUANT_BLOCK
+from bpf_train.models import EMBEDDED
+
+
+@dataclass
+class ExportConfig:
+    """Export a Hugging Face model (dense or pruned) to GGUF and quantize it with llama.cpp."""
+
+    model: str = field(
+        default=EMBEDDED,
+        metadata={"help": f"Model to export: {EMBEDDED!r}, a local Hugging Face folder or a hub id."},
+    )
+    output: str = field(default="model.gguf", metadata={"help": "Path of the GGUF file to write."})
+    quant: str = field(
+        default="Q5_K_M",
+        metadata={"help": "F16 or F32 (written directly), or a llama.cpp quant type (Q5_K_M, Q4_K_M, Q6_K, Q8_0, "
+                          "...): then an F16 export is quantized by llama.cpp's own quantizer."},
+    )
+    align_mlp: int = field(
+        default=KQUANT_BLOCK,
+        metadata={"help": "Zero-pad every MLP width to a multiple of this (exact; 256 lets k-quants apply to "
+                          "ffn_down). 0 turns the pass off; aligned layers are left alone."},
+    )
+    threads: int = field(default=2, metadata={"help": "CPU threads for llama.cpp's quantizer."})
+
+
+@dataclass
+class BenchConfig:
+    """Benchmark GGUF files on llama.cpp like llama-bench: size, memory, prefill and decode tok/s."""
+
+    models: list[str] = field(
+        default_factory=list,
+        metadata={"help": "GGUF files to compare; the first is the baseline of the ratios."},
+    )
+    n_prompt: int = field(default=256, metadata={"help": "Prompt length of the prefill test (tokens, one batch)."})
+    n_gen: int = field(default=128, metadata={"help": "Tokens decoded one at a time after the prompt."})
+    repetitions: int = field(default=5, metadata={"help": "Repetitions per model; the median is reported."})
+    threads: int = field(default=2, metadata={"help": "llama.cpp CPU threads (prefill and decode)."})
+    seed: int = field(default=0, metadata={"help": "Seed of the random prompt and decode tokens."})

@@ -1,0 +1,78 @@
+"""Quantize a GGUF file with llama.cpp's own quantizer (``llama_model_quantize``)."""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+COMMON_TYPES = ("Q4_0", "Q4_1", "Q5_0", "Q5_1", "Q8_0", "Q2_K", "Q3_K_M", "Q4_K_S", "Q4_K_M", "Q5_K_S", "Q5_K_M",
+                "Q6_K", "F16", "BF16")
+"""Quant types most used with llama.cpp (any other ``LLAMA_FTYPE_MOSTLY_*`` name is accepted too)."""
+
+
+@dataclass
+class QuantizeResult:
+    """The quantized file and what llama.cpp stored in it."""
+
+    path: Path
+    qtype: str
+    tensor_types: dict[str, str]
+    """Tensor -> stored GGML type (read back from the file)."""
+
+    @property
+    def fallbacks(self) -> dict[str, str]:
+        """Matrices stored in a non-k-quant type although ``qtype`` is a k-quant mix (row length not % 256)."""
+        if "_K" not in self.qtype:
+            return {}
+        return {name: kind for name, kind in self.tensor_types.items() if kind != "F32" and not kind.endswith("_K")}
+
+    def type_counts(self) -> dict[str, int]:
+        """How many tensors have each stored type."""
+        counts: dict[str, int] = {}
+        for kind in self.tensor_types.values():
+            counts[kind] = counts.get(kind, 0) + 1
+        return dict(sorted(counts.items()))
+
+
+def file_type(qtype: str) -> int:
+    """llama.cpp's ``LLAMA_FTYPE_*`` value for a quant type name such as ``Q5_K_M``."""
+    import llama_cpp
+
+    value = getattr(llama_cpp, f"LLAMA_FTYPE_MOSTLY_{qtype.upper()}", None)
+    if value is None:
+        raise ValueError(f"unknown quant type {qtype!r}; common ones: {', '.join(COMMON_TYPES)}")
+    return int(value)
+
+
+def quantize(source: str | Path, target: str | Path, qtype: str = "Q5_K_M", *, threads: int = 2) -> QuantizeResult:
+    """Quantize the GGUF file ``source`` (F32/F16/BF16) into ``target`` as ``qtype`` with llama.cpp's quantizer."""
+    import llama_cpp
+
+    source, target = Path(source), Path(target)
+    if not source.is_file():
+        raise FileNotFoundError(f"GGUF file {source} does not exist")
+    params = llama_cpp.llama_model_quantize_default_params()
+    params.ftype = file_type(qtype)
+    params.nthread = threads
+    logger = logging.getLogger("llama-cpp-python")  # llama.cpp logs a line per tensor through it
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        status = llama_cpp.llama_model_quantize(str(source).encode(), str(target).encode(), ctypes.byref(params))
+    finally:
+        logger.setLevel(level)
+    if status != 0:
+        raise RuntimeError(
+            f"llama.cpp could not quantize {source} to {qtype} (status {status}): is it a complete GGUF model file "
+            "in F32, F16 or BF16?"
+        )
+    return QuantizeResult(path=target, qtype=qtype.upper(), tensor_types=tensor_types(target))
+
+
+def tensor_types(path: str | Path) -> dict[str, str]:
+    """Tensor name -> GGML type name, read from a GGUF file."""
+    from gguf import GGUFReader
+
+    return {tensor.name: tensor.tensor_type.name for tensor in GGUFReader(path).tensors}

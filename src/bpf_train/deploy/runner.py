@@ -1,0 +1,132 @@
+"""A GGUF model loaded in llama.cpp (through llama-cpp-python) on the CPU."""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bpf_train.deploy.prompts import Prompt, as_messages
+
+
+@dataclass(frozen=True)
+class Completion:
+    """One chat completion: its text, token counts and wall-clock seconds (prompt processing included)."""
+
+    text: str
+    prompt_tokens: int
+    generated_tokens: int
+    seconds: float
+
+
+class LlamaCppRunner:
+    """One GGUF file in llama.cpp: logits, greedy decoding, chat completions and raw decode steps.
+
+    ``logits_all`` keeps the logits of every position (needed by :meth:`logits`); ``exact_kv`` keeps the KV
+    cache in F32 instead of llama.cpp's default F16, for comparisons against transformers. Use as a context
+    manager or call :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        n_ctx: int = 2048,
+        threads: int = 2,
+        logits_all: bool = False,
+        exact_kv: bool = False,
+    ):
+        import llama_cpp
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"GGUF file {path} does not exist")
+        kv_type = {"type_k": llama_cpp.GGML_TYPE_F32, "type_v": llama_cpp.GGML_TYPE_F32} if exact_kv else {}
+        self.path = path
+        self.logits_all = logits_all
+        try:
+            self.llm = llama_cpp.Llama(
+                str(path),
+                n_ctx=n_ctx,
+                n_batch=n_ctx,
+                n_ubatch=n_ctx,
+                n_threads=threads,
+                n_threads_batch=threads,
+                logits_all=logits_all,
+                verbose=False,
+                **kv_type,
+            )
+        except ValueError as err:
+            raise ValueError(
+                f"llama.cpp could not load {path}: not a complete GGUF model, or an architecture this llama.cpp "
+                "build lacks"
+            ) from err
+
+    @property
+    def n_vocab(self) -> int:
+        return self.llm.n_vocab()
+
+    def tokenize(self, text: str) -> list[int]:
+        """Token ids of ``text`` as llama.cpp's tokenizer splits it (special tokens parsed, no BOS added)."""
+        return self.llm.tokenize(text.encode(), add_bos=False, special=True)
+
+    def logits(self, tokens: list[int]) -> np.ndarray:
+        """Logits of every position of ``tokens`` (shape ``[len(tokens), n_vocab]``); needs ``logits_all``."""
+        if not self.logits_all:
+            raise RuntimeError("logits() needs a runner built with logits_all=True")
+        self.llm.reset()
+        self.llm.eval(tokens)
+        return np.array(self.llm.scores[: len(tokens)])
+
+    def greedy(self, tokens: list[int], n_new: int) -> list[int]:
+        """The next ``n_new`` tokens by greedy decoding with llama.cpp's sampler (EOS does not stop it)."""
+        self.llm.reset()
+        return list(itertools.islice(self.llm.generate(tokens, temp=0.0, reset=True), n_new))
+
+    def chat(self, prompt: Prompt, max_tokens: int) -> Completion:
+        """Greedy chat completion with the chat template stored in the GGUF file, from a cold KV cache."""
+        self.llm.reset()
+        start = time.perf_counter()
+        response = self.llm.create_chat_completion(as_messages(prompt), temperature=0.0, max_tokens=max_tokens)
+        seconds = time.perf_counter() - start
+        usage = response["usage"]
+        return Completion(
+            text=response["choices"][0]["message"]["content"] or "",
+            prompt_tokens=usage["prompt_tokens"],
+            generated_tokens=usage["completion_tokens"],
+            seconds=seconds,
+        )
+
+    def timed_eval(self, tokens: list[int], *, one_by_one: bool) -> float:
+        """Seconds to decode ``tokens`` after the current context: as one batch (prefill) or one at a time."""
+        start = time.perf_counter()
+        for chunk in ([t] for t in tokens) if one_by_one else [tokens]:
+            self.llm.eval(chunk)
+        return time.perf_counter() - start
+
+    def reset(self) -> None:
+        """Forget the context (the KV cache is overwritten from position 0 on the next eval)."""
+        self.llm.reset()
+
+    def weight_bytes(self) -> int:
+        """Bytes of all weight tensors as llama.cpp holds them (llama_model_size)."""
+        import llama_cpp
+
+        return int(llama_cpp.llama_model_size(self.llm.model))
+
+    def n_params(self) -> int:
+        import llama_cpp
+
+        return int(llama_cpp.llama_model_n_params(self.llm.model))
+
+    def close(self) -> None:
+        self.llm.close()
+
+    def __enter__(self) -> LlamaCppRunner:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
