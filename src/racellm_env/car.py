@@ -93,7 +93,7 @@ class Car:
         ``command`` is the active ``(speed, steering)`` setpoint; ``curvature`` is the racing line's
         curvature at ``state[0]`` in 1/m.
         """
-        s, n, mu, vx, vy, r, delta = (state[i] for i in range(7))
+        _s, n, mu, vx, vy, r, delta = (state[i] for i in range(7))
         speed_setpoint, steer_setpoint = command[0], command[1]
         # Actuators: speed loop (motor while speeding up, brakes while slowing down) and steering servo.
         request = (speed_setpoint - vx) / self.speed_time_constant
@@ -101,7 +101,8 @@ class Car:
         accel = ca.fmin(ca.fmax(request, -limit), limit)
         steer_target = ca.fmin(ca.fmax(steer_setpoint, -self.max_steer), self.max_steer)
         steer_rate = ca.fmin(
-            ca.fmax((steer_target - delta) / self.steer_time_constant, -self.max_steer_rate), self.max_steer_rate
+            ca.fmax((steer_target - delta) / self.steer_time_constant, -self.max_steer_rate),
+            self.max_steer_rate,
         )
         # Tyres: slip angles in each wheel's frame, valid forwards and backwards.
         front_lateral_speed = vy + self.lf * r
@@ -118,7 +119,9 @@ class Car:
         # Kinematic single-track values for low speed.
         yaw_rate_kinematic = vx * ca.tan(delta) / self.wheelbase
         tau = self.kinematic_time_constant
-        blend = ca.fmin(ca.fmax((ca.fabs(vx) - self.kinematic_below) / (self.dynamic_above - self.kinematic_below), 0), 1)
+        blend = ca.fmin(
+            ca.fmax((ca.fabs(vx) - self.kinematic_below) / (self.dynamic_above - self.kinematic_below), 0), 1
+        )
         ax = blend * ax_dynamic + (1 - blend) * accel
         ay = blend * ay_dynamic + (1 - blend) * vx * r
         vx_dot = ax + vy * r * blend

@@ -37,12 +37,12 @@ class ClosedLoop:
     about a second; :func:`closed_loop` caches one per (track, solver).
     """
 
-    def __init__(self, track: Track, solver: str = "rti", car: Car = Car()):
+    def __init__(self, track: Track, solver: str = "rti", car: Car | None = None):
         if solver not in SOLVERS:
             raise ValueError(f"unknown MPC solver {solver!r}; choose one of {', '.join(SOLVERS)}")
-        self.track, self.car, self.solver = track, car, solver
+        self.track, self.car, self.solver = track, car or Car(), solver
         self.tables = F.RacingLineTables.of(track)
-        self.iteration = SOLVERS[solver](self.tables, car.wheelbase)
+        self.iteration = SOLVERS[solver](self.tables, self.car.wheelbase)
         self.step = self._step_function()
         self._rollouts: dict[int, ca.Function] = {}
 
@@ -68,7 +68,13 @@ class ClosedLoop:
         new_queue = ca.vertcat(command, queue[: 2 * (QUEUE - 1)])
         _, ax, ay = car.derivatives(x, new_queue[4:6], tables.curvature(tables.wrap(x[0])))
         log = ca.vertcat(x, ax, ay, command, failed)
-        return ca.Function("closed_loop_step", [carry, p], [ca.vertcat(x, new_queue, new_plan), log], ["carry", "p"], ["next", "log"])
+        return ca.Function(
+            "closed_loop_step",
+            [carry, p],
+            [ca.vertcat(x, new_queue, new_plan), log],
+            ["carry", "p"],
+            ["next", "log"],
+        )
 
     def _plant_rk4(self, x, command, dt):
         def f(state):

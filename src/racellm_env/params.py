@@ -86,5 +86,7 @@ def as_vector(params: Mapping[str, float]) -> np.ndarray:
 def markdown_table() -> str:
     """The parameter table as Markdown, for prompts and docs."""
     rows = ["| name | default | range | unit | meaning |", "|---|---|---|---|---|"]
-    rows += [f"| {p.name} | {p.default:g} | [{p.low:g}, {p.high:g}] | {p.unit} | {p.meaning} |" for p in PARAMETERS]
+    rows += [
+        f"| {p.name} | {p.default:g} | [{p.low:g}, {p.high:g}] | {p.unit} | {p.meaning} |" for p in PARAMETERS
+    ]
     return "\n".join(rows)

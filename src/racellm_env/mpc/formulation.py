@@ -142,7 +142,7 @@ def shift(plan, tables: RacingLineTables, wheelbase: float):
     """
     states, inputs = split(plan)
     last = rk4(states[-1], inputs[-1], tables.curvature(tables.wrap(states[-1][0])), wheelbase)
-    return join(states[1:] + [last], inputs[1:] + [inputs[-1]])
+    return join([*states[1:], last], [*inputs[1:], inputs[-1]])
 
 
 def predict_start(measured, commands, tables: RacingLineTables, wheelbase: float, delay: float, lags):
@@ -186,7 +186,9 @@ def arc_lengths(plan, s0, kappas, wheelbase: float):
 def lookups(arc, tables: RacingLineTables):
     """Curvature, speed reference and boundary distances at each stage (lists of N+1)."""
     s = [tables.wrap(arc[k]) for k in range(HORIZON + 1)]
-    return tuple([table(v) for v in s] for table in (tables.curvature, tables.speed, tables.d_left, tables.d_right))
+    return tuple(
+        [table(v) for v in s] for table in (tables.curvature, tables.speed, tables.d_left, tables.d_right)
+    )
 
 
 def objective(states, inputs, p, speed_refs):
@@ -198,7 +200,12 @@ def objective(states, inputs, p, speed_refs):
         cost += param(p, "qv") * (x[3] - speed_refs[k]) ** 2
     linear, quadratic = TRACK_SLACK_WEIGHTS
     for u in inputs:
-        cost += param(p, "qac") * u[0] ** 2 + param(p, "qddelta") * u[1] ** 2 + linear * u[2] + quadratic * u[2] ** 2
+        cost += (
+            param(p, "qac") * u[0] ** 2
+            + param(p, "qddelta") * u[1] ** 2
+            + linear * u[2]
+            + quadratic * u[2] ** 2
+        )
     return cost
 
 
@@ -262,7 +269,12 @@ def straight_plan(start: np.ndarray, track: Track, wheelbase: float) -> np.ndarr
     stride = NX + NU
     for k in range(HORIZON + 1):
         s = start[0] + start[3] * DT * k
-        plan[k * stride : k * stride + NX] = [0.0, 0.0, start[3], np.arctan(wheelbase * line.interp(line.curvature, s))]
+        plan[k * stride : k * stride + NX] = [
+            0.0,
+            0.0,
+            start[3],
+            np.arctan(wheelbase * line.interp(line.curvature, s)),
+        ]
         plan[NW + k] = s
     plan[:NX] = start[1:]
     return plan

@@ -33,7 +33,13 @@ def ipopt_iteration(tables: F.RacingLineTables, wheelbase: float) -> ca.Function
         "f": F.objective(states, inputs, p, v_ref),
         "g": ca.vertcat(g, *arc_gaps),
     }
-    options = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False, "error_on_fail": False, "ipopt.tol": 1e-8}
+    options = {
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "print_time": False,
+        "error_on_fail": False,
+        "ipopt.tol": 1e-8,
+    }
     solver = ca.nlpsol("ipopt_mpc", "ipopt", nlp, options)
     guess = ca.MX.sym("guess", F.NPLAN)
     initial = ca.vertcat(start[1:], guess[F.NX : F.NW], guess[F.NW :] + (start[0] - guess[F.NW]))
@@ -49,5 +55,9 @@ def ipopt_iteration(tables: F.RacingLineTables, wheelbase: float) -> ca.Function
     plan = solution["x"]
     ok = ca.sum1(plan) == ca.sum1(plan)
     return ca.Function(
-        "ipopt_iteration", [start, guess, p], [ca.if_else(ok, plan, initial), 1 - ok], ["start", "guess", "p"], ["plan", "failed"]
+        "ipopt_iteration",
+        [start, guess, p],
+        [ca.if_else(ok, plan, initial), 1 - ok],
+        ["start", "guess", "p"],
+        ["plan", "failed"],
     )

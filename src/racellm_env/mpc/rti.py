@@ -33,7 +33,9 @@ def qp_data_function(wheelbase: float) -> ca.Function:
     """
     n = F.HORIZON + 1
     z, x0, p = ca.SX.sym("z", F.NW), ca.SX.sym("x0", F.NX), ca.SX.sym("p", len(P.NAMES))
-    arc, kappa, v_ref, d_left, d_right = (ca.SX.sym(name, n) for name in ("arc", "kappa", "v_ref", "d_left", "d_right"))
+    arc, kappa, v_ref, d_left, d_right = (
+        ca.SX.sym(name, n) for name in ("arc", "kappa", "v_ref", "d_left", "d_right")
+    )
     column = [[v[k] for k in range(n)] for v in (kappa, v_ref, d_left, d_right)]
     states, inputs = F.split(ca.vertcat(z, arc))
     cost = F.objective(states, inputs, p, column[1])
@@ -80,10 +82,22 @@ def rti_iteration(tables: F.RacingLineTables, wheelbase: float) -> ca.Function:
     step = solution["x"]
     product = ca.mtimes(qp[2], step)
     violation = ca.mmax(
-        ca.vertcat(ca.fmax(qp[3] - product, 0), ca.fmax(product - qp[4], 0), ca.fmax(qp[5] - step, 0), ca.fmax(step - qp[6], 0))
+        ca.vertcat(
+            ca.fmax(qp[3] - product, 0),
+            ca.fmax(product - qp[4], 0),
+            ca.fmax(qp[5] - step, 0),
+            ca.fmax(step - qp[6], 0),
+        )
     )
     total = ca.sum1(step) + solution["cost"] + ca.sum1(solution["lam_a"]) + ca.sum1(solution["lam_x"])
-    accepted = ca.logic_and(ca.logic_and(total == total, ca.fabs(total) < 1e12), violation < FEASIBILITY_TOLERANCE)
+    accepted = ca.logic_and(
+        ca.logic_and(total == total, ca.fabs(total) < 1e12), violation < FEASIBILITY_TOLERANCE
+    )
     z_new = ca.if_else(accepted, z + step, z)
-    plan = ca.vertcat(z_new, F.arc_lengths(ca.vertcat(z_new, arc), start[0], [kappa[k] for k in range(F.HORIZON)], wheelbase))
-    return ca.Function("rti_iteration", [start, guess, p], [plan, 1 - accepted], ["start", "guess", "p"], ["plan", "failed"])
+    plan = ca.vertcat(
+        z_new,
+        F.arc_lengths(ca.vertcat(z_new, arc), start[0], [kappa[k] for k in range(F.HORIZON)], wheelbase),
+    )
+    return ca.Function(
+        "rti_iteration", [start, guess, p], [plan, 1 - accepted], ["start", "guess", "p"], ["plan", "failed"]
+    )

@@ -44,7 +44,7 @@ class ClosedPath:
         speed = np.linalg.norm(spline(fine, 1), axis=1)
         arc = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(fine))])
         length = float(arc[-1])
-        count = max(int(round(length / spacing)), 8)
+        count = max(round(length / spacing), 8)
         s = np.arange(count) * (length / count)
         u = np.interp(s, arc, fine)
         position, first, second = spline(u), spline(u, 1), spline(u, 2)

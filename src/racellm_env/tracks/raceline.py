@@ -40,7 +40,7 @@ def minimum_curvature_line(
     ipopt from the centreline (about 40 ms). The result is a spline through the grid points, sampled like
     ``centre``.
     """
-    step = max(int(round(spacing / (centre.length / len(centre.s)))), 1)
+    step = max(round(spacing / (centre.length / len(centre.s))), 1)
     idx = np.arange(0, len(centre.s), step)
     m, h = len(idx), centre.length / len(idx)
     k = centre.curvature[idx]

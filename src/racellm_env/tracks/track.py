@@ -75,7 +75,9 @@ class Track:
     def boundaries(self) -> tuple[np.ndarray, np.ndarray]:
         """Left and right boundary polylines, each of shape (samples, 2)."""
         c = np.column_stack([self.centreline.x, self.centreline.y])
-        return c + self.centreline.normal * self.w_left[:, None], c - self.centreline.normal * self.w_right[:, None]
+        return c + self.centreline.normal * self.w_left[:, None], c - self.centreline.normal * self.w_right[
+            :, None
+        ]
 
     @classmethod
     def from_points(
@@ -90,10 +92,18 @@ class Track:
         w_left_s = np.interp(centre.s, s_points, w_left, period=centre.length)
         w_right_s = np.interp(centre.s, s_points, w_right, period=centre.length)
         _check_geometry(name, centre, w_left_s, w_right_s)
-        return cls(name, centre, w_left_s, w_right_s, _racing_line(centre, w_left_s, w_right_s, limits or SpeedLimits()))
+        return cls(
+            name,
+            centre,
+            w_left_s,
+            w_right_s,
+            _racing_line(centre, w_left_s, w_right_s, limits or SpeedLimits()),
+        )
 
 
-def _racing_line(centre: ClosedPath, w_left: np.ndarray, w_right: np.ndarray, limits: SpeedLimits) -> RacingLine:
+def _racing_line(
+    centre: ClosedPath, w_left: np.ndarray, w_right: np.ndarray, limits: SpeedLimits
+) -> RacingLine:
     path = minimum_curvature_line(centre, -(w_right - RACING_LINE_MARGIN), w_left - RACING_LINE_MARGIN)
     s_c, n_c = centre.to_frenet(path.x, path.y)
     d_left = centre.interp(w_left, s_c) - n_c
@@ -103,7 +113,9 @@ def _racing_line(centre: ClosedPath, w_left: np.ndarray, w_right: np.ndarray, li
 
 def _check_points(name: str, x, y, w_right, w_left) -> None:
     if not (x.shape == y.shape == w_right.shape == w_left.shape) or x.ndim != 1:
-        raise TrackError(f"track {name!r}: x, y, w_tr_right_m and w_tr_left_m must be 1-D and of equal length")
+        raise TrackError(
+            f"track {name!r}: x, y, w_tr_right_m and w_tr_left_m must be 1-D and of equal length"
+        )
     if len(x) < MIN_POINTS:
         raise TrackError(f"track {name!r}: needs at least {MIN_POINTS} centreline points, got {len(x)}")
     for label, values in (("x_m", x), ("y_m", y), ("w_tr_right_m", w_right), ("w_tr_left_m", w_left)):
@@ -204,4 +216,6 @@ def load_track(name: str) -> Track:
         return Track(name, track.centreline, track.w_left, track.w_right, track.racing_line)
     if name.endswith(".csv"):
         return read_csv(name)
-    raise TrackError(f"unknown track {name!r}: built-in tracks are {', '.join(BUILTIN_TRACKS)}, or give a .csv path")
+    raise TrackError(
+        f"unknown track {name!r}: built-in tracks are {', '.join(BUILTIN_TRACKS)}, or give a .csv path"
+    )
