@@ -42,10 +42,22 @@ class Cut:
     old_shape: torch.Size
 
 
+def _replace_data(param: nn.Parameter, data: torch.Tensor) -> None:
+    """Give ``param`` data of a new shape, keeping the parameter object.
+
+    Autograd caches a leaf's gradient accumulator, whose input metadata keeps the old shape as long as any
+    graph built before the cut is alive (e.g. a ``loss`` variable of the last step), and rebuilds it only when
+    ``.data`` changes dtype or device: a detour through an empty tensor of another dtype makes it rebuild.
+    """
+    scratch = torch.float64 if data.dtype != torch.float64 else torch.float32
+    param.data = torch.empty(0, dtype=scratch, device=data.device)
+    param.data = data
+
+
 def _cut(param: nn.Parameter, axis: int, index: torch.Tensor) -> Cut:
     old_shape = param.shape
     index = index.to(param.device)
-    param.data = param.data.index_select(axis, index)
+    _replace_data(param, param.data.index_select(axis, index))
     if param.grad is not None:
         param.grad = param.grad.index_select(axis, index)
     return Cut(param, axis, index, old_shape)

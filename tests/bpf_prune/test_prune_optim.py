@@ -93,3 +93,30 @@ def test_optimizer_with_factored_state_is_refused(batch_loss):
     train_step(model, optimizer, batch_loss)
     with pytest.raises(ValueError, match=r"Adafactor state .* cannot be carried"):
         Pruner(model, batch_loss, layers="all").prune_to(0.3, optimizer=optimizer)
+
+
+def test_lora_factors_keep_training_after_pruning(batch_loss):
+    peft = pytest.importorskip("peft")
+    model = peft.get_peft_model(tiny_model("qwen2"), peft.LoraConfig(r=4, target_modules=["q_proj", "down_proj"]))
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+    train_step(model, optimizer, batch_loss)
+    Pruner(model, batch_loss, layers="all").prune_to(0.4, optimizer=optimizer)
+    block = model.get_base_model().model.layers[1]
+    factors = block.self_attn.q_proj.lora_B["default"].weight, block.mlp.down_proj.lora_A["default"].weight
+    before = [f.detach().clone() for f in factors]
+    assert factors[1].shape[1] == block.mlp.down_proj.base_layer.in_features < 64
+    train_step(model, optimizer, batch_loss)
+    assert all(not torch.equal(f, b) for f, b in zip(factors, before, strict=True))
+
+
+def test_training_goes_on_while_a_graph_from_before_the_cut_is_alive(batch_loss):
+    model = tiny_model("llama")
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    loss = batch_loss(model).mean()  # a plain loop keeps the last step's graph alive in `loss`
+    loss.backward()
+    optimizer.step()
+    Pruner(model, batch_loss, layers="all").prune_to(0.3, optimizer=optimizer)
+    optimizer.zero_grad()
+    batch_loss(model).mean().backward()
+    optimizer.step()
+    assert loss.grad_fn is not None and torch.isfinite(model.model.layers[0].mlp.down_proj.weight).all()
