@@ -35,7 +35,7 @@ def effective_weight(module: nn.Module) -> torch.Tensor:
     """The weight a layer applies: the base weight plus every active LoRA delta (detached)."""
     weight = base_linear(module).weight.detach()
     adapters = lora_adapters(module)
-    if not adapters:
+    if not adapters or getattr(module, "disable_adapters", False):
         return weight
     active = set(getattr(module, "active_adapters", adapters))
     delta = sum(module.get_delta_weight(name) for name in adapters if name in active)

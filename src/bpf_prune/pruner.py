@@ -109,7 +109,8 @@ class PruneReport:
         for layer in self.removed.values():
             for kind, indices in layer.items():
                 kinds[kind] = kinds.get(kind, 0) + len(indices)
-        parts = ", ".join(f"{count} {kind}" for kind, count in sorted(kinds.items())) or "nothing"
+        removed = self.params_before - self.params_after
+        parts = ", ".join(f"{count} {kind} groups" for kind, count in sorted(kinds.items())) or f"{removed:,} weights"
         return (
             f"pruned to {self.ratio:.4f} of prunable params ({self.ratio_of_all:.4f} of all; target "
             f"{self.target:.4f}): removed {parts}; params {self.params_before:,} -> {self.params_after:,} "

@@ -10,6 +10,7 @@ from prune_helpers import tiny_model
 from transformers import TrainerCallback
 
 from bpf_prune import BPFCallback, calibration_batch, next_token_loss, schedules
+from bpf_prune.callbacks import at_generation_boundary
 from bpf_prune.optim import unwrap_optimizer
 
 TEXTS = [
@@ -158,3 +159,25 @@ def test_callback_errors_are_specific(tmp_path, tokenizer, small_model, calibrat
     trainer = Trainer(small_model, args, train_dataset=lm_dataset(tokenizer), callbacks=[bpf])
     with pytest.raises(ValueError, match=r"rl step 400 -> 0.1.* is after the last step \(4\)"):
         trainer.train()
+
+
+def test_post_training_events_run_when_the_rl_stage_ends(tmp_path, tokenizer, small_model):
+    from transformers import DataCollatorForLanguageModeling, Trainer, TrainingArguments
+
+    bpf = BPFCallback(schedules.post_training(0.3), stage="rl", importance="magnitude", layers="all")
+    args = TrainingArguments(tmp_path, max_steps=2, per_device_train_batch_size=4, **COMMON)
+    trainer = Trainer(small_model, args, train_dataset=lm_dataset(tokenizer),
+                      data_collator=DataCollatorForLanguageModeling(tokenizer, mlm=False), callbacks=[bpf])
+    trainer.train()
+    assert len(bpf.reports) == 1 and bpf.reports[0].ratio == pytest.approx(0.3, abs=0.05)
+    assert trainer.state.log_history[-1]["step"] == 2 and "prune/ratio" in trainer.state.log_history[-1]
+
+
+def test_generation_boundaries_follow_grpo_buffering():
+    from types import SimpleNamespace
+
+    grpo = SimpleNamespace(steps_per_generation=4, num_iterations=2, gradient_accumulation_steps=4)
+    assert [s for s in range(1, 9) if at_generation_boundary(grpo, s)] == [2, 4, 6, 8]
+    grpo = SimpleNamespace(steps_per_generation=2, num_iterations=1, gradient_accumulation_steps=1)
+    assert [s for s in range(1, 7) if at_generation_boundary(grpo, s)] == [2, 4, 6]
+    assert at_generation_boundary(SimpleNamespace(gradient_accumulation_steps=3), 5)  # not GRPO: any step
