@@ -15,6 +15,7 @@ import numpy as np
 
 from racellm_env import params as P
 from racellm_env.car import Car
+from racellm_env.compiled import compiled
 from racellm_env.mpc import SOLVERS
 from racellm_env.mpc import formulation as F
 from racellm_env.tracks import Track, load_track
@@ -33,7 +34,9 @@ class ClosedLoop:
     """A track, a car and an MPC solver, fused into rollout functions.
 
     ``advance(carry, p, steps)`` runs ``steps`` control periods with the parameter vector ``p`` and
-    returns the new carry and a ``(len(LOG), steps)`` log. Build once and reuse: construction takes
+    returns the new carry and a ``(len(LOG), steps)`` log. The step is three CasADi Functions in a row:
+    ``prepare`` (warm start and delay-compensated start state), ``iteration`` (the MPC) and ``finish``
+    (command queue and plant). Build once and reuse: construction takes
     about a second; :func:`closed_loop` caches one per (track, solver).
     """
 
@@ -48,32 +51,33 @@ class ClosedLoop:
 
     def _step_function(self) -> ca.Function:
         car, tables, wheelbase = self.car, self.tables, self.car.wheelbase
-        carry = ca.MX.sym("carry", NCARRY)
-        p = ca.MX.sym("p", len(P.NAMES))
+        carry = ca.SX.sym("carry", NCARRY)
         plant, queue, plan = carry[:7], carry[7 : 7 + 2 * QUEUE], carry[7 + 2 * QUEUE :]
+        # Before the MPC: warm start, and the measured state propagated over the delay.
         guess = F.shift(plan, tables, wheelbase)
         measured = ca.vertcat(plant[0], plant[1], plant[2], plant[3], plant[6])
         in_flight = [queue[2 * i : 2 * i + 2] for i in range(QUEUE)]
         lags = (car.speed_time_constant, car.steer_time_constant)
         start = F.predict_start(measured, in_flight, tables, wheelbase, car.actuation_delay, lags)
-        new_plan, failed = self.iteration(start, guess, p)
+        self.prepare = compiled(ca.Function("prepare", [carry], [start, guess]))
+        # After the MPC: queue its command; substeps 0-1 see the command from three periods ago, 2-3 from two.
+        new_plan, failed = ca.SX.sym("plan", F.NPLAN), ca.SX.sym("failed")
         first = F.split(new_plan)[0][1]
         command = ca.vertcat(first[3], first[4])
-        # Substeps 0-1 of this period see the command from three periods ago, 2-3 the one from two.
-        dt = F.DT / SUBSTEPS
         x = plant
         for i in range(SUBSTEPS):
             active = queue[4:6] if i < SUBSTEPS // 2 else queue[2:4]
-            x = self._plant_rk4(x, active, dt)
+            x = self._plant_rk4(x, active, F.DT / SUBSTEPS)
         new_queue = ca.vertcat(command, queue[: 2 * (QUEUE - 1)])
         _, ax, ay = car.derivatives(x, new_queue[4:6], tables.curvature(tables.wrap(x[0])))
-        log = ca.vertcat(x, ax, ay, command, failed)
+        outputs = [ca.vertcat(x, new_queue, new_plan), ca.vertcat(x, ax, ay, command, failed)]
+        self.finish = compiled(ca.Function("finish", [carry, new_plan, failed], outputs))
+        carry_mx, p = ca.MX.sym("carry", NCARRY), ca.MX.sym("p", len(P.NAMES))
+        start_mx, guess_mx = self.prepare(carry_mx)
+        plan_mx, failed_mx = self.iteration(start_mx, guess_mx, p)
+        next_carry, log = self.finish(carry_mx, plan_mx, failed_mx)
         return ca.Function(
-            "closed_loop_step",
-            [carry, p],
-            [ca.vertcat(x, new_queue, new_plan), log],
-            ["carry", "p"],
-            ["next", "log"],
+            "closed_loop_step", [carry_mx, p], [next_carry, log], ["carry", "p"], ["next", "log"]
         )
 
     def _plant_rk4(self, x, command, dt):

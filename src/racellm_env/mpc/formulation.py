@@ -15,10 +15,10 @@ Cost, summed over the horizon (``V_ref`` the racing line's speed profile at each
 
 Constraints, with the 11 tunable parameters of :mod:`racellm_env.params`:
 
-- track bounds ``-d_right + margin <= n <= d_left - margin``, soft (one slack input per stage, linear
-  and quadratic penalty :data:`TRACK_SLACK_WEIGHTS`, as race_stack);
-- lateral acceleration ``|v^2 tan(delta) / (lf + lr)| <= alat_max`` from stage
-  :data:`ALAT_FIRST_STAGE` on (steering can always reach zero by then, so it is always feasible);
+- track bounds ``-d_right + margin <= n <= d_left - margin``, soft (a slack input per stage, as
+  race_stack; penalties :data:`SLACK_WEIGHTS`);
+- lateral acceleration ``|v^2 tan(delta) / (lf + lr)| <= alat_max``, soft (a second slack input: a
+  lower ``alat_max`` than the car's current cornering must not make the QP infeasible);
 - speed ``v_min <= v <= v_max``, where a bound the car cannot reach yet is relaxed to what
   ``a_min``/``a_max`` allow from the start speed (so a new, lower ``v_max`` means "brake as hard as
   allowed" rather than an infeasible QP; if ``v_min > v_max`` the two are swapped);
@@ -46,8 +46,8 @@ HORIZON = 40
 RATE = 20.0
 """Control rate, Hz; the horizon spans HORIZON / RATE = 2 s."""
 DT = 1.0 / RATE
-NX, NU = 4, 3
-"""QP state ``(n, alpha, v, delta)`` and input ``(der_v, der_delta, slack)`` sizes."""
+NX, NU = 4, 4
+"""QP state ``(n, alpha, v, delta)`` and input ``(der_v, der_delta, track slack, alat slack)`` sizes."""
 NW = HORIZON * (NX + NU) + NX
 """Length of the stacked QP trajectory ``[x0 u0 x1 u1 ... xN]``."""
 NPLAN = NW + HORIZON + 1
@@ -56,11 +56,9 @@ MAX_STEER = 0.4
 """Steering-angle bound, rad."""
 MAX_STEER_RATE = 3.2
 """Steering-rate bound, rad/s."""
-ALAT_FIRST_STAGE = 3
-"""First stage with the lateral-acceleration limit (0.15 s ahead)."""
-TRACK_SLACK_WEIGHTS = (1000.0, 1000.0)
-"""(linear, quadratic) penalty of the track-bound slack. The linear weight exceeds the multipliers the
-cost can produce, so bounds that can be met are met exactly (an exact penalty)."""
+SLACK_WEIGHTS = ((1000.0, 1000.0), (100.0, 100.0))
+"""(linear, quadratic) penalties of the track-bound and lateral-acceleration slacks. The linear weights
+exceed the multipliers the cost can produce, so bounds that can be met are met exactly (exact penalties)."""
 
 _INDEX = {name: i for i, name in enumerate(P.NAMES)}
 
@@ -198,14 +196,10 @@ def objective(states, inputs, p, speed_refs):
         x = states[k]
         cost += param(p, "qn") * x[1] ** 2 + param(p, "qalpha") * x[2] ** 2
         cost += param(p, "qv") * (x[3] - speed_refs[k]) ** 2
-    linear, quadratic = TRACK_SLACK_WEIGHTS
     for u in inputs:
-        cost += (
-            param(p, "qac") * u[0] ** 2
-            + param(p, "qddelta") * u[1] ** 2
-            + linear * u[2]
-            + quadratic * u[2] ** 2
-        )
+        cost += param(p, "qac") * u[0] ** 2 + param(p, "qddelta") * u[1] ** 2
+        for slack, (linear, quadratic) in zip((u[2], u[3]), SLACK_WEIGHTS, strict=True):
+            cost += linear * slack + quadratic * slack**2
     return cost
 
 
@@ -227,20 +221,17 @@ def constraints(states, inputs, kappas, d_lefts, d_rights, p, wheelbase: float):
         lower.append(ca.DM.zeros(NX))
         upper.append(ca.DM.zeros(NX))
         if k >= 1:
-            n, slack = states[k][1], inputs[k][2]
-            rows += [n + slack, n - slack]
-            lower += [-d_rights[k] + margin, -ca.inf]
-            upper += [ca.inf, d_lefts[k] - margin]
-        if k >= ALAT_FIRST_STAGE:
-            rows.append(lateral_acceleration(states[k], wheelbase))
-            lower.append(-alat_max)
-            upper.append(alat_max)
+            n, alat = states[k][1], lateral_acceleration(states[k], wheelbase)
+            track_slack, alat_slack = inputs[k][2], inputs[k][3]
+            rows += [n + track_slack, n - track_slack, alat + alat_slack, alat - alat_slack]
+            lower += [-d_rights[k] + margin, -ca.inf, -alat_max, -ca.inf]
+            upper += [ca.inf, d_lefts[k] - margin, ca.inf, alat_max]
     return ca.vertcat(*rows), ca.vertcat(*lower), ca.vertcat(*upper)
 
 
 def stage_constraint_counts() -> list[int]:
     """Stage-constraint rows of stages 0..N, as HPIPM's ``ng`` option wants them."""
-    return [0] + [2 + (k >= ALAT_FIRST_STAGE) for k in range(1, HORIZON)] + [0]
+    return [0] + [4] * (HORIZON - 1) + [0]
 
 
 def box_bounds(x0, p):
@@ -249,8 +240,8 @@ def box_bounds(x0, p):
     v_low = ca.fmin(param(p, "v_min"), param(p, "v_max"))
     v_high = ca.fmax(param(p, "v_min"), param(p, "v_max"))
     a_min, a_max = param(p, "a_min"), param(p, "a_max")
-    u_lower = ca.vertcat(a_min, -MAX_STEER_RATE, 0)
-    u_upper = ca.vertcat(a_max, MAX_STEER_RATE, inf)
+    u_lower = ca.vertcat(a_min, -MAX_STEER_RATE, 0, 0)
+    u_upper = ca.vertcat(a_max, MAX_STEER_RATE, inf, inf)
     lower, upper = [x0, u_lower], [x0, u_upper]
     for k in range(1, HORIZON + 1):
         reach_low, reach_high = x0[2] + a_min * DT * k, x0[2] + a_max * DT * k
@@ -278,3 +269,28 @@ def straight_plan(start: np.ndarray, track: Track, wheelbase: float) -> np.ndarr
         plan[NW + k] = s
     plan[:NX] = start[1:]
     return plan
+
+
+def guarded(iteration: ca.Function) -> ca.Function:
+    """``iteration`` made safe for non-finite inputs: they report a failure and return the warm start.
+
+    QP and NLP solvers refuse NaN data (CasADi raises), and a run's state can become non-finite before
+    the simulator notices the crash; the solver then sees a harmless placeholder problem instead.
+    """
+    start, guess, p = ca.MX.sym("start", NX + 1), ca.MX.sym("guess", NPLAN), ca.MX.sym("p", len(P.NAMES))
+    total = ca.sum1(start) + ca.sum1(guess) + ca.sum1(p)
+    finite = ca.logic_and(total == total, ca.fabs(total) < ca.inf)
+    placeholder_start = ca.DM([0.0, 0.0, 0.0, 1.0, 0.0])
+    placeholder_guess = ca.DM.zeros(NPLAN)
+    plan, failed = iteration(
+        ca.if_else(finite, start, placeholder_start),
+        ca.if_else(finite, guess, placeholder_guess),
+        ca.if_else(finite, p, 0),
+    )
+    return ca.Function(
+        iteration.name(),
+        [start, guess, p],
+        [ca.if_else(finite, plan, guess), ca.if_else(finite, failed, 1)],
+        ["start", "guess", "p"],
+        ["plan", "failed"],
+    )

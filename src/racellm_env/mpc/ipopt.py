@@ -1,8 +1,11 @@
 """The reference solver: the same MPC problem solved to convergence by ipopt at every step.
 
 Same interface as :func:`racellm_env.mpc.rti.rti_iteration`, for checking how far the real-time
-iteration is from the exact optimum (``benchmarks/bench_sim.py``); about 20x slower. The stage lookups
-are evaluated at the plan's own arc lengths (not the warm start's), so this solves the exact problem.
+iteration is from the exact optimum (``benchmarks/bench_sim.py``). The racing-line lookups (curvature,
+speed reference, boundary distances) are taken at the warm start's arc lengths, the problem is solved,
+and solved once more with the lookups at the solution's own arc lengths, which makes them consistent to
+well below a millimetre (differentiating through the piecewise-linear lookups instead makes ipopt's
+Hessian 100x slower).
 """
 
 from __future__ import annotations
@@ -12,52 +15,58 @@ import casadi as ca
 from racellm_env import params as P
 from racellm_env.mpc import formulation as F
 
+PASSES = 2
+"""Solves per step; each after the first re-evaluates the lookups at the previous solution."""
+
 
 def ipopt_iteration(tables: F.RacingLineTables, wheelbase: float) -> ca.Function:
     """``(start, guess, p) -> (plan, failed)``: solve the MPC problem from ``start``, warm-started at ``guess``."""
-    z = ca.MX.sym("z", F.NW)
-    arc = ca.MX.sym("arc", F.HORIZON + 1)
-    start = ca.MX.sym("start", F.NX + 1)
-    p = ca.MX.sym("p", len(P.NAMES))
+    n = F.HORIZON + 1
+    z, x0, p = ca.MX.sym("z", F.NW), ca.MX.sym("x0", F.NX), ca.MX.sym("p", len(P.NAMES))
+    arc, kappa, v_ref, d_left, d_right = (
+        ca.MX.sym(name, n) for name in ("arc", "kappa", "v_ref", "d_left", "d_right")
+    )
+    column = [[v[k] for k in range(n)] for v in (kappa, v_ref, d_left, d_right)]
     states, inputs = F.split(ca.vertcat(z, arc))
-    kappa, v_ref, d_left, d_right = F.lookups(arc, tables)
-    g, lower, upper = F.constraints(states, inputs, kappa, d_left, d_right, p, wheelbase)
-    # The arc lengths are variables too, tied to the dynamics' first component.
-    arc_gaps = [arc[0] - start[0]] + [
-        F.rk4(states[k], inputs[k], kappa[k], wheelbase)[0] - arc[k + 1] for k in range(F.HORIZON)
-    ]
-    lbx, ubx = F.box_bounds(start[1:], p)
-    nlp = {
-        "x": ca.vertcat(z, arc),
-        "p": ca.vertcat(start, p),
-        "f": F.objective(states, inputs, p, v_ref),
-        "g": ca.vertcat(g, *arc_gaps),
-    }
+    g, lower, upper = F.constraints(states, inputs, column[0], column[2], column[3], p, wheelbase)
+    lbx, ubx = F.box_bounds(x0, p)
+    parameters = ca.vertcat(arc, kappa, v_ref, d_left, d_right, x0, p)
+    nlp = {"x": z, "p": parameters, "f": F.objective(states, inputs, p, column[1]), "g": g}
     options = {
         "ipopt.print_level": 0,
         "ipopt.sb": "yes",
         "print_time": False,
         "error_on_fail": False,
-        "ipopt.tol": 1e-8,
+        "ipopt.tol": 1e-9,
+        "expand": True,
     }
     solver = ca.nlpsol("ipopt_mpc", "ipopt", nlp, options)
-    guess = ca.MX.sym("guess", F.NPLAN)
-    initial = ca.vertcat(start[1:], guess[F.NX : F.NW], guess[F.NW :] + (start[0] - guess[F.NW]))
-    zeros = ca.DM.zeros(F.HORIZON + 1)
-    solution = solver(
-        x0=initial,
-        p=ca.vertcat(start, p),
-        lbg=ca.vertcat(lower, zeros),
-        ubg=ca.vertcat(upper, zeros),
-        lbx=ca.vertcat(lbx, -ca.inf * ca.DM.ones(F.HORIZON + 1)),
-        ubx=ca.vertcat(ubx, ca.inf * ca.DM.ones(F.HORIZON + 1)),
+    bounds = ca.Function("bounds", [parameters], [lower, upper, lbx, ubx])
+
+    start, guess, params = (
+        ca.MX.sym("start", F.NX + 1),
+        ca.MX.sym("guess", F.NPLAN),
+        ca.MX.sym("p", len(P.NAMES)),
     )
-    plan = solution["x"]
+    plan = ca.vertcat(start[1:], guess[F.NX : F.NW], guess[F.NW :] + (start[0] - guess[F.NW]))
+    for _ in range(PASSES):
+        stage_arcs = plan[F.NW :]
+        values = ca.vertcat(
+            stage_arcs, *(ca.vertcat(*c) for c in F.lookups(stage_arcs, tables)), start[1:], params
+        )
+        lbg, ubg, lbx_val, ubx_val = bounds(values)
+        solution = solver(x0=plan[: F.NW], p=values, lbg=lbg, ubg=ubg, lbx=lbx_val, ubx=ubx_val)["x"]
+        kappas = F.lookups(stage_arcs, tables)[0][: F.HORIZON]
+        plan = ca.vertcat(
+            solution, F.arc_lengths(ca.vertcat(solution, stage_arcs), start[0], kappas, wheelbase)
+        )
     ok = ca.sum1(plan) == ca.sum1(plan)
-    return ca.Function(
-        "ipopt_iteration",
-        [start, guess, p],
-        [ca.if_else(ok, plan, initial), 1 - ok],
-        ["start", "guess", "p"],
-        ["plan", "failed"],
+    return F.guarded(
+        ca.Function(
+            "ipopt_iteration",
+            [start, guess, params],
+            [plan, 1 - ok],
+            ["start", "guess", "p"],
+            ["plan", "failed"],
+        )
     )

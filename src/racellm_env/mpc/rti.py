@@ -3,9 +3,11 @@
 Every cost term is a linear residual, so the Gauss-Newton Hessian is exact and constant (diagonal).
 The QP is linearised around the warm start (the shifted previous plan), its variables ordered
 ``[x0 u0 x1 u1 ... xN]`` and its constraints ``[gap0 con0 gap1 con1 ...]`` as HPIPM's Riccati solver
-wants them; lookups, QP build, HPIPM and update are fused into one Function. A QP that fails (a
-non-finite step, or one that violates its own constraints) is not applied: the warm start is kept as
-the plan and the failure is reported, so a run never crashes on a solver failure.
+wants them. The iteration is three nodes: an SX function that looks up the racing line and builds the
+QP, HPIPM, and an SX function that checks and applies the step (both SX functions compiled to C, see
+:mod:`racellm_env.compiled`). A QP that fails (a non-finite step, or
+one that violates its own constraints) is not applied: the warm start is kept as the plan and the
+failure is reported, so a run never crashes on a solver failure.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import casadi as ca
 
 from racellm_env import params as P
+from racellm_env.compiled import compiled
 from racellm_env.mpc import formulation as F
 
 REGULARISATION = 1e-6
@@ -22,32 +25,82 @@ FEASIBILITY_TOLERANCE = 1e-3
 HPIPM_OPTIONS = {"mode": "speed_abs", "iter_max": 30}
 """HPIPM's fastest mode (absolute IPM, no residual checks): 30% faster than "speed" here, with closed-loop
 trajectories within a millimetre of it (``benchmarks/bench_sim.py`` compares against ipopt)."""
+QP = ("h", "g", "a", "lba", "uba", "lbx", "ubx")
 
 
-def qp_data_function(wheelbase: float) -> ca.Function:
-    """``(z, arc, kappa, v_ref, d_left, d_right, x0, p) -> (h, g, a, lba, uba, lbx, ubx)``.
+def qp_builder(tables: F.RacingLineTables, wheelbase: float) -> ca.Function:
+    """``(start, guess, p) -> (h, g, a, lba, uba, lbx, ubx, z, arc, kappa)``.
 
     The delta-form QP ``min 0.5 dz'h dz + g'dz`` s.t. ``lba <= a dz <= uba``, ``lbx <= dz <= ubx`` is
-    the Gauss-Newton linearisation of the MPC problem at the QP trajectory ``z`` with stage arc
-    lengths ``arc`` and the stage lookups given.
+    the Gauss-Newton linearisation of the MPC problem at ``z``: the warm start ``guess`` with its first
+    state replaced by ``start``; ``arc`` and ``kappa`` are the stages' arc lengths and curvatures.
     """
-    n = F.HORIZON + 1
-    z, x0, p = ca.SX.sym("z", F.NW), ca.SX.sym("x0", F.NX), ca.SX.sym("p", len(P.NAMES))
-    arc, kappa, v_ref, d_left, d_right = (
-        ca.SX.sym(name, n) for name in ("arc", "kappa", "v_ref", "d_left", "d_right")
+    start, guess, p = ca.SX.sym("start", F.NX + 1), ca.SX.sym("guess", F.NPLAN), ca.SX.sym("p", len(P.NAMES))
+    z = ca.vertcat(start[1:], guess[F.NX : F.NW])
+    arc = guess[F.NW :] + (start[0] - guess[F.NW])
+    kappa, v_ref, d_left, d_right = F.lookups(arc, tables)
+    # Differentiate with respect to a fresh symbol, so the lookups stay constants of the QP.
+    w = ca.SX.sym("w", F.NW)
+    states, inputs = F.split(ca.vertcat(w, arc))
+    cost = F.objective(states, inputs, p, v_ref)
+    g, lower, upper = F.constraints(states, inputs, kappa, d_left, d_right, p, wheelbase)
+    lbx, ubx = F.box_bounds(start[1:], p)
+    hessian = ca.hessian(cost, w)[0] + REGULARISATION * ca.SX.eye(F.NW)
+    h_val, g_val, a_val, constraint = ca.substitute(
+        [hessian, ca.gradient(cost, w), ca.jacobian(g, w), g], [w], [z]
     )
-    column = [[v[k] for k in range(n)] for v in (kappa, v_ref, d_left, d_right)]
-    states, inputs = F.split(ca.vertcat(z, arc))
-    cost = F.objective(states, inputs, p, column[1])
-    g, lower, upper = F.constraints(states, inputs, column[0], column[2], column[3], p, wheelbase)
-    lbx, ubx = F.box_bounds(x0, p)
-    hessian = ca.hessian(cost, z)[0] + REGULARISATION * ca.SX.eye(F.NW)
     return ca.Function(
-        "qp_data",
-        [z, arc, kappa, v_ref, d_left, d_right, x0, p],
-        [hessian, ca.gradient(cost, z), ca.jacobian(g, z), lower - g, upper - g, lbx - z, ubx - z],
-        ["z", "arc", "kappa", "v_ref", "d_left", "d_right", "x0", "p"],
-        ["h", "g", "a", "lba", "uba", "lbx", "ubx"],
+        "qp_builder",
+        [start, guess, p],
+        [
+            h_val,
+            g_val,
+            a_val,
+            lower - constraint,
+            upper - constraint,
+            lbx - z,
+            ubx - z,
+            z,
+            arc,
+            ca.vertcat(*kappa),
+        ],
+        ["start", "guess", "p"],
+        [*QP, "z", "arc", "kappa"],
+    )
+
+
+def step_applier(builder: ca.Function, wheelbase: float) -> ca.Function:
+    """``(z, arc, kappa, s0, step, a, lba, uba, lbx, ubx, check) -> (plan, failed)``.
+
+    Applies a QP step if it is finite and feasible (``check`` sums the solver's other outputs, so a NaN
+    anywhere rejects it), then integrates the stages' arc lengths along the new plan.
+    """
+    z, arc, kappa = ca.SX.sym("z", F.NW), ca.SX.sym("arc", F.HORIZON + 1), ca.SX.sym("kappa", F.HORIZON + 1)
+    s0, step, check = ca.SX.sym("s0"), ca.SX.sym("step", F.NW), ca.SX.sym("check")
+    a = ca.SX.sym("a", builder.sparsity_out("a"))
+    lba, uba, lbx, ubx = (
+        ca.SX.sym(name, builder.sparsity_out(name)) for name in ("lba", "uba", "lbx", "ubx")
+    )
+    product = ca.mtimes(a, step)
+    violation = ca.mmax(
+        ca.vertcat(
+            ca.fmax(lba - product, 0),
+            ca.fmax(product - uba, 0),
+            ca.fmax(lbx - step, 0),
+            ca.fmax(step - ubx, 0),
+        )
+    )
+    total = ca.sum1(step) + check
+    accepted = ca.logic_and(
+        ca.logic_and(total == total, ca.fabs(total) < 1e12), violation < FEASIBILITY_TOLERANCE
+    )
+    new_z = ca.if_else(accepted, z + step, z)
+    kappas = [kappa[k] for k in range(F.HORIZON)]
+    plan = ca.vertcat(new_z, F.arc_lengths(ca.vertcat(new_z, arc), s0, kappas, wheelbase))
+    return ca.Function(
+        "step_applier",
+        [z, arc, kappa, s0, step, a, lba, uba, lbx, ubx, check],
+        [plan, 1 - accepted],
     )
 
 
@@ -56,18 +109,13 @@ def rti_iteration(tables: F.RacingLineTables, wheelbase: float) -> ca.Function:
 
     ``start`` is the full state ``(s, n, alpha, v, delta)`` at which the plan begins.
     """
-    data = qp_data_function(wheelbase)
-    start = ca.MX.sym("start", F.NX + 1)
-    guess = ca.MX.sym("guess", F.NPLAN)
-    p = ca.MX.sym("p", len(P.NAMES))
-    z = ca.vertcat(start[1:], guess[F.NX : F.NW])
-    arc = guess[F.NW :] + (start[0] - guess[F.NW])
-    kappa, v_ref, d_left, d_right = (ca.vertcat(*column) for column in F.lookups(arc, tables))
-    qp = data(z, arc, kappa, v_ref, d_left, d_right, start[1:], p)
+    builder = qp_builder(tables, wheelbase)
+    applier = compiled(step_applier(builder, wheelbase))
+    builder = compiled(builder)
     solver = ca.conic(
         "hpipm",
         "hpipm",
-        {"h": data.sparsity_out("h"), "a": data.sparsity_out("a")},
+        {"h": builder.sparsity_out("h"), "a": builder.sparsity_out("a")},
         {
             "N": F.HORIZON,
             "nx": [F.NX] * (F.HORIZON + 1),
@@ -77,27 +125,18 @@ def rti_iteration(tables: F.RacingLineTables, wheelbase: float) -> ca.Function:
             "hpipm": HPIPM_OPTIONS,
         },
     )
+    start, guess, p = ca.MX.sym("start", F.NX + 1), ca.MX.sym("guess", F.NPLAN), ca.MX.sym("p", len(P.NAMES))
+    built = builder(start, guess, p)
+    qp = dict(zip(QP, built[:7], strict=True))
+    z, arc, kappa = built[7:]
     # HPIPM inside an MX Function needs all of its outputs requested (CasADi 3.8 segfaults otherwise).
-    solution = solver(h=qp[0], g=qp[1], a=qp[2], lba=qp[3], uba=qp[4], lbx=qp[5], ubx=qp[6])
-    step = solution["x"]
-    product = ca.mtimes(qp[2], step)
-    violation = ca.mmax(
-        ca.vertcat(
-            ca.fmax(qp[3] - product, 0),
-            ca.fmax(product - qp[4], 0),
-            ca.fmax(qp[5] - step, 0),
-            ca.fmax(step - qp[6], 0),
+    solution = solver(**qp)
+    check = solution["cost"] + ca.sum1(solution["lam_a"]) + ca.sum1(solution["lam_x"])
+    plan, failed = applier(
+        z, arc, kappa, start[0], solution["x"], qp["a"], qp["lba"], qp["uba"], qp["lbx"], qp["ubx"], check
+    )
+    return F.guarded(
+        ca.Function(
+            "rti_iteration", [start, guess, p], [plan, failed], ["start", "guess", "p"], ["plan", "failed"]
         )
-    )
-    total = ca.sum1(step) + solution["cost"] + ca.sum1(solution["lam_a"]) + ca.sum1(solution["lam_x"])
-    accepted = ca.logic_and(
-        ca.logic_and(total == total, ca.fabs(total) < 1e12), violation < FEASIBILITY_TOLERANCE
-    )
-    z_new = ca.if_else(accepted, z + step, z)
-    plan = ca.vertcat(
-        z_new,
-        F.arc_lengths(ca.vertcat(z_new, arc), start[0], [kappa[k] for k in range(F.HORIZON)], wheelbase),
-    )
-    return ca.Function(
-        "rti_iteration", [start, guess, p], [plan, 1 - accepted], ["start", "guess", "p"], ["plan", "failed"]
     )

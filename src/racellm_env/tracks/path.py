@@ -76,8 +76,8 @@ class ClosedPath:
     def to_frenet(self, x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Arc length in [0, length) and lateral offset of the nearest path point to each (x, y).
 
-        The nearest sample is refined by projecting onto its tangent, which is exact to second order in
-        the sample spacing.
+        The nearest sample is refined by two Newton steps on the foot point (with the interpolation of
+        :meth:`to_cartesian`), so the two conversions invert each other to well below a millimetre.
         """
         px, py = np.atleast_1d(np.asarray(x, float)), np.atleast_1d(np.asarray(y, float))
         nearest = np.empty(px.shape, dtype=int)
@@ -85,10 +85,15 @@ class ClosedPath:
             chunk = slice(start, start + 256)
             d2 = (px[chunk, None] - self.x) ** 2 + (py[chunk, None] - self.y) ** 2
             nearest[chunk] = np.argmin(d2, axis=1)
-        dx, dy = px - self.x[nearest], py - self.y[nearest]
-        cos, sin = np.cos(self.heading[nearest]), np.sin(self.heading[nearest])
-        s = np.mod(self.s[nearest] + dx * cos + dy * sin, self.length)
-        n = -dx * sin + dy * cos
+        s = self.s[nearest]
+        for _ in range(2):
+            psi, kappa = self.heading_at(s), self.interp(self.curvature, s)
+            dx, dy = px - self.interp(self.x, s), py - self.interp(self.y, s)
+            n = -dx * np.sin(psi) + dy * np.cos(psi)
+            s = s + (dx * np.cos(psi) + dy * np.sin(psi)) / (1.0 - kappa * n)
+        psi = self.heading_at(s)
+        n = -(px - self.interp(self.x, s)) * np.sin(psi) + (py - self.interp(self.y, s)) * np.cos(psi)
+        s = np.mod(s, self.length)
         if np.ndim(x) == 0 and np.ndim(y) == 0:
             return s[0], n[0]
         return s, n
