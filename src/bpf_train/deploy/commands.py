@@ -33,9 +33,7 @@ class ExportResult:
 def export_model(config: ExportConfig, model=None, tokenizer=None) -> ExportResult:
     """Export ``model``/``tokenizer`` (or, when not given, the model ``config.model`` names) as ``config`` says."""
     if model is None or tokenizer is None:
-        from bpf_train.models import load_model_and_tokenizer
-
-        model, tokenizer = load_model_and_tokenizer(config.model)
+        model, tokenizer = load_for_export(config.model)
     output = Path(config.output)
     output.parent.mkdir(parents=True, exist_ok=True)
     dtype = config.quant.lower()
@@ -47,6 +45,19 @@ def export_model(config: ExportConfig, model=None, tokenizer=None) -> ExportResu
         report = export_gguf(model, tokenizer, Path(scratch) / "f16.gguf", dtype="f16", align_mlp=config.align_mlp)
         quantized = quantize(report.path, output, config.quant, threads=config.threads)
     return ExportResult(path=output, export=report, quantized=quantized)
+
+
+def load_for_export(spec: str):
+    """Model and tokenizer of a model spec (see :func:`bpf_train.models.resolve_model`); a pruned folder with
+    per-layer sizes loads through :func:`bpf_prune.load_pruned`."""
+    import torch
+    from transformers import AutoTokenizer
+
+    from bpf_prune import load_pruned
+    from bpf_train.models import resolve_model
+
+    source = resolve_model(spec)
+    return load_pruned(source, dtype=torch.float32), AutoTokenizer.from_pretrained(source)
 
 
 def bench(config: BenchConfig) -> list[BenchResult]:

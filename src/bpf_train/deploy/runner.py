@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,8 +27,10 @@ class LlamaCppRunner:
     """One GGUF file in llama.cpp: logits, greedy decoding, chat completions and raw decode steps.
 
     ``logits_all`` keeps the logits of every position (needed by :meth:`logits`); ``exact_kv`` keeps the KV
-    cache in F32 instead of llama.cpp's default F16, for comparisons against transformers. Use as a context
-    manager or call :meth:`close`.
+    cache in F32 instead of llama.cpp's default F16, for comparisons against transformers. ``extra_buffers``
+    lets llama.cpp move weights into its extra CPU layouts (AMX tiles, repacked blocks); it is off by default
+    because on this project's machine (a Xeon with AMX, in a VM) the AMX kernels crash the process with a
+    segmentation fault for Q8_0 and k-quant models. Use as a context manager or call :meth:`close`.
     """
 
     def __init__(
@@ -38,6 +41,7 @@ class LlamaCppRunner:
         threads: int = 2,
         logits_all: bool = False,
         exact_kv: bool = False,
+        extra_buffers: bool = False,
     ):
         import llama_cpp
 
@@ -48,17 +52,18 @@ class LlamaCppRunner:
         self.path = path
         self.logits_all = logits_all
         try:
-            self.llm = llama_cpp.Llama(
-                str(path),
-                n_ctx=n_ctx,
-                n_batch=n_ctx,
-                n_ubatch=n_ctx,
-                n_threads=threads,
-                n_threads_batch=threads,
-                logits_all=logits_all,
-                verbose=False,
-                **kv_type,
-            )
+            with _model_params(use_extra_bufts=extra_buffers):
+                self.llm = llama_cpp.Llama(
+                    str(path),
+                    n_ctx=n_ctx,
+                    n_batch=n_ctx,
+                    n_ubatch=n_ctx,
+                    n_threads=threads,
+                    n_threads_batch=threads,
+                    logits_all=logits_all,
+                    verbose=False,
+                    **kv_type,
+                )
         except ValueError as err:
             raise ValueError(
                 f"llama.cpp could not load {path}: not a complete GGUF model, or an architecture this llama.cpp "
@@ -130,3 +135,23 @@ class LlamaCppRunner:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+@contextmanager
+def _model_params(**fields):
+    """Set ``llama_model_params`` fields that ``llama_cpp.Llama`` has no argument for, while a model loads."""
+    from llama_cpp import llama_cpp as library
+
+    defaults = library.llama_model_default_params
+
+    def params():
+        value = defaults()
+        for name, setting in fields.items():
+            setattr(value, name, setting)
+        return value
+
+    library.llama_model_default_params = params
+    try:
+        yield
+    finally:
+        library.llama_model_default_params = defaults

@@ -1,0 +1,96 @@
+"""The deployment functions end to end on tiny models: export from a saved pruned folder, quantization,
+benchmark and cascade latency, all on the real llama.cpp."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from deploy_models import PROMPT, exact_runner, hf_logits, prune, tiny_model
+
+from bpf_prune.export import export_gguf
+from bpf_train.deploy import (
+    BenchConfig,
+    CascadeCase,
+    ExportConfig,
+    LlamaCppRunner,
+    bench,
+    export_model,
+    format_bench_table,
+    format_cascade_table,
+    run_cascade,
+)
+
+
+@pytest.fixture(scope="module")
+def pruned_folder(smol_tokenizer, tmp_path_factory):
+    """A per-layer pruned Qwen2 saved with save_pretrained (config.bpf_layer_sizes), and the model itself."""
+    model = prune(tiny_model("qwen2"), smol_tokenizer, ratio=0.4, allocation="global", layers="all")
+    assert hasattr(model.config, "bpf_layer_sizes")
+    folder = tmp_path_factory.mktemp("pruned")
+    model.save_pretrained(folder)
+    smol_tokenizer.save_pretrained(folder)
+    return folder, model
+
+
+def test_export_command_from_saved_pruned_folder(pruned_folder, smol_tokenizer, tmp_path):
+    folder, model = pruned_folder
+    f16 = export_model(ExportConfig(model=str(folder), output=str(tmp_path / "f16.gguf"), quant="F16", align_mlp=32))
+    assert f16.quantized is None and f16.export.arch == "deci"
+    ids = smol_tokenizer.encode(PROMPT)
+    with exact_runner(f16.path) as runner:
+        got, want = runner.logits(ids), hf_logits(model, ids)
+    assert np.abs(got - want).max() <= 1e-2 * np.abs(want).max()
+
+    q = export_model(ExportConfig(model=str(folder), output=str(tmp_path / "q5.gguf"), quant="Q5_K_M"))
+    assert q.path.stat().st_size < 0.7 * f16.path.stat().st_size
+    assert set(q.quantized.type_counts()) <= {"F32", "Q5_K", "Q6_K", "Q5_1", "Q8_0"}
+    assert not list(tmp_path.glob(".export-*")), "the F16 scratch file is removed"
+    assert "Q5_K_M" in q.summary() and "fell back from k-quants" in q.summary()
+
+
+@pytest.mark.parametrize("qtype", ["Q8_0", "Q4_K_M"])
+def test_quantized_models_run(qtype, smol_tokenizer, tmp_path):
+    model = tiny_model("llama", hidden_size=256, head_dim=64, intermediate_size=256, num_hidden_layers=2)
+    result = export_model(ExportConfig(output=str(tmp_path / "q.gguf"), quant=qtype), model, smol_tokenizer)
+    assert result.quantized.fallbacks == {}
+    ids = smol_tokenizer.encode(PROMPT)
+    with LlamaCppRunner(result.path, n_ctx=64, threads=1) as runner:
+        assert len(runner.greedy(ids, 4)) == 4
+
+
+def test_bench_reports_sizes_and_medians(smol_tokenizer, tmp_path):
+    dense = export_gguf(tiny_model("llama"), smol_tokenizer, tmp_path / "dense.gguf", align_mlp=0)
+    small = export_gguf(tiny_model("llama", intermediate_size=32), smol_tokenizer, tmp_path / "small.gguf",
+                        align_mlp=0)
+    config = BenchConfig(models=[str(dense.path), str(small.path)], n_prompt=16, n_gen=8, repetitions=3, threads=1)
+    results = bench(config)
+    assert [r.name for r in results] == ["dense.gguf", "small.gguf"]
+    for r in results:
+        assert len(r.prefill) == len(r.decode) == 3 and r.prefill_tok_s > 0 and r.decode_tok_s > 0
+        assert r.decode_tok_s == np.median(r.decode)
+    assert results[1].weights_mib < results[0].weights_mib <= results[0].file_mib
+    assert results[0].n_params == dense.n_params
+    table = format_bench_table(results)
+    assert "| dense.gguf |" in table and "| 1.000 | 1.000 | 1.00 |" in table
+
+
+def test_cascade_feeds_the_decision_text_to_the_mpc_stage(smol_tokenizer, tmp_path):
+    report = export_gguf(tiny_model("llama"), smol_tokenizer, tmp_path / "model.gguf")
+    seen = []
+
+    def build_mpc_prompt(decision_text):
+        seen.append(decision_text)
+        return [{"role": "system", "content": "Tune the MPC."}, {"role": "user", "content": decision_text}]
+
+    cases = [CascadeCase("overtake", "Car ahead is slower. Decide.", build_mpc_prompt)]
+    with LlamaCppRunner(report.path, n_ctx=256, threads=1) as decision, \
+            LlamaCppRunner(report.path, n_ctx=256, threads=1) as mpc:
+        results = run_cascade(decision, mpc, cases, decision_max_tokens=12, mpc_max_tokens=7)
+    (result,) = results
+    assert seen == [result.decision.text]
+    messages = [{"role": "user", "content": "Car ahead is slower. Decide."}]
+    template_ids = smol_tokenizer.apply_chat_template(messages, add_generation_prompt=True, return_dict=True)["input_ids"]
+    assert result.decision.prompt_tokens == len(template_ids), "llama.cpp renders the GGUF's chat template as HF"
+    assert 1 <= result.decision.generated_tokens <= 12 and 1 <= result.mpc.generated_tokens <= 7
+    assert result.seconds == result.decision.seconds + result.mpc.seconds > 0
+    assert "| overtake |" in format_cascade_table(results)
