@@ -2,8 +2,8 @@
 
 1. Score + surgery: for each ratio, a fresh model is Taylor-scored on 8 x 128 calibration tokens and pruned
    (default: uniform allocation, 'auto' layers). Reported: wall time, peak extra memory (RSS sampled every
-   5 ms), parameters before/after, transformers forward throughput pruned vs dense (batch 8 x 128, no grad),
-   and the greedy answer to "What is the capital of France?".
+   5 ms), parameters before/after, transformers forward throughput pruned vs dense (batch 8 x 128, no grad,
+   best of --repeats, interleaved), and the greedy answer to "What is the capital of France?".
 2. An event inside training: HF Trainer with AdamW, batch 8 x 128, a BPFCallback event at step 2 of 4.
    Reported: median training step, the event's time, and their ratio (target <= 2).
 
@@ -14,6 +14,9 @@ Run: ``python benchmarks/bench_prune.py`` (about 3-4 minutes on 2 cores).
 from __future__ import annotations
 
 import argparse
+import copy
+import math
+import os
 import statistics
 import threading
 import time
@@ -68,14 +71,18 @@ def load(path):
     return AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32).eval()
 
 
-def forward_throughput(model, tokens: torch.Tensor, repeats: int) -> float:
-    """Tokens per second of a no-grad forward pass over ``tokens`` (after one warm-up pass)."""
+def forward_throughput(models, tokens: torch.Tensor, repeats: int) -> list[float]:
+    """Tokens/s of a no-grad forward pass for each model: best of ``repeats``, the models interleaved."""
+    best = [math.inf] * len(models)
     with torch.no_grad():
-        model(tokens)
-        start = time.perf_counter()
-        for _ in range(repeats):
+        for model in models:  # warm-up
             model(tokens)
-    return repeats * tokens.numel() / (time.perf_counter() - start)
+        for _ in range(repeats):
+            for index, model in enumerate(models):
+                start = time.perf_counter()
+                model(tokens)
+                best[index] = min(best[index], time.perf_counter() - start)
+    return [tokens.numel() / seconds for seconds in best]
 
 
 def answer(model, tokenizer) -> str:
@@ -92,25 +99,23 @@ def answer(model, tokenizer) -> str:
 
 def bench_pruning(path, tokenizer, batch, ratios, repeats):
     dense = load(path)
-    dense_tps = forward_throughput(dense, batch["input_ids"], repeats)
-    print(
-        f"dense: {count_parameters(dense):,} params, forward {dense_tps:,.0f} tok/s, answer {answer(dense, tokenizer)!r}"
-    )
-    del dense
+    loss_fn = next_token_loss(batch)
+    loss_fn(dense).mean().backward()  # warm-up: the first backward pass of a process allocates its pools
+    dense.zero_grad(set_to_none=True)
+    print(f"dense: {count_parameters(dense):,} params, answer {answer(dense, tokenizer)!r}")
     print(
         "\n| ratio (prunable) | of all params | params after | score+surgery s | peak extra MiB "
-        "| forward tok/s (dense) | speed-up | answer |"
+        "| forward tok/s pruned / dense | speed-up | greedy answer |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    loss_fn = next_token_loss(batch)
     for ratio in ratios:
-        model = load(path)
+        model = copy.deepcopy(dense)
         with PeakMemory() as memory:
             report = Pruner(model, loss_fn).prune_to(ratio)
-        tps = forward_throughput(model, batch["input_ids"], repeats)
+        tps, dense_tps = forward_throughput([model, dense], batch["input_ids"], repeats)
         print(
             f"| {report.ratio:.3f} | {report.ratio_of_all:.3f} | {report.params_after:,} | {report.seconds:.1f} "
-            f"| {memory.extra_mib:.0f} | {tps:,.0f} ({dense_tps:,.0f}) | {tps / dense_tps:.2f}x "
+            f"| {memory.extra_mib:.0f} | {tps:,.0f} / {dense_tps:,.0f} | {tps / dense_tps:.2f}x "
             f"| {answer(model, tokenizer)!r} |"
         )
         del model
@@ -167,7 +172,7 @@ def main():
     parser.add_argument("--ratios", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.45])
     parser.add_argument("--samples", type=int, default=8)
     parser.add_argument("--seq-len", type=int, default=128)
-    parser.add_argument("--repeats", type=int, default=3, help="forward passes per throughput figure")
+    parser.add_argument("--repeats", type=int, default=3, help="timed forward passes per model (best counts)")
     parser.add_argument("--train-steps", type=int, default=4)
     parser.add_argument("--output-dir", default="/tmp/bench_prune")
     args = parser.parse_args()
@@ -177,7 +182,7 @@ def main():
     batch = calibration_batch(tokenizer, CALIBRATION * 8, num_samples=args.samples, seq_len=args.seq_len)
     print(
         f"SmolLM2-135M-Instruct, calibration {args.samples} x {args.seq_len} tokens, "
-        f"{torch.get_num_threads()} threads, torch {torch.__version__}"
+        f"{torch.get_num_threads()} threads, torch {torch.__version__}, load average {os.getloadavg()[0]:.1f}"
     )
     bench_pruning(path, tokenizer, batch, args.ratios, args.repeats)
     bench_training_event(path, tokenizer, batch, args.train_steps, args.output_dir)

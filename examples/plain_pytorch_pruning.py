@@ -57,7 +57,9 @@ def main(model_dir: str) -> None:
         tokens = batch["input_ids"][:1]
         with torch.no_grad():
             same = torch.equal(model.eval()(tokens).logits, reloaded(tokens).logits)
-        print(f"reloaded with load_pruned: {count_parameters(reloaded):,} parameters, identical logits: {same}")
+        print(
+            f"reloaded with load_pruned: {count_parameters(reloaded):,} parameters, identical logits: {same}"
+        )
 
 
 if __name__ == "__main__":

@@ -17,7 +17,9 @@ def calibration_batch(tokenizer, texts: Sequence[str], num_samples: int = 8, seq
     Returns ``{"input_ids", "attention_mask"}`` of shape ``(num_samples, seq_len)``, no padding.
     """
     if num_samples < 1 or seq_len < 2:
-        raise ValueError(f"num_samples={num_samples}, seq_len={seq_len}: need num_samples >= 1 and seq_len >= 2")
+        raise ValueError(
+            f"num_samples={num_samples}, seq_len={seq_len}: need num_samples >= 1 and seq_len >= 2"
+        )
     separator = [tokenizer.eos_token_id] if tokenizer.eos_token_id is not None else []
     ids: list[int] = []
     for text in texts:

@@ -46,7 +46,9 @@ class BPFCallback(TrainerCallback):
 
     def __init__(self, schedule: Schedule, stage: str, loss_fn: LossFn | None = None, **prune_options):
         if not isinstance(schedule, Schedule):
-            raise TypeError(f"schedule must be a bpf_prune Schedule (see bpf_prune.schedules), got {schedule!r}")
+            raise TypeError(
+                f"schedule must be a bpf_prune Schedule (see bpf_prune.schedules), got {schedule!r}"
+            )
         if stage not in CALLBACK_STAGES:
             raise ValueError(f"stage={stage!r}: must be one of {CALLBACK_STAGES} (post events run in 'rl')")
         self.config = PruneConfig.from_options(**prune_options)
@@ -99,5 +101,7 @@ class BPFCallback(TrainerCallback):
     def _prune(self, event: PruneEvent, state, optimizer) -> None:
         report = self.pruner.prune_to(event.ratio, optimizer=optimizer)
         self.reports.append(report)
-        logger.info("%s %s at global step %d: %s", self.schedule.name, event, state.global_step, report.summary())
+        logger.info(
+            "%s %s at global step %d: %s", self.schedule.name, event, state.global_step, report.summary()
+        )
         state.log_history.append({**report.as_log(), "step": state.global_step})

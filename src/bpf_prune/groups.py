@@ -59,8 +59,10 @@ def lora_adapters(module: nn.Module) -> list[str]:
 def decoder_layers(model: nn.Module) -> nn.ModuleList:
     """The list of decoder layers (the first ``ModuleList`` whose blocks have ``self_attn`` and ``mlp``)."""
     for module in model.modules():
-        if isinstance(module, nn.ModuleList) and len(module) and all(
-            hasattr(block, "self_attn") and hasattr(block, "mlp") for block in module
+        if (
+            isinstance(module, nn.ModuleList)
+            and len(module)
+            and all(hasattr(block, "self_attn") and hasattr(block, "mlp") for block in module)
         ):
             return module
     raise ValueError(

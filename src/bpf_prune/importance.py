@@ -71,7 +71,9 @@ def _gradients(model: nn.Module, loss_fn: LossFn, tensors: list[torch.Tensor], f
                 f"{tuple(loss.shape) if torch.is_tensor(loss) else ''})"
             )
         if not torch.isfinite(loss).all():
-            raise ValueError(f"loss_fn(model) returned a non-finite loss {loss.detach().tolist()}: cannot score")
+            raise ValueError(
+                f"loss_fn(model) returned a non-finite loss {loss.detach().tolist()}: cannot score"
+            )
         if not fisher or loss.ndim == 0 or loss.numel() == 1:
             grads = torch.autograd.grad(loss.mean(), tensors)
             return grads, [g.square() for g in grads] if fisher else None

@@ -35,7 +35,9 @@ def _state_dict(path: Path) -> dict[str, torch.Tensor]:
     return state
 
 
-def load_pruned(path: str | Path, dtype: torch.dtype | None = None, device: str | torch.device = "cpu") -> PreTrainedModel:
+def load_pruned(
+    path: str | Path, dtype: torch.dtype | None = None, device: str | torch.device = "cpu"
+) -> PreTrainedModel:
     """Load a model saved after pruning (uniform or per-layer sizes) in eval mode."""
     path = Path(path)
     config = AutoConfig.from_pretrained(path)
@@ -56,9 +58,13 @@ def load_pruned(path: str | Path, dtype: torch.dtype | None = None, device: str 
     state = _state_dict(path)
     missing, unexpected = model.load_state_dict(state, strict=False)
     params = dict(model.named_parameters(remove_duplicate=False))
-    untied = [name for name in missing if not any(params.get(name) is params[key] for key in state if key in params)]
+    untied = [
+        name for name in missing if not any(params.get(name) is params[key] for key in state if key in params)
+    ]
     if untied or unexpected:
-        raise ValueError(f"{path}: weights do not match the config (missing {untied}, unexpected {unexpected})")
+        raise ValueError(
+            f"{path}: weights do not match the config (missing {untied}, unexpected {unexpected})"
+        )
     sync_config(model)
     if (path / "generation_config.json").is_file():
         model.generation_config = GenerationConfig.from_pretrained(path)

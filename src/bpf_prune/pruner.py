@@ -47,11 +47,15 @@ class PruneConfig:
     )
     taylor: str = field(
         default="param_first",
-        metadata={"help": f"Taylor variant (LLM-Pruner names), one of {TAYLOR_VARIANTS}; param_first = paper."},
+        metadata={
+            "help": f"Taylor variant (LLM-Pruner names), one of {TAYLOR_VARIANTS}; param_first = paper."
+        },
     )
     mode: str = field(
         default="structured",
-        metadata={"help": "'structured' removes heads/channels physically; 'unstructured' masks single weights."},
+        metadata={
+            "help": "'structured' removes heads/channels physically; 'unstructured' masks single weights."
+        },
     )
     allocation: str = field(
         default="uniform",
@@ -65,12 +69,18 @@ class PruneConfig:
         },
     )
     mlp_align: int = field(
-        default=1, metadata={"help": "Kept intermediate sizes are multiples of this (256 for llama.cpp k-quants)."}
+        default=1,
+        metadata={"help": "Kept intermediate sizes are multiples of this (256 for llama.cpp k-quants)."},
     )
     seed: int = field(default=0, metadata={"help": "Seed of the 'random' criterion."})
 
     def __post_init__(self):
-        choices = {"importance": IMPORTANCE, "taylor": TAYLOR_VARIANTS, "mode": MODES, "allocation": ALLOCATIONS}
+        choices = {
+            "importance": IMPORTANCE,
+            "taylor": TAYLOR_VARIANTS,
+            "mode": MODES,
+            "allocation": ALLOCATIONS,
+        }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: choose one of {allowed}")
@@ -110,7 +120,10 @@ class PruneReport:
             for kind, indices in layer.items():
                 kinds[kind] = kinds.get(kind, 0) + len(indices)
         removed = self.params_before - self.params_after
-        parts = ", ".join(f"{count} {kind} groups" for kind, count in sorted(kinds.items())) or f"{removed:,} weights"
+        parts = (
+            ", ".join(f"{count} {kind} groups" for kind, count in sorted(kinds.items()))
+            or f"{removed:,} weights"
+        )
         return (
             f"pruned to {self.ratio:.4f} of prunable params ({self.ratio_of_all:.4f} of all; target "
             f"{self.target:.4f}): removed {parts}; params {self.params_before:,} -> {self.params_after:,} "
@@ -148,7 +161,9 @@ class Pruner:
     :meth:`apply_masks` after every optimizer step.
     """
 
-    def __init__(self, model: nn.Module, loss_fn: LossFn | None = None, config: PruneConfig | None = None, **options):
+    def __init__(
+        self, model: nn.Module, loss_fn: LossFn | None = None, config: PruneConfig | None = None, **options
+    ):
         if config is not None and options:
             raise TypeError("pass either config=PruneConfig(...) or keyword options, not both")
         self.config = config or PruneConfig.from_options(**options)
@@ -220,7 +235,9 @@ class Pruner:
     def prune_to(self, ratio: float, optimizer: torch.optim.Optimizer | None = None) -> PruneReport:
         """Remove the lowest-scoring groups until ``ratio`` of the prunable parameters is gone (cumulative)."""
         if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0 <= ratio < 1:
-            raise ValueError(f"ratio={ratio!r}: must be a number in [0, 1) (the fraction of prunable params removed)")
+            raise ValueError(
+                f"ratio={ratio!r}: must be a number in [0, 1) (the fraction of prunable params removed)"
+            )
         start = time.perf_counter()
         before = self._remaining_parameters()
         dense_prunable, _ = self.prunable_counts()
@@ -333,7 +350,9 @@ class Pruner:
         c = self.config
         scores = weight_scores(self.model, self.modules, self.loss_fn, c.importance, c.taylor, self.generator)
         # Already-masked weights sort first, so masks only ever grow.
-        scores = [s.float().masked_fill(~m, -math.inf).flatten().cpu() for s, m in zip(scores, masks, strict=True)]
+        scores = [
+            s.float().masked_fill(~m, -math.inf).flatten().cpu() for s, m in zip(scores, masks, strict=True)
+        ]
         if self.config.allocation == "uniform":
             for mask, score, target in zip(masks, scores, targets, strict=True):
                 mask.view(-1)[score.argsort(stable=True)[:target].to(mask.device)] = False

@@ -48,9 +48,17 @@ class PruneEvent:
         if self.stage == "post" and self.step != 0:
             raise ValueError(f"post event step {self.step}: post-training events have step 0")
         if self.stage != "post" and self.step < 1:
-            raise ValueError(f"{self.stage} event step {self.step}: must be >= 1 (prune after that many steps)")
-        if isinstance(self.ratio, bool) or not isinstance(self.ratio, (int, float)) or not 0 <= self.ratio < 1:
-            raise ValueError(f"{self.stage} step {self.step}: ratio {self.ratio!r} must be a number in [0, 1)")
+            raise ValueError(
+                f"{self.stage} event step {self.step}: must be >= 1 (prune after that many steps)"
+            )
+        if (
+            isinstance(self.ratio, bool)
+            or not isinstance(self.ratio, (int, float))
+            or not 0 <= self.ratio < 1
+        ):
+            raise ValueError(
+                f"{self.stage} step {self.step}: ratio {self.ratio!r} must be a number in [0, 1)"
+            )
 
     def __str__(self) -> str:
         return f"{self.stage} step {self.step} -> {self.ratio:g}"
@@ -112,7 +120,9 @@ class Schedule:
 
 def _check_target(target: float) -> None:
     if isinstance(target, bool) or not isinstance(target, (int, float)) or not 0 < target < 1:
-        raise ValueError(f"target={target!r}: must be a number in (0, 1) (fraction of prunable params removed)")
+        raise ValueError(
+            f"target={target!r}: must be a number in (0, 1) (fraction of prunable params removed)"
+        )
 
 
 def _scaled(paper_step: int, paper_budget: int, budget: int) -> int:

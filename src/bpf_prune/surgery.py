@@ -83,7 +83,9 @@ def slice_family(family: Family, keep: torch.Tensor) -> list[Cut]:
     if keep.numel() == 0:
         raise ValueError(f"layer {family.layer}: cannot remove every {family.kind} group")
     if keep.numel() != keep.unique().numel() or keep[0] < 0 or keep[-1] >= family.count:
-        raise ValueError(f"layer {family.layer}: kept {family.kind} groups must be distinct in [0, {family.count})")
+        raise ValueError(
+            f"layer {family.layer}: kept {family.kind} groups must be distinct in [0, {family.count})"
+        )
     cuts = []
     for slot in family.slots:
         index = element_index(keep, slot.width)

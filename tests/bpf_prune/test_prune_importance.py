@@ -17,7 +17,11 @@ def manual_taylor(model, loss_fn, layer: int):
     model = copy.deepcopy(model)
     loss_fn(model).mean().backward()
     attn, mlp = model.model.layers[layer].self_attn, model.model.layers[layer].mlp
-    s = {name: (p * p.grad).abs() for name, p in model.model.layers[layer].named_parameters() if p.grad is not None}
+    s = {
+        name: (p * p.grad).abs()
+        for name, p in model.model.layers[layer].named_parameters()
+        if p.grad is not None
+    }
     q = s["self_attn.q_proj.weight"].sum(1) + s["self_attn.q_proj.bias"]
     k = s["self_attn.k_proj.weight"].sum(1) + s["self_attn.k_proj.bias"]
     v = s["self_attn.v_proj.weight"].sum(1) + s["self_attn.v_proj.bias"]
@@ -55,7 +59,9 @@ def test_scoring_leaves_grads_optimizer_modes_and_flags_alone(batch_loss):
     assert all(torch.equal(p.grad, grads[n]) for n, p in model.named_parameters() if p.grad is not None)
     after = optimizer.state_dict()
     assert all(
-        torch.equal(after["state"][i][k], state["state"][i][k]) for i in state["state"] for k in state["state"][i]
+        torch.equal(after["state"][i][k], state["state"][i][k])
+        for i in state["state"]
+        for k in state["state"][i]
     )
 
 

@@ -27,7 +27,9 @@ def kept_view(reference, report):
             drop = set(kinds.get(family.kind, []))
             keep = torch.tensor([g for g in range(family.count) if g not in drop])
             for slot in family.slots:
-                prefix = f"model.layers.{index}.{'self_attn' if family.kind == 'attention' else 'mlp'}.{slot.name}"
+                prefix = (
+                    f"model.layers.{index}.{'self_attn' if family.kind == 'attention' else 'mlp'}.{slot.name}"
+                )
                 rows = element_index(keep, slot.width)
                 views[f"{prefix}.weight"] = slot.linear.weight.index_select(slot.axis, rows)
                 if slot.axis == 0 and slot.linear.bias is not None:
@@ -97,7 +99,9 @@ def test_optimizer_with_factored_state_is_refused(batch_loss):
 
 def test_lora_factors_keep_training_after_pruning(batch_loss):
     peft = pytest.importorskip("peft")
-    model = peft.get_peft_model(tiny_model("qwen2"), peft.LoraConfig(r=4, target_modules=["q_proj", "down_proj"]))
+    model = peft.get_peft_model(
+        tiny_model("qwen2"), peft.LoraConfig(r=4, target_modules=["q_proj", "down_proj"])
+    )
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
     train_step(model, optimizer, batch_loss)
     Pruner(model, batch_loss, layers="all").prune_to(0.4, optimizer=optimizer)

@@ -118,7 +118,9 @@ def test_unstructured_masks_grow_and_survive_training(allocation, batch_loss):
     report = pruner.prune_to(0.5)
     assert pruner.ratio == pytest.approx(0.5, abs=1e-3)
     assert not any((mask & ~masks[m]).any() for m, mask in pruner.masks.items())  # pruned stays pruned
-    assert report.params_after == count_parameters(dense) - sum(int((~m).sum()) for m in pruner.masks.values())
+    assert report.params_after == count_parameters(dense) - sum(
+        int((~m).sum()) for m in pruner.masks.values()
+    )
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)
     batch_loss(model).mean().backward()
     optimizer.step()

@@ -43,7 +43,10 @@ def test_custom_events():
 @pytest.mark.parametrize(
     ("build", "message"),
     [
-        (lambda: schedules.bpf_rl(0.3, rl_steps=2), r"event at rl step 3 is past the end of the rl stage \(2 steps\)"),
+        (
+            lambda: schedules.bpf_rl(0.3, rl_steps=2),
+            r"event at rl step 3 is past the end of the rl stage \(2 steps\)",
+        ),
         (lambda: schedules.custom([("rl", 5, 0.2), ("rl", 6, 0.1)]), "ratio decreases from 0.2"),
         (lambda: schedules.custom([("rl", 5, 0.2), ("sft", 6, 0.3)]), "must be in training order"),
         (lambda: schedules.custom([("rl", 5, 0.1), ("rl", 5, 0.2)]), "distinct steps"),

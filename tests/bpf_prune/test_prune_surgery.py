@@ -66,7 +66,11 @@ def test_per_layer_sizes_are_recorded_and_exact(allocation, tokens, batch_loss):
     zero_removed(reference, report.removed)
     torch.testing.assert_close(logits(model, tokens), logits(reference, tokens), atol=1e-5, rtol=0)
     sizes = model.config.bpf_layer_sizes
-    assert len(sizes) == 8 and sizes[0] == {"num_attention_heads": 4, "num_key_value_heads": 2, "intermediate_size": 64}
+    assert len(sizes) == 8 and sizes[0] == {
+        "num_attention_heads": 4,
+        "num_key_value_heads": 2,
+        "intermediate_size": 64,
+    }
     for block, size in zip(model.model.layers, sizes, strict=True):
         assert block.mlp.gate_proj.weight.shape[0] == size["intermediate_size"]
         assert block.self_attn.k_proj.weight.shape[0] == size["num_key_value_heads"] * 8
@@ -89,7 +93,10 @@ def test_lora_factors_are_sliced_and_merge_exactly(tokens, batch_loss):
     peft = pytest.importorskip("peft")
     base = tiny_model("qwen2")
     lora = peft.get_peft_model(
-        base, peft.LoraConfig(r=4, target_modules=["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "down_proj"])
+        base,
+        peft.LoraConfig(
+            r=4, target_modules=["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "down_proj"]
+        ),
     )
     with torch.no_grad():  # non-zero B so the adapters matter
         for name, param in lora.named_parameters():

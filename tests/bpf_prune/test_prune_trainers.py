@@ -19,7 +19,9 @@ TEXTS = [
     "Drive faster on the straight, slow down in tight corners.",
     "Follow the racing line and avoid the walls at all times.",
 ] * 4
-COMMON = dict(use_cpu=True, bf16=False, report_to="none", save_strategy="no", logging_steps=1, learning_rate=5e-3)
+COMMON = dict(
+    use_cpu=True, bf16=False, report_to="none", save_strategy="no", logging_steps=1, learning_rate=5e-3
+)
 
 
 @pytest.fixture(scope="module")
@@ -86,8 +88,9 @@ def test_hf_trainer_prunes_on_schedule_and_keeps_training(tmp_path, tokenizer, s
     probe = Probe()
     args = TrainingArguments(tmp_path, max_steps=6, per_device_train_batch_size=4, **COMMON)
     collator = DataCollatorForLanguageModeling(tokenizer, mlm=False)
-    trainer = Trainer(small_model, args, train_dataset=lm_dataset(tokenizer), data_collator=collator,
-                      callbacks=[bpf, probe])
+    trainer = Trainer(
+        small_model, args, train_dataset=lm_dataset(tokenizer), data_collator=collator, callbacks=[bpf, probe]
+    )
     check_run(trainer, bpf, probe, [2, 4])
     assert trainer.lr_scheduler.last_epoch == 6  # the scheduler kept its position
 
@@ -99,10 +102,21 @@ def test_sft_trainer_prunes_the_bpf_sft_share(tmp_path, tokenizer, small_model, 
     schedule = schedules.bpf_sft_rl(0.4, sft_steps=6, rl_steps=9)
     bpf = BPFCallback(schedule, stage="sft", loss_fn=calibration_loss, layers="all")
     probe = Probe()
-    args = SFTConfig(tmp_path, max_steps=6, per_device_train_batch_size=4, max_length=24,
-                     activation_checkpointing=False, **COMMON)
-    trainer = SFTTrainer(small_model, args, train_dataset=Dataset.from_dict({"text": TEXTS}),
-                         processing_class=tokenizer, callbacks=[bpf, probe])
+    args = SFTConfig(
+        tmp_path,
+        max_steps=6,
+        per_device_train_batch_size=4,
+        max_length=24,
+        activation_checkpointing=False,
+        **COMMON,
+    )
+    trainer = SFTTrainer(
+        small_model,
+        args,
+        train_dataset=Dataset.from_dict({"text": TEXTS}),
+        processing_class=tokenizer,
+        callbacks=[bpf, probe],
+    )
     check_run(trainer, bpf, probe, [3])  # BPF-SFT/RL: target/2 halfway through SFT
     assert bpf.reports[0].target == pytest.approx(0.2)
 
@@ -116,15 +130,28 @@ def test_grpo_trainer_prunes_only_at_generation_boundaries(tmp_path, tokenizer, 
     schedule = schedules.custom([("rl", 1, 0.2), ("rl", 3, 0.4)], rl_steps=6)
     bpf = BPFCallback(schedule, stage="rl", loss_fn=rollout_loss, layers="all")
     probe = Probe()
-    args = GRPOConfig(tmp_path, max_steps=6, per_device_train_batch_size=4, num_generations=2,
-                      max_completion_length=6, num_iterations=2, activation_checkpointing=False, **COMMON)
+    args = GRPOConfig(
+        tmp_path,
+        max_steps=6,
+        per_device_train_batch_size=4,
+        num_generations=2,
+        max_completion_length=6,
+        num_iterations=2,
+        activation_checkpointing=False,
+        **COMMON,
+    )
 
     def reward(completions, **kwargs):
         return [len(set(text)) / 10 for text in completions]
 
-    trainer = GRPOTrainer(small_model, reward_funcs=reward, args=args,
-                          train_dataset=Dataset.from_dict({"prompt": TEXTS[:8]}),
-                          processing_class=tokenizer, callbacks=[bpf, probe])
+    trainer = GRPOTrainer(
+        small_model,
+        reward_funcs=reward,
+        args=args,
+        train_dataset=Dataset.from_dict({"prompt": TEXTS[:8]}),
+        processing_class=tokenizer,
+        callbacks=[bpf, probe],
+    )
     # num_iterations=2: rollouts are regenerated every 2 steps, so events at 1 and 3 wait for 2 and 4
     check_run(trainer, bpf, probe, [2, 4])
 
@@ -132,11 +159,21 @@ def test_grpo_trainer_prunes_only_at_generation_boundaries(tmp_path, tokenizer, 
 def test_unstructured_masks_are_kept_through_training(tmp_path, tokenizer, small_model, calibration_loss):
     from transformers import DataCollatorForLanguageModeling, Trainer, TrainingArguments
 
-    bpf = BPFCallback(schedules.sft_stage(0.5, sft_steps=4), stage="sft", loss_fn=calibration_loss,
-                      layers="all", mode="unstructured")
+    bpf = BPFCallback(
+        schedules.sft_stage(0.5, sft_steps=4),
+        stage="sft",
+        loss_fn=calibration_loss,
+        layers="all",
+        mode="unstructured",
+    )
     args = TrainingArguments(tmp_path, max_steps=4, per_device_train_batch_size=4, **COMMON)
-    trainer = Trainer(small_model, args, train_dataset=lm_dataset(tokenizer),
-                      data_collator=DataCollatorForLanguageModeling(tokenizer, mlm=False), callbacks=[bpf])
+    trainer = Trainer(
+        small_model,
+        args,
+        train_dataset=lm_dataset(tokenizer),
+        data_collator=DataCollatorForLanguageModeling(tokenizer, mlm=False),
+        callbacks=[bpf],
+    )
     trainer.train()
     assert bpf.pruner.ratio == pytest.approx(0.5, abs=1e-3)
     zeros = sum(int((p == 0).sum()) for n, p in small_model.named_parameters() if "proj" in n)
@@ -166,8 +203,13 @@ def test_post_training_events_run_when_the_rl_stage_ends(tmp_path, tokenizer, sm
 
     bpf = BPFCallback(schedules.post_training(0.3), stage="rl", importance="magnitude", layers="all")
     args = TrainingArguments(tmp_path, max_steps=2, per_device_train_batch_size=4, **COMMON)
-    trainer = Trainer(small_model, args, train_dataset=lm_dataset(tokenizer),
-                      data_collator=DataCollatorForLanguageModeling(tokenizer, mlm=False), callbacks=[bpf])
+    trainer = Trainer(
+        small_model,
+        args,
+        train_dataset=lm_dataset(tokenizer),
+        data_collator=DataCollatorForLanguageModeling(tokenizer, mlm=False),
+        callbacks=[bpf],
+    )
     trainer.train()
     assert len(bpf.reports) == 1 and bpf.reports[0].ratio == pytest.approx(0.3, abs=0.05)
     assert trainer.state.log_history[-1]["step"] == 2 and "prune/ratio" in trainer.state.log_history[-1]
