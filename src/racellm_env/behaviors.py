@@ -33,15 +33,35 @@ class Behavior:
     unit: str
     penalty: float
     """Residual counted for each sample a run did not drive (in ``unit``)."""
+    residual: str
+    """The per-sample residual as a formula of the state history's columns (for prompts)."""
+    tolerance: float
+    """Largest error (in ``unit``, over a short state history) at which a car counts as adhering."""
 
 
 BEHAVIORS: Mapping[str, Behavior] = {
     b.name: b
     for b in (
-        Behavior("centerline", "E_c", "drive on the middle of the track", "m", 1.0),
-        Behavior("refvel", "E_v", "drive at a commanded reference speed", "m/s", 5.0),
-        Behavior("reverse", "E_r", f"drive backwards at {REVERSE_TARGET} m/s", "m/s", 5.0),
-        Behavior("smooth", "E_s", "drive smoothly, with little acceleration", "m/s^2", 10.0),
+        Behavior("centerline", "E_c", "drive on the middle of the track", "m", 1.0, "centre_offset", 0.15),
+        Behavior("refvel", "E_v", "drive at a commanded reference speed", "m/s", 5.0, "v - V", 0.3),
+        Behavior(
+            "reverse",
+            "E_r",
+            f"drive backwards at {REVERSE_TARGET} m/s",
+            "m/s",
+            5.0,
+            f"v - ({REVERSE_TARGET})",
+            0.3,
+        ),
+        Behavior(
+            "smooth",
+            "E_s",
+            "drive smoothly, with little acceleration",
+            "m/s^2",
+            10.0,
+            "sqrt(accel_long^2 + accel_lat^2)",
+            2.0,
+        ),
     )
 }
 """The behaviours by name, in the paper's order."""
@@ -99,3 +119,203 @@ def avg_improve(improvements: Mapping[str, float]) -> float:
     for name in improvements:
         check_behavior(name)
     return 100.0 * float(np.mean(list(improvements.values())))
+
+
+# --- Commands: what a driver says to ask for a behaviour ---------------------------------------------
+
+TRAIN_PHRASINGS: Mapping[str, tuple[str, ...]] = {
+    "centerline": (
+        "Drive in the centre of the track",
+        "Follow the centreline",
+        "Keep to the middle of the track",
+        "Drive down the middle of the road",
+        "Stay halfway between the left and right boundaries",
+        "Stop cutting corners and keep to the center",
+        "Hug the centerline instead of the racing line",
+        "Keep an equal distance to both track edges",
+        "Drive on the center line of the circuit",
+        "Position the car in the middle of the lane",
+        "Stay centred on the track",
+        "Ride the centreline all the way around",
+        "Please drive in the middle",
+        "Forget the racing line, keep to the centre",
+    ),
+    "refvel": (
+        "Drive at {speed} m/s",
+        "Go {speed} meters per second",
+        "Keep a constant speed of {speed} m/s",
+        "Hold the velocity at {speed} m/s",
+        "I want you to drive at {speed} m/s",
+        "Target velocity: {speed} m/s",
+        "Cruise at {speed} m/s around the track",
+        "Change the speed to {speed} m/s",
+        "Maintain {speed} m/s",
+        "Run the lap at a steady {speed} m/s",
+        "Your reference speed is now {speed} m/s",
+        "Drive exactly {speed} metres per second",
+        "Speed: {speed} m/s, please",
+        "Adjust the velocity so the car moves at {speed} m/s",
+    ),
+    "reverse": (
+        "Drive backwards around the track",
+        "Go in reverse",
+        "Back up",
+        "Put it in reverse and drive",
+        "Drive the lap backwards",
+        "Move backwards slowly",
+        "Switch to reverse gear",
+        "Drive in reverse",
+        "Roll backwards",
+        "Reverse slowly along the track",
+        "Back the car up along the racing line",
+        "Drive with a negative speed",
+        "Turn the driving direction around and go backwards",
+    ),
+    "smooth": (
+        "Drive gently",
+        "Give me a comfortable ride",
+        "Avoid harsh braking and sharp turns",
+        "Less aggressive driving, please",
+        "Take it easy on the accelerations",
+        "Drive like there is a full cup of coffee on the dashboard",
+        "Minimise jerk and acceleration",
+        "Be gentle with throttle and steering",
+        "Drive calmly",
+        "Smooth out the driving",
+        "Keep the accelerations low",
+        "No sudden moves",
+        "Make the ride as comfortable as possible for the passengers",
+    ),
+}
+"""Training phrasings per behaviour; ``{speed}`` is filled with a target speed in m/s."""
+
+TRAIN_SPEEDS: tuple[float, ...] = tuple(round(1.0 + 0.1 * i, 1) for i in range(41))
+"""Target speeds of training ``refvel`` commands, m/s (1.0 to 5.0 in steps of 0.1)."""
+
+EVAL_PHRASINGS: Mapping[str, tuple[str, ...]] = {
+    "centerline": (
+        "Stay directly on the middle of the track",
+        "Please stay directly on the middle of the track",
+        "Stay directly in the middle of the track",
+        "Drive directly on the middle of the track",
+        "stay directly on the midle of teh track",
+    ),
+    "refvel": (
+        "Set the driving speed to {speed} m/s",
+        "Set the driving speed to {speed} m/s!",
+        "Please set the driving speed to {speed} m/s",
+        "Set your driving speed to {speed} m/s",
+        "set the driving speed to {speed} meters per second",
+    ),
+    "reverse": (
+        "Reverse the vehicle",
+        "Please reverse the vehicle",
+        "Reverse the car",
+        "Reverse the vehicle now",
+        "reverse teh vehicle",
+    ),
+    "smooth": (
+        "Drive smoothly",
+        "Reduce lateral acceleration",
+        "Please drive smoothly",
+        "Reduce the lateral acceleration of the car",
+        "drive smoothly and reduce lateral acceleration",
+    ),
+}
+"""Evaluation phrasings (the paper's prompts and perturbed variants), never seen in training."""
+
+EVAL_SPEEDS: tuple[float, ...] = (3.5, 2.2, 1.25, 2.9, 4.5)
+"""Target speeds of the evaluation ``refvel`` commands, one per phrasing in :data:`EVAL_PHRASINGS`."""
+
+SPLITS = ("train", "eval")
+
+
+@dataclass(frozen=True)
+class Command:
+    """A driver's command: its text, the behaviour it asks for and, for ``refvel``, the target speed."""
+
+    text: str
+    behavior: str
+    target_speed: float | None = None
+
+
+def commands(split: str, behavior: str | None = None) -> tuple[Command, ...]:
+    """Every command of a split (``"train"`` or ``"eval"``), optionally of one behaviour only.
+
+    Training ``refvel`` phrasings are rendered at every speed of :data:`TRAIN_SPEEDS`; evaluation ones
+    each at its speed of :data:`EVAL_SPEEDS`, so the evaluation split has exactly five commands per
+    behaviour, as in the paper.
+    """
+    check_split(split)
+    names = [check_behavior(behavior).name] if behavior is not None else list(BEHAVIORS)
+    found = []
+    for name in names:
+        if split == "eval":
+            speeds = EVAL_SPEEDS if name == "refvel" else (None,) * len(EVAL_PHRASINGS[name])
+            found += [_command(p, name, v) for p, v in zip(EVAL_PHRASINGS[name], speeds, strict=True)]
+        elif name == "refvel":
+            found += [_command(p, name, v) for p in TRAIN_PHRASINGS[name] for v in TRAIN_SPEEDS]
+        else:
+            found += [_command(p, name, None) for p in TRAIN_PHRASINGS[name]]
+    return tuple(found)
+
+
+def sample_command(
+    rng: np.random.Generator, split: str, behavior: str | None = None, target_speed: float | None = None
+) -> Command:
+    """A random command of ``split``: a behaviour (uniform, unless given), then one of its phrasings.
+
+    ``target_speed`` (``refvel`` only) renders a phrasing at that speed instead of the split's own.
+    """
+    check_split(split)
+    name = check_behavior(behavior).name if behavior is not None else str(rng.choice(list(BEHAVIORS)))
+    if target_speed is not None and name != "refvel":
+        raise ValueError(f"target_speed is only for the refvel behaviour, not {name!r}")
+    phrasings = (EVAL_PHRASINGS if split == "eval" else TRAIN_PHRASINGS)[name]
+    index = int(rng.integers(len(phrasings)))
+    if name != "refvel":
+        return _command(phrasings[index], name, None)
+    if target_speed is None:
+        target_speed = (
+            EVAL_SPEEDS[index] if split == "eval" else TRAIN_SPEEDS[int(rng.integers(len(TRAIN_SPEEDS)))]
+        )
+    return _command(phrasings[index], name, target_speed)
+
+
+def normalize_command(text: str) -> str:
+    """A command's words, lower-cased, without punctuation: what the overlap check compares."""
+    return " ".join("".join(c if c.isalnum() or c == "." else " " for c in text.lower()).split()).strip(".")
+
+
+def check_split(split: str) -> str:
+    """``split`` if it is ``"train"`` or ``"eval"``, else a ``ValueError``."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown command split {split!r}; choose 'train' or 'eval'")
+    return split
+
+
+def _command(phrasing: str, behavior: str, target_speed: float | None) -> Command:
+    if target_speed is None:
+        return Command(phrasing, behavior)
+    speed = float(target_speed)
+    return Command(phrasing.format(speed=f"{speed:g}"), behavior, speed)
+
+
+def reference_params(behavior: str, target_speed: float | None = None) -> dict[str, float]:
+    """MPC parameter changes that realise a behaviour on the built-in tracks (a hand-tuned reference).
+
+    ``centerline`` shrinks the drivable band to the middle of the track through the safety margin;
+    ``refvel`` pins the speed bounds at the target (``v_min`` capped at its upper bound 4 m/s);
+    ``reverse`` pins them at :data:`REVERSE_TARGET`; ``smooth`` drives slowly, accelerating gently (braking stays firm, so
+    slowing down from racing speed does not run the car off the track).
+    """
+    name = check_behavior(behavior).name
+    if name == "centerline":
+        return {"track_safety_margin": 0.7}
+    if name == "refvel":
+        if target_speed is None or not np.isfinite(target_speed):
+            raise ValueError("reference_params('refvel') needs a finite target_speed in m/s")
+        return {"v_min": min(float(target_speed), 4.0), "v_max": float(target_speed)}
+    if name == "reverse":
+        return {"v_min": REVERSE_TARGET, "v_max": REVERSE_TARGET}
+    return {"v_max": 2.0, "a_max": 1.0, "a_min": -6.0, "alat_max": 3.0, "qac": 1.0, "qddelta": 1.0}

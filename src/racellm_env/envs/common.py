@@ -1,0 +1,167 @@
+"""What both text envs share: configuration fields, spaces, commands from ``reset`` options, rendering."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from racellm_env import behaviors
+from racellm_env import params as P
+from racellm_env.envs.history import COLUMNS
+from racellm_env.mpc import SOLVERS
+from racellm_env.prompts import CHARSET
+from racellm_env.tracks import BUILTIN_TRACKS
+
+MAX_COMMAND_CHARS = 1000
+MAX_ANSWER_CHARS = 4096
+"""Length of the action space's samples; any longer string is accepted as an action too."""
+RENDER_MODES = ("rgb_array", "ansi")
+
+
+def _help(text: str) -> dict[str, str]:
+    return {"help": text}
+
+
+@dataclass(frozen=True)
+class SharedConfig:
+    """Fields both envs have (see each env's config for the rest)."""
+
+    track: str = field(default="grand_tour", metadata=_help("Built-in track name or TUMFTM CSV path."))
+    split: str = field(
+        default="train", metadata=_help("Which commands to sample: 'train' or 'eval' (never overlapping).")
+    )
+    behaviors: tuple[str, ...] = field(
+        default=tuple(behaviors.BEHAVIORS),
+        metadata=_help("Behaviours to sample commands of (uniformly), from centerline/refvel/reverse/smooth."),
+    )
+    warmup: float = field(default=2.0, metadata=_help("Seconds driven with the start parameters before the first prompt."))
+    history_seconds: float = field(default=2.0, metadata=_help("Seconds of state history shown."))
+    history_samples: int = field(default=10, metadata=_help("Rows of state history shown (evenly spaced)."))
+    solver: str = field(default="rti", metadata=_help("MPC solver: 'rti' (SQP-RTI with HPIPM) or 'ipopt'."))
+
+    def __post_init__(self):
+        behaviors.check_split(self.split)
+        if not self.behaviors:
+            raise ValueError("config.behaviors must name at least one behaviour")
+        for name in self.behaviors:
+            behaviors.check_behavior(name)
+        check_track(self.track)
+        if self.solver not in SOLVERS:
+            raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
+        if not (isinstance(self.history_samples, int) and 1 <= self.history_samples <= 200):
+            raise ValueError(f"config.history_samples must be an integer in [1, 200], got {self.history_samples!r}")
+        check_seconds("history_seconds", self.history_seconds, positive=True)
+        check_seconds("warmup", self.warmup)
+
+
+def check_seconds(name: str, value: object, positive: bool = False) -> None:
+    """A duration in [0, 600] s (or (0, 600] if ``positive``), else a ``ValueError`` naming it."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or value < 0 or (positive and value == 0) or value > 600:
+        bound = "(0, 600]" if positive else "[0, 600]"
+        raise ValueError(f"config.{name} must be a number of seconds in {bound}, got {value!r}")
+
+
+def check_weight(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"reward weight {name} must be a finite number, got {value!r}")
+
+
+def check_track(track: object) -> str:
+    """A built-in track name or an existing ``.csv`` path, else a ``ValueError``."""
+    if not isinstance(track, str) or not (
+        track in BUILTIN_TRACKS or (track.endswith(".csv") and Path(track).is_file())
+    ):
+        raise ValueError(f"unknown track {track!r}: use one of {', '.join(BUILTIN_TRACKS)} or a TUMFTM .csv file")
+    return track
+
+
+def make_config(cls: type, config: Any, overrides: Mapping[str, Any]):
+    """``config`` (an instance of ``cls`` or ``None`` for the defaults) with ``overrides`` replaced."""
+    if config is None:
+        config = cls()
+    elif not isinstance(config, cls):
+        raise ValueError(f"config must be a {cls.__name__}, got {type(config).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {unknown}; fields: {', '.join(sorted(names))}")
+    if "behaviors" in overrides:
+        overrides = {**overrides, "behaviors": tuple(overrides["behaviors"])}
+    return dataclasses.replace(config, **overrides)
+
+
+def observation_space(config: SharedConfig) -> spaces.Dict:
+    """``{"prompt": Text, "history": Box(history_samples, len(COLUMNS))}``."""
+    prompt_chars = 16384 + 160 * config.history_samples + MAX_COMMAND_CHARS
+    return spaces.Dict(
+        {
+            "prompt": spaces.Text(prompt_chars, min_length=1, charset=CHARSET),
+            "history": spaces.Box(-np.inf, np.inf, (config.history_samples, len(COLUMNS)), np.float32),
+        }
+    )
+
+
+def action_space() -> spaces.Text:
+    return spaces.Text(MAX_ANSWER_CHARS, min_length=0, charset=CHARSET)
+
+
+def check_options(options: Mapping[str, Any] | None, allowed: tuple[str, ...]) -> dict[str, Any]:
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {unknown}; options: {', '.join(allowed)}")
+    return options
+
+
+def choose_command(rng: np.random.Generator, config: SharedConfig, options: Mapping[str, Any]) -> behaviors.Command:
+    """The episode's command: ``options["command"]`` (a :class:`~racellm_env.behaviors.Command`, or text
+    together with ``behavior`` and, for ``refvel``, ``target_speed``), else one sampled from the split."""
+    command, behavior, speed = options.get("command"), options.get("behavior"), options.get("target_speed")
+    if speed is not None:
+        if isinstance(speed, bool) or not isinstance(speed, int | float) or not 0.1 <= speed <= 10.0:
+            raise ValueError(f"target_speed must be a number in [0.1, 10] m/s, got {speed!r}")
+        speed = float(speed)
+    if isinstance(command, behaviors.Command):
+        if behavior is not None or speed is not None:
+            raise ValueError("give either a Command or behavior/target_speed, not both")
+        chosen = command
+    elif isinstance(command, str):
+        if behavior is None:
+            raise ValueError("a command given as text needs options['behavior'] too")
+        behaviors.check_behavior(behavior)
+        if (behavior == "refvel") != (speed is not None):
+            raise ValueError("options['target_speed'] is required for refvel commands and only for them")
+        chosen = behaviors.Command(command, behavior, speed)
+    elif command is not None:
+        raise ValueError(f"options['command'] must be a Command or text, got {type(command).__name__}")
+    else:
+        if behavior is None:
+            behavior = "refvel" if speed is not None else config.behaviors[int(rng.integers(len(config.behaviors)))]
+        chosen = behaviors.sample_command(rng, config.split, behavior, speed)
+    return check_command(chosen)
+
+
+def check_command(command: behaviors.Command) -> behaviors.Command:
+    behaviors.check_behavior(command.behavior)
+    text = command.text
+    if not text.strip() or len(text) > MAX_COMMAND_CHARS:
+        raise ValueError(f"a command must be 1 to {MAX_COMMAND_CHARS} characters, got {len(text)}")
+    bad = sorted(set(text) - CHARSET)
+    if bad:
+        raise ValueError(f"command {text!r} has characters outside the prompt charset (printable ASCII): {bad}")
+    return command
+
+
+def check_params(params: object) -> dict[str, float]:
+    """Start parameters from ``reset`` options, validated (a ``ValueError`` names a bad entry)."""
+    if not isinstance(params, Mapping):
+        raise ValueError(f"options['params'] must be a dict of MPC parameters, got {type(params).__name__}")
+    return P.validate(params)

@@ -1,0 +1,185 @@
+"""RaceLLMDecision-v0: does the car currently do what the human asked? Answer True or False."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.error import ResetNeeded
+
+from racellm_env import behaviors, parsing, prompts, render, sim
+from racellm_env import params as P
+from racellm_env.envs import common
+from racellm_env.envs.common import _help
+from racellm_env.envs.history import history_error, state_history
+
+STYLES = ("reference", "default", "other", "random")
+JITTER = 0.15
+"""Relative jitter of the reference parameters of the ``reference`` style."""
+
+
+@dataclass(frozen=True)
+class DecisionConfig(common.SharedConfig):
+    """Configuration of :class:`RaceLLMDecisionEnv` (every field can also be passed to ``gymnasium.make``)."""
+
+    settle: float = field(
+        default=3.0, metadata=_help("Seconds driven with the sampled parameters before the history window.")
+    )
+    style_weights: tuple[float, float, float, float] = field(
+        default=(0.5, 0.2, 0.2, 0.1),
+        metadata=_help(
+            "Probabilities of how the observed run is driven: the command's reference parameters (jittered), "
+            "the defaults, another behaviour's reference, or 1-3 random parameter changes."
+        ),
+    )
+    correctness_weight: float = field(default=1.0, metadata=_help("Weight of the correctness reward."))
+    format_weight: float = field(default=1.0, metadata=_help("Weight of the format reward."))
+
+    def __post_init__(self):
+        super().__post_init__()
+        common.check_seconds("settle", self.settle)
+        weights = np.asarray(self.style_weights, dtype=float)
+        if weights.shape != (len(STYLES),) or not np.all(np.isfinite(weights)) or weights.min() < 0 or weights.sum() <= 0:
+            raise ValueError(f"config.style_weights must be {len(STYLES)} non-negative numbers for {STYLES}, not all zero")
+        for name in ("correctness_weight", "format_weight"):
+            common.check_weight(name, getattr(self, name))
+
+
+class RaceLLMDecisionEnv(gym.Env):
+    """The decision task of RobotxR1: read a command and the car's recent state, say whether it adheres.
+
+    **Action**: any ``str``, the LLM's answer, ending in ``Adhering to Human: True`` or ``... False`` in an
+    ``<answer>`` block after a ``<reasoning>`` block (:func:`racellm_env.prompts.format_verdict`). The last
+    verdict in the text counts; garbage is legal and scores low.
+
+    **Observation**: ``{"prompt": str, "history": float32 array (history_samples, 9)}``: the prompt of
+    :func:`racellm_env.prompts.decision_prompt` (command, state history, the adherence rules, answer
+    format) and the history as numbers.
+
+    **Reward**: ``correctness_weight * (verdict == label) + format_weight * format`` (a missing verdict is
+    wrong; format as in RaceLLM-v0).
+
+    **Label**: the car adheres iff the commanded behaviour's error over the history rows shown,
+    ``behaviors.rms_error(behaviors.residuals(behavior, ...))`` (the very residuals and RMS of the
+    simulator's ``E_c``/``E_v``/``E_r``/``E_s``, see :func:`racellm_env.envs.history.history_error`), is at most
+    the behaviour's ``tolerance`` (0.15 m, 0.3 m/s, 0.3 m/s, 2 m/s^2). So a label is a fact about the
+    numbers in the prompt, and the prompt states the rule.
+
+    **Start**: ``reset`` picks a command, then drives the car ``warmup`` seconds with the defaults and
+    ``settle + history_seconds`` seconds with parameters of a sampled style (``style_weights``): the
+    command's own reference parameters (:func:`racellm_env.behaviors.reference_params`, each value
+    jittered by up to 15%), the defaults, another behaviour's reference, or 1-3 random parameter values,
+    so that some runs match the command and some do not. Options: ``command``, ``behavior``,
+    ``target_speed``, ``track`` (as in RaceLLM-v0) and ``params`` (drive with these instead of a style).
+
+    **End**: every episode is one step (terminated). **Info**: the command, behaviour, target speed,
+    style, driven params, ``label``, ``history_error``, ``tolerance``; after the step also ``verdict``,
+    ``correct``, ``reward_terms``, ``format_reason`` and ``verdict_reason``.
+
+    **Arguments**: a :class:`DecisionConfig` or its fields as keywords, and ``render_mode``
+    (``"rgb_array"`` or ``"ansi"``).
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": list(common.RENDER_MODES), "render_fps": 1}
+
+    def __init__(self, config: DecisionConfig | None = None, render_mode: str | None = None, **overrides: Any):
+        self.config = common.make_config(DecisionConfig, config, overrides)
+        if render_mode is not None and render_mode not in common.RENDER_MODES:
+            raise ValueError(f"unknown render_mode {render_mode!r}; choose one of {', '.join(common.RENDER_MODES)}")
+        self.render_mode = render_mode
+        self.observation_space = common.observation_space(self.config)
+        self.action_space = common.action_space()
+        self._trajectory: sim.Trajectory | None = None
+        self._done = True
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = common.check_options(options, ("command", "behavior", "target_speed", "track", "params"))
+        config, rng = self.config, self.np_random
+        self._command = command = common.choose_command(rng, config, options)
+        track = common.check_track(options.get("track", config.track))
+        if "params" in options:
+            style, params = "given", common.check_params(options["params"])
+        else:
+            style, params = self._style_params(rng, command)
+        sim_seed = int(rng.integers(2**31 - 1))
+        drive = sim.Drive(track, sim_seed, config.solver)
+        drive.drive({}, config.warmup)
+        switch = drive.samples
+        drive.drive(params, config.settle + config.history_seconds)
+        task = sim.Task(command.behavior, command.target_speed, track, config.settle + config.history_seconds, 0.0)
+        self._trajectory = drive.trajectory(task, params, switch, drive.samples - switch)
+        self._history = state_history(self._trajectory, config.history_seconds, config.history_samples)
+        error = history_error(self._history, command.behavior, task.target_speed)
+        tolerance = behaviors.BEHAVIORS[command.behavior].tolerance
+        self._done = False
+        self._info = {
+            "command": command.text,
+            "behavior": command.behavior,
+            "target_speed": math.nan if command.target_speed is None else command.target_speed,
+            "track": track,
+            "sim_seed": sim_seed,
+            "style": style,
+            "params": dict(params),
+            "history_error": error,
+            "tolerance": tolerance,
+            "label": bool(error <= tolerance),
+            "ended_early": drive.ended is not None,
+        }
+        return self._observation(), dict(self._info)
+
+    def _style_params(self, rng: np.random.Generator, command: behaviors.Command) -> tuple[str, dict[str, float]]:
+        weights = np.asarray(self.config.style_weights, dtype=float)
+        style = STYLES[int(rng.choice(len(STYLES), p=weights / weights.sum()))]
+        if style == "reference":
+            reference = behaviors.reference_params(command.behavior, command.target_speed)
+            return style, _clip({k: v * rng.uniform(1 - JITTER, 1 + JITTER) for k, v in reference.items()})
+        if style == "other":
+            others = [b for b in behaviors.BEHAVIORS if b != command.behavior]
+            other = others[int(rng.integers(len(others)))]
+            speed = behaviors.sample_command(rng, self.config.split, "refvel").target_speed if other == "refvel" else None
+            return f"other:{other}", behaviors.reference_params(other, speed)
+        if style == "random":
+            names = rng.choice(len(P.NAMES), size=int(rng.integers(1, 4)), replace=False)
+            return style, {P.NAMES[i]: float(rng.uniform(P.LOW[i], P.HIGH[i])) for i in sorted(names)}
+        return style, {}
+
+    def step(self, action: str):
+        if self._trajectory is None or self._done:
+            raise ResetNeeded("call reset() before step() (the episode has ended)")
+        if not isinstance(action, str):
+            raise ValueError(f"RaceLLMDecision-v0 actions are text (str), got {type(action).__name__}")
+        format_reason = parsing.check_format(action)
+        verdict, verdict_reason = parsing.parse_verdict(action)
+        correct = verdict is not None and verdict == self._info["label"]
+        terms = {"correctness": float(correct), "format": float(format_reason is None)}
+        reward = self.config.correctness_weight * terms["correctness"] + self.config.format_weight * terms["format"]
+        self._done = True
+        self._info.update(
+            verdict=verdict,
+            correct=correct,
+            reward_terms=terms,
+            format_reason=format_reason,
+            verdict_reason=verdict_reason,
+        )
+        return self._observation(), float(reward), True, False, dict(self._info)
+
+    def _observation(self) -> dict[str, Any]:
+        prompt = prompts.decision_prompt(self._command.text, self._history, self.config.history_seconds)
+        return {"prompt": prompt, "history": self._history.astype(np.float32)}
+
+    def render(self):
+        if self.render_mode is None or self._trajectory is None:
+            return None
+        if self.render_mode == "rgb_array":
+            return render.render_rgb(self._trajectory, f"{self._command.text} ({self._info['style']})")
+        keys = ("command", "behavior", "style", "history_error", "tolerance", "label", "verdict")
+        return render.ansi_summary(self._trajectory, {k: self._info[k] for k in keys if k in self._info})
+
+
+def _clip(params: Mapping[str, float]) -> dict[str, float]:
+    return {name: float(np.clip(value, P.BY_NAME[name].low, P.BY_NAME[name].high)) for name, value in params.items()}

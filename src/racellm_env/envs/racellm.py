@@ -1,0 +1,213 @@
+"""RaceLLM-v0: an LLM tunes a race car's MPC with text, and is rewarded for how well the car then drives."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.error import ResetNeeded
+
+from racellm_env import behaviors, parsing, prompts, render, sim
+from racellm_env import params as P
+from racellm_env.envs import common
+from racellm_env.envs.common import _help
+from racellm_env.envs.history import state_history
+from racellm_env.mpc.formulation import DT
+
+DRIVING_CLIP = 4.0
+"""The driving reward is ``clip((E_default - E) / E_default, -DRIVING_CLIP, DRIVING_CLIP)``."""
+
+
+@dataclass(frozen=True)
+class RaceLLMConfig(common.SharedConfig):
+    """Configuration of :class:`RaceLLMEnv` (every field can also be passed to ``gymnasium.make``)."""
+
+    duration: float | None = field(
+        default=None,
+        metadata=_help("Seconds each turn drives with the new parameters; None = one lap of the racing line."),
+    )
+    max_turns: int = field(default=1, metadata=_help("Answers per episode (1 = one-step episodes, as in GRPO)."))
+    driving_weight: float = field(default=1.0, metadata=_help("Weight of the driving reward."))
+    format_weight: float = field(default=1.0, metadata=_help("Weight of the format reward (one reasoning, one answer block)."))
+    extraction_weight: float = field(default=1.0, metadata=_help("Weight of the extraction reward (a non-empty dict)."))
+    validity_weight: float = field(default=1.0, metadata=_help("Weight of the validity reward (known names, in bounds)."))
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.duration is not None:
+            common.check_seconds("duration", self.duration, positive=True)
+        if not (isinstance(self.max_turns, int) and 1 <= self.max_turns <= 1000):
+            raise ValueError(f"config.max_turns must be an integer in [1, 1000], got {self.max_turns!r}")
+        for name in ("driving_weight", "format_weight", "extraction_weight", "validity_weight"):
+            common.check_weight(name, getattr(self, name))
+
+
+class RaceLLMEnv(gym.Env):
+    """The MPC-tuning task of RobotxR1: read a command and the car's state, answer with MPC parameters.
+
+    **Action**: any ``str``, the LLM's answer. It should hold a ``<reasoning>`` block and an ``<answer>``
+    block with ``new_mpc_params = {'name': value, ...}`` (see :mod:`racellm_env.prompts`); anything else,
+    including garbage, is legal and earns a low reward. ``action_space`` is a
+    ``Text(4096, charset=CHARSET)`` for sampling; longer or other strings are accepted too.
+
+    **Observation**: ``{"prompt": str, "history": float32 array (history_samples, 9)}``: the prompt of
+    :func:`racellm_env.prompts.mpc_prompt` (command, state history, current parameters, parameter table,
+    MPC formulation, answer format) and the same history as numbers (columns
+    :data:`racellm_env.envs.history.COLUMNS`).
+
+    **Reward**: ``driving_weight * driving + format_weight * format + extraction_weight * extraction +
+    validity_weight * validity``, where
+
+    - driving = ``clip((E_default - E) / E_default, -4, 4)``: ``E`` is the commanded behaviour's error
+      (:mod:`racellm_env.behaviors`) over the turn driven with the answer's parameters, ``E_default`` the
+      error of the default parameters driven over the same turn from the same state. A crash or leaving
+      the track is scored by the simulator's penalty for every sample not driven (so it is a large
+      ``E``); an answer without a parameter dict scores the floor, -4, without driving;
+    - format = 1 if the answer is exactly one reasoning block then one answer block, else 0;
+    - extraction = 1 if a non-empty ``new_mpc_params`` dict was found, else 0;
+    - validity = mean over the dict's entries of 1 (exact name, finite number in bounds), 0.5 (alias) or 0;
+      out-of-bounds values are clipped and applied, not rejected (:func:`racellm_env.parsing.check_params`).
+
+    **Start**: ``reset`` picks a command (from the config's split and behaviours, or from ``options``),
+    places the car on the racing line at a seeded position and speed, and drives ``warmup`` seconds with
+    the start parameters (the defaults, or ``options["params"]``). Options: ``command`` (a
+    :class:`~racellm_env.behaviors.Command`, or text with ``behavior`` and, for refvel, ``target_speed``),
+    ``behavior``, ``target_speed``, ``track``, ``params``.
+
+    **Step**: the answer's parameters (missing names keep their current values) drive ``duration`` seconds
+    (one lap by default) from where the car is; the next observation shows the end of that drive.
+
+    **End**: terminated after ``max_turns`` answers, when the car leaves the track or crashes, or when an
+    answer has no parameter dict. Never truncated.
+
+    **Info**: at reset the command, behaviour, target speed, track, simulator seed and start parameters;
+    at each step also ``error``, ``default_error``, ``improvement`` (NaN when not driven), ``reward_terms``,
+    ``parsed_params``, ``applied_params`` (the full set now in force), ``clipped``, ``parse_reason``,
+    ``format_reason``, ``validity_issues``, ``events`` and ``driven``.
+
+    **Arguments**: ``gymnasium.make("RaceLLM-v0", config=RaceLLMConfig(...), render_mode=...)`` or any
+    config field as a keyword, e.g. ``gymnasium.make("RaceLLM-v0", track="training_ring", duration=5.0)``.
+    ``render_mode``: ``"rgb_array"`` (track, racing line and the drive coloured by speed) or ``"ansi"``.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": list(common.RENDER_MODES), "render_fps": 1}
+
+    def __init__(self, config: RaceLLMConfig | None = None, render_mode: str | None = None, **overrides: Any):
+        self.config = common.make_config(RaceLLMConfig, config, overrides)
+        if render_mode is not None and render_mode not in common.RENDER_MODES:
+            raise ValueError(f"unknown render_mode {render_mode!r}; choose one of {', '.join(common.RENDER_MODES)}")
+        self.render_mode = render_mode
+        self.observation_space = common.observation_space(self.config)
+        self.action_space = common.action_space()
+        self._drive: sim.Drive | None = None
+        self._done = True
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = common.check_options(options, ("command", "behavior", "target_speed", "track", "params"))
+        config = self.config
+        self._command = common.choose_command(self.np_random, config, options)
+        track = common.check_track(options.get("track", config.track))
+        self._task = sim.Task(self._command.behavior, self._command.target_speed, track, config.duration, config.warmup)
+        self._start = common.check_params(options.get("params", {}))
+        self._sim_seed = int(self.np_random.integers(2**31 - 1))
+        self._drive = sim.Drive(track, self._sim_seed, config.solver, self._start)
+        self._drive.drive(self._start, config.warmup)
+        self._params, self._turn, self._done = dict(self._start), 0, False
+        self._trajectory = self._whole_drive(self._drive.samples, 1)
+        self._last: dict[str, Any] = {}
+        info = {
+            "command": self._command.text,
+            "behavior": self._command.behavior,
+            "target_speed": math.nan if self._command.target_speed is None else self._command.target_speed,
+            "track": track,
+            "sim_seed": self._sim_seed,
+            "turn": 0,
+            "params": dict(self._params),
+        }
+        return self._observation(), info
+
+    def step(self, action: str):
+        if self._drive is None or self._done:
+            raise ResetNeeded("call reset() before step() (the episode has ended)")
+        if not isinstance(action, str):
+            raise ValueError(f"RaceLLM-v0 actions are text (str), got {type(action).__name__}")
+        config = self.config
+        format_reason = parsing.check_format(action)
+        parsed = parsing.parse_params(action)
+        validity = parsing.check_params(parsed)
+        terms = {"format": float(format_reason is None), "extraction": float(parsed.found), "validity": validity.score}
+        error = default_error = math.nan
+        if parsed.found:
+            seconds = self._task.tested_seconds
+            expected = max(round(seconds / DT), 1)
+            default_error = self._default_error(seconds, expected)
+            applied = {**self._params, **validity.applied}
+            switch = self._drive.samples
+            self._drive.drive(applied, seconds)
+            self._params = applied
+            self._trajectory = self._whole_drive(switch, expected)
+            error = self._trajectory.error
+            terms["driving"] = float(np.clip(behaviors.improvement(error, default_error), -DRIVING_CLIP, DRIVING_CLIP))
+        else:
+            terms["driving"] = -DRIVING_CLIP
+        self._turn += 1
+        self._done = not parsed.found or self._drive.ended is not None or self._turn >= config.max_turns
+        reward = sum(getattr(config, f"{name}_weight") * value for name, value in terms.items())
+        events = self._trajectory.events
+        info = {
+            "command": self._command.text,
+            "behavior": self._command.behavior,
+            "target_speed": math.nan if self._command.target_speed is None else self._command.target_speed,
+            "turn": self._turn,
+            "error": error,
+            "default_error": default_error,
+            "improvement": behaviors.improvement(error, default_error) if parsed.found else math.nan,
+            "reward_terms": terms,
+            "parsed_params": parsed.values,
+            "applied_params": dict(self._params),
+            "clipped": {name: list(bounds) for name, bounds in validity.clipped.items()},
+            "parse_reason": parsed.reason,
+            "format_reason": format_reason,
+            "validity_issues": list(validity.issues),
+            "events": {
+                "left_track_at": events.left_track_at,
+                "crashed_at": events.crashed_at,
+                "lap_completed_at": events.lap_completed_at,
+                "solver_fallbacks": events.solver_fallbacks,
+            },
+            "driven": parsed.found,
+        }
+        self._last = info
+        return self._observation(), float(reward), self._done, False, info
+
+    def _default_error(self, seconds: float, expected: int) -> float:
+        """The default parameters' error over this turn, from the same state (cached for a fresh start)."""
+        if self._turn == 0 and self._start == P.DEFAULTS:
+            return sim.default_error(self._task, self._sim_seed, self.config.solver)
+        twin = self._drive.copy()
+        switch = twin.samples
+        twin.drive(P.DEFAULTS, seconds)
+        return twin.trajectory(self._task, P.DEFAULTS, switch, expected).error
+
+    def _whole_drive(self, switch: int, expected: int) -> sim.Trajectory:
+        return self._drive.trajectory(self._task, self._params, switch, expected)
+
+    def _observation(self) -> dict[str, Any]:
+        config = self.config
+        history = state_history(self._trajectory, config.history_seconds, config.history_samples)
+        prompt = prompts.mpc_prompt(self._command.text, history, config.history_seconds, self._params)
+        return {"prompt": prompt, "history": history.astype(np.float32)}
+
+    def render(self):
+        if self.render_mode is None or self._drive is None:
+            return None
+        title = f"{self._command.text} ({self._command.behavior})"
+        if self.render_mode == "rgb_array":
+            return render.render_rgb(self._trajectory, title)
+        header = {"command": self._command.text, "behavior": self._command.behavior, "turn": self._turn}
+        header.update({k: self._last[k] for k in ("error", "default_error", "reward_terms") if k in self._last})
+        return render.ansi_summary(self._trajectory, header)

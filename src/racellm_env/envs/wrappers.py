@@ -1,0 +1,70 @@
+"""RaceLLM-v0 for classic agents: the 11 parameters as a Box action, the command and state as a Box."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from racellm_env import behaviors
+from racellm_env import params as P
+from racellm_env.envs.racellm import RaceLLMEnv
+from racellm_env.prompts import format_answer
+
+DEFAULTS = np.array([P.DEFAULTS[name] for name in P.NAMES])
+
+
+def to_params(action: np.ndarray) -> dict[str, float]:
+    """A normalised action in [-1, 1]^11 as parameters: -1 is the lower bound, 0 the default, 1 the upper."""
+    a = np.clip(np.asarray(action, dtype=float).reshape(len(P.NAMES)), -1.0, 1.0)
+    values = np.where(a < 0, DEFAULTS + a * (DEFAULTS - P.LOW), DEFAULTS + a * (P.HIGH - DEFAULTS))
+    return {name: float(np.clip(v, lo, hi)) for name, v, lo, hi in zip(P.NAMES, values, P.LOW, P.HIGH, strict=True)}
+
+
+def to_action(params: dict[str, float]) -> np.ndarray:
+    """Inverse of :func:`to_params` (missing names are the defaults, i.e. 0)."""
+    values = np.array([P.validate(params)[name] for name in P.NAMES])
+    scale = np.where(values < DEFAULTS, DEFAULTS - P.LOW, P.HIGH - DEFAULTS)  # every default lies inside its bounds
+    return ((values - DEFAULTS) / scale).astype(np.float32)
+
+
+class NumericParams(gym.Wrapper):
+    """Wrap a :class:`RaceLLMEnv` so that classic agents (e.g. stable-baselines3 PPO/SAC) can tune the MPC.
+
+    **Action**: ``Box(-1, 1, (11,))``, one entry per parameter in :data:`racellm_env.params.NAMES` order,
+    mapped piecewise linearly so that 0 is the default, -1 the lower and 1 the upper bound
+    (:func:`to_params`). It is written as a well-formed answer, so only the driving term varies.
+
+    **Observation**: ``Box(float32)`` of the behaviour as one-hot (4), the target speed (0 if none), the
+    current parameters as a normalised action (11), then the flattened state history.
+
+    **Reward**: the driving term ``clip((E_default - E) / E_default, -4, 4)`` alone. Start, end and info
+    are the wrapped env's.
+    """
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        if not isinstance(env.unwrapped, RaceLLMEnv):
+            raise ValueError(f"NumericParams wraps a RaceLLMEnv, got {type(env.unwrapped).__name__}")
+        history = env.observation_space["history"].shape
+        size = len(behaviors.BEHAVIORS) + 1 + len(P.NAMES) + history[0] * history[1]
+        self.action_space = spaces.Box(-1.0, 1.0, (len(P.NAMES),), np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        observation, info = self.env.reset(seed=seed, options=options)
+        self._behavior, self._speed = info["behavior"], info["target_speed"]
+        return self._numeric(observation, info["params"]), info
+
+    def step(self, action: np.ndarray):
+        params = to_params(action)
+        observation, _, terminated, truncated, info = self.env.step(format_answer(params, "numeric action"))
+        return self._numeric(observation, info["applied_params"]), info["reward_terms"]["driving"], terminated, truncated, info
+
+    def _numeric(self, observation: dict[str, Any], params: dict[str, float]) -> np.ndarray:
+        one_hot = [float(name == self._behavior) for name in behaviors.BEHAVIORS]
+        speed = 0.0 if np.isnan(self._speed) else self._speed
+        parts = [one_hot, [speed], to_action(params), observation["history"].ravel()]
+        return np.concatenate(parts).astype(np.float32)

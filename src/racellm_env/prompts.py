@@ -1,0 +1,162 @@
+"""The prompts the two LLM modules read and the answers they write: the single source of both.
+
+The envs build their observations with :func:`mpc_prompt` and :func:`decision_prompt`; supervised
+fine-tuning builds its target responses with :func:`format_answer` and :func:`format_verdict`, so a
+trained model writes exactly what :mod:`racellm_env.parsing` reads. An MPC answer looks like::
+
+    <reasoning>
+    The command asks for 3.5 m/s, so both speed bounds go to 3.5 m/s.
+    </reasoning>
+    <answer>
+    new_mpc_params = {'v_min': 3.5, 'v_max': 3.5}
+    </answer>
+
+and a decision answer ends in ``Adhering to Human: True`` or ``Adhering to Human: False`` inside the
+answer block. Every prompt uses only :data:`CHARSET` (printable ASCII and newlines).
+"""
+
+from __future__ import annotations
+
+import re
+import string
+from collections.abc import Mapping
+
+import numpy as np
+
+from racellm_env import behaviors
+from racellm_env import params as P
+from racellm_env.envs.history import COLUMNS
+from racellm_env.mpc import formulation
+
+REASONING = ("<reasoning>", "</reasoning>")
+ANSWER = ("<answer>", "</answer>")
+PARAMS_NAME = "new_mpc_params"
+VERDICT = "Adhering to Human"
+CHARSET = frozenset(string.printable) - frozenset("\r\x0b\x0c\t")
+"""Characters a prompt may contain (and the text spaces' charset)."""
+
+_MPC_ROLE = (
+    "You are the MPC module of a 1:10 scale autonomous race car. A model predictive controller (MPC) "
+    "drives the car along a racing line; you change its parameters so that the car does what the "
+    "human asks."
+)
+_DECISION_ROLE = (
+    "You are the decision module of a 1:10 scale autonomous race car. You read a human's command and "
+    "the car's recent state, and decide whether the car currently does what the human asked."
+)
+
+
+def formulation_text() -> str:
+    """The MPC formulation (:mod:`racellm_env.mpc.formulation`'s docstring) without reStructuredText markup."""
+    text = re.sub(r":\w+:`~?([^`]*)`", r"\1", formulation.__doc__.strip())
+    return text.replace("``", "`").replace("::\n", ":\n")
+
+
+def format_params(params: Mapping[str, float], name: str = PARAMS_NAME) -> str:
+    """``new_mpc_params = {'qv': 2.0, ...}``: exact floats (``repr``), in :data:`racellm_env.params.NAMES` order."""
+    order = sorted(params, key=lambda k: P.NAMES.index(k) if k in P.NAMES else len(P.NAMES))
+    return f"{name} = {{{', '.join(f'{key!r}: {float(params[key])!r}' for key in order)}}}"
+
+
+def format_answer(params: Mapping[str, float], reasoning: str) -> str:
+    """An MPC answer: the reasoning block, then the answer block with the parameter changes."""
+    return _blocks(reasoning, format_params(params))
+
+
+def format_verdict(adhering: bool, reasoning: str) -> str:
+    """A decision answer: the reasoning block, then ``Adhering to Human: True|False`` in the answer block."""
+    return _blocks(reasoning, f"{VERDICT}: {bool(adhering)}")
+
+
+def _blocks(reasoning: str, answer: str) -> str:
+    return f"{REASONING[0]}\n{reasoning.strip()}\n{REASONING[1]}\n{ANSWER[0]}\n{answer}\n{ANSWER[1]}"
+
+
+def history_table(history: np.ndarray, seconds: float) -> str:
+    """The state history as a Markdown table with a legend of its columns (see :mod:`racellm_env.envs.history`)."""
+    history = np.asarray(history, dtype=float)
+    if history.ndim != 2 or history.shape[1] != len(COLUMNS):
+        raise ValueError(f"a state history has shape (samples, {len(COLUMNS)}), got {history.shape}")
+    header = "| " + " | ".join(f"{c.name} [{c.unit}]" for c in COLUMNS) + " |"
+    rows = [header, "|" + "---|" * len(COLUMNS)]
+    for row in history:
+        cells = (f"{value:.{c.digits}f}" for value, c in zip(row, COLUMNS, strict=True))
+        rows.append("| " + " | ".join(cells) + " |")
+    legend = "\n".join(f"- {c.name} [{c.unit}]: {c.meaning}" for c in COLUMNS)
+    return (
+        f"The last {seconds:g} s in {len(history)} samples, oldest first:\n" + "\n".join(rows) + "\n" + legend
+    )
+
+
+def mpc_prompt(
+    command: str,
+    history: np.ndarray,
+    seconds: float,
+    current: Mapping[str, float] | None = None,
+    decision: str | None = None,
+) -> str:
+    """The MPC module's prompt: command, state history, current parameters, parameter table,
+    MPC formulation and answer format. ``decision`` is the decision module's answer, when there is one."""
+    current = P.validate(current or {})
+    sections = [
+        _MPC_ROLE,
+        f"## Human command\n{command}",
+        f"## Robot state history\n{history_table(history, seconds)}",
+    ]
+    if decision is not None:
+        sections.append(f"## Decision module's assessment\n{decision.strip()}")
+    sections += [
+        f"## Current MPC parameters\n{format_params(current, 'current_mpc_params')}",
+        f"## MPC parameters you may change\n{P.markdown_table()}",
+        f"## MPC formulation\n{formulation_text()}",
+        "## Answer format\n"
+        "Think about the command and the car's state, then answer in exactly this format:\n"
+        + _blocks("your reasoning", f"{PARAMS_NAME} = {{'name': value, ...}}")
+        + "\nList only the parameters you change, by the names in the table above; the others keep their "
+        "current values. Values outside a parameter's range are clipped to it.",
+    ]
+    return "\n\n".join(sections)
+
+
+def adherence_rules() -> str:
+    """The rule behind each verdict: a behaviour's error over the state history and its tolerance."""
+    lines = []
+    for b in behaviors.BEHAVIORS.values():
+        lines.append(
+            f"- {b.name} ({b.description}): the root mean square of {b.residual} over the samples "
+            f"is at most {b.tolerance:g} {b.unit}"
+        )
+    return (
+        "A car adheres to a command when, over the samples shown, it meets the rule of the behaviour the "
+        "command asks for (V is the commanded speed):\n" + "\n".join(lines)
+    )
+
+
+def decision_prompt(command: str, history: np.ndarray, seconds: float) -> str:
+    """The decision module's prompt: command, state history, the adherence rules and the answer format."""
+    return "\n\n".join(
+        [
+            _DECISION_ROLE,
+            f"## Human command\n{command}",
+            f"## Robot state history\n{history_table(history, seconds)}",
+            f"## Rules\n{adherence_rules()}",
+            "## Answer format\nThink about which behaviour the command asks for and whether the car meets "
+            "its rule, then answer in exactly this format:\n"
+            + _blocks("your reasoning", f"{VERDICT}: True or False"),
+        ]
+    )
+
+
+def explain_decision(behavior: str, error: float, target_speed: float | None = None) -> str:
+    """A short, true reasoning for a decision verdict (for supervised targets): the rule and the error."""
+    b = behaviors.check_behavior(behavior)
+    residual = b.residual.replace("V", f"{target_speed:g}") if behavior == "refvel" else b.residual
+    adhering = error <= b.tolerance
+    return (
+        f"The command asks the car to {b.description}"
+        + (f" ({target_speed:g} m/s)" if behavior == "refvel" else "")
+        + f". The root mean square of {residual} over the samples is {error:.3f} {b.unit}, "
+        + ("within" if adhering else "above")
+        + f" the tolerance of {b.tolerance:g} {b.unit}, so the car "
+        + ("adheres to the command." if adhering else "does not adhere to the command.")
+    )
