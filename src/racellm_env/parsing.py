@@ -35,7 +35,7 @@ SHOWN = 40
 _START = re.compile(rf"{PARAMS_NAME}\s*[=:]\s*\{{", re.IGNORECASE)
 _TOKEN = re.compile(
     r"""(?P<skip>(?:\s+|\#[^\n]*)+)
-      | (?P<string>'(?:[^'\\\n]|\\.)*'|"(?:[^"\\\n]|\\.)*")
+      | (?P<string>'[^'\\\n]*+(?:\\.[^'\\\n]*+)*+'|"[^"\\\n]*+(?:\\.[^"\\\n]*+)*+")
       | (?P<number>[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)
       | (?P<name>[A-Za-z_][A-Za-z0-9_]*)
       | (?P<punct>[{}\[\](),:])
@@ -133,11 +133,15 @@ class _Budget(Exception):
 class _Reader:
     """A recursive-descent reader of one dict over a token stream, sharing one token budget."""
 
-    def __init__(self, text: str, budget: list[int]):
-        self.text, self.budget, self.pos = text, budget, 0
+    def __init__(self, text: str, budget: list[int], pos: int):
+        self.text, self.budget, self.pos = text, budget, pos
+        self.next: tuple[int, str, str] | None = None
+        """The token at ``pos`` once peeked: (pos, kind, text)."""
 
     def peek(self) -> tuple[str, str]:
         """The next token's (kind, text) without consuming it; ``("end", "")`` at the end of the text."""
+        if self.next is not None and self.next[0] == self.pos:
+            return self.next[1], self.next[2]
         while True:
             if self.pos >= len(self.text):
                 return "end", ""
@@ -146,6 +150,7 @@ class _Reader:
             if kind != "skip":
                 if kind == "other" and match.group() in "'\"":
                     raise _Malformed(f"unterminated string at character {self.pos}")
+                self.next = (self.pos, kind, match.group())
                 return kind, match.group()
             self.pos = match.end()
 
@@ -260,17 +265,16 @@ def parse_params(text: str) -> ParsedParams:
     reasons = []
     for number, match in enumerate(_START.finditer(text)):
         if number == MAX_CANDIDATES:
-            reasons.append(f"gave up after {MAX_CANDIDATES} '{PARAMS_NAME} = {{' occurrences")
+            reasons.insert(0, f"gave up after {MAX_CANDIDATES} '{PARAMS_NAME} = {{' occurrences")
             break
-        reader = _Reader(text, budget)
-        reader.pos = match.end()
+        reader = _Reader(text, budget, match.end())
         try:
             items = reader.container("{", 0)
         except _Malformed as error:
             reasons.append(f"the dict at character {match.start()} is malformed: {error}")
             continue
         except _Budget:
-            reasons.append(f"gave up: the answer's dicts are longer than {MAX_TOKENS} tokens")
+            reasons.insert(0, f"gave up: the answer's dicts are longer than {MAX_TOKENS} tokens")
             break
         if items:
             return ParsedParams(_entries(items), None)

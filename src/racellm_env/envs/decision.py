@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import math
+import copy
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -120,7 +120,7 @@ class RaceLLMDecisionEnv(gym.Env):
         self._info = {
             "command": command.text,
             "behavior": command.behavior,
-            "target_speed": math.nan if command.target_speed is None else command.target_speed,
+            "target_speed": command.target_speed,
             "track": track,
             "sim_seed": sim_seed,
             "style": style,
@@ -130,7 +130,7 @@ class RaceLLMDecisionEnv(gym.Env):
             "label": bool(error <= tolerance),
             "ended_early": drive.ended is not None,
         }
-        return self._observation(), dict(self._info)
+        return self._observation(), copy.deepcopy(self._info)
 
     def _style_params(self, rng: np.random.Generator, command: behaviors.Command) -> tuple[str, dict[str, float]]:
         weights = np.asarray(self.config.style_weights, dtype=float)
@@ -166,7 +166,7 @@ class RaceLLMDecisionEnv(gym.Env):
             format_reason=format_reason,
             verdict_reason=verdict_reason,
         )
-        return self._observation(), float(reward), True, False, dict(self._info)
+        return self._observation(), float(reward), True, False, copy.deepcopy(self._info)
 
     def _observation(self) -> dict[str, Any]:
         prompt = prompts.decision_prompt(self._command.text, self._history, self.config.history_seconds)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -84,7 +83,7 @@ class RaceLLMEnv(gym.Env):
     answer has no parameter dict. Never truncated.
 
     **Info**: at reset the command, behaviour, target speed, track, simulator seed and start parameters;
-    at each step also ``error``, ``default_error``, ``improvement`` (NaN when not driven), ``reward_terms``,
+    at each step also ``error``, ``default_error``, ``improvement`` (``None`` when not driven), ``reward_terms``,
     ``parsed_params``, ``applied_params`` (the full set now in force), ``clipped``, ``parse_reason``,
     ``format_reason``, ``validity_issues``, ``events`` and ``driven``.
 
@@ -122,7 +121,7 @@ class RaceLLMEnv(gym.Env):
         info = {
             "command": self._command.text,
             "behavior": self._command.behavior,
-            "target_speed": math.nan if self._command.target_speed is None else self._command.target_speed,
+            "target_speed": self._command.target_speed,
             "track": track,
             "sim_seed": self._sim_seed,
             "turn": 0,
@@ -140,7 +139,7 @@ class RaceLLMEnv(gym.Env):
         parsed = parsing.parse_params(action)
         validity = parsing.check_params(parsed)
         terms = {"format": float(format_reason is None), "extraction": float(parsed.found), "validity": validity.score}
-        error = default_error = math.nan
+        error = default_error = None
         if parsed.found:
             seconds = self._task.tested_seconds
             expected = max(round(seconds / DT), 1)
@@ -161,11 +160,11 @@ class RaceLLMEnv(gym.Env):
         info = {
             "command": self._command.text,
             "behavior": self._command.behavior,
-            "target_speed": math.nan if self._command.target_speed is None else self._command.target_speed,
+            "target_speed": self._command.target_speed,
             "turn": self._turn,
             "error": error,
             "default_error": default_error,
-            "improvement": behaviors.improvement(error, default_error) if parsed.found else math.nan,
+            "improvement": behaviors.improvement(error, default_error) if parsed.found else None,
             "reward_terms": terms,
             "parsed_params": parsed.values,
             "applied_params": dict(self._params),

@@ -65,6 +65,6 @@ class NumericParams(gym.Wrapper):
 
     def _numeric(self, observation: dict[str, Any], params: dict[str, float]) -> np.ndarray:
         one_hot = [float(name == self._behavior) for name in behaviors.BEHAVIORS]
-        speed = 0.0 if np.isnan(self._speed) else self._speed
+        speed = 0.0 if self._speed is None else self._speed
         parts = [one_hot, [speed], to_action(params), observation["history"].ravel()]
         return np.concatenate(parts).astype(np.float32)
