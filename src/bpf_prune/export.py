@@ -6,9 +6,9 @@ architecture (``llama`` or ``qwen2``). llama.cpp builds those with layer 0's siz
 whose layers differ is written as ``deci``: llama.cpp's Llama variant that reads head counts and MLP widths per
 layer (from arrays), made for NVIDIA's Nemotron-NAS models. llama.cpp's ``qwen2`` also assumes
 ``heads * head_dim == hidden``, so a Qwen2 model with pruned heads is written as ``llama`` (or ``deci``): both
-have optional Q/K/V biases and compute what Qwen2 computes. The tensor-name mapping, the Q/K rope permutation of the ``llama`` and ``deci`` architectures, the
-byte-level BPE tokenizer and the chat template are written here, with the ``gguf`` package's ``GGUFWriter``;
-llama.cpp's conversion script is not needed.
+have optional Q/K/V biases and compute what Qwen2 computes. The tensor-name mapping, the Q/K rope permutation
+of the ``llama`` and ``deci`` architectures, the byte-level BPE tokenizer and the chat template are written
+here, with the ``gguf`` package's ``GGUFWriter``; llama.cpp's conversion script is not needed.
 
 The alignment pass (the paper's compilation pass) zero-pads every MLP to a multiple of 256 channels, the block
 length of llama.cpp's k-quants: a tensor whose row length is not a multiple of it falls back to another quant
@@ -39,9 +39,12 @@ _INTERLEAVED_ROPE = {"llama", PER_LAYER_ARCH}
 KQUANT_BLOCK = gguf.QK_K
 """Row length (input dimension) that llama.cpp's k-quants (Q4_K, Q5_K, Q6_K, ...) need a multiple of."""
 
+LEGACY_BLOCK = gguf.GGML_QUANT_SIZES[gguf.GGMLQuantizationType.Q8_0][0]
+"""Row length (32) that the fallback types (Q5_0, Q5_1, Q8_0, IQ4_NL) need a multiple of."""
+
 KQUANT_FALLBACK = {"Q2_K": "IQ4_NL", "Q3_K": "IQ4_NL", "Q4_K": "Q5_0", "Q5_K": "Q5_1", "Q6_K": "Q8_0"}
 """What llama.cpp's quantizer stores instead of a k-quant when the row length is not a multiple of 256
-(F16 when the row length is not a multiple of 32 either)."""
+(F16 when it is not a multiple of 32 either)."""
 
 DTYPES = {"f16": (np.float16, gguf.LlamaFileType.MOSTLY_F16), "f32": (np.float32, gguf.LlamaFileType.ALL_F32)}
 """Weight types an export can write (norms and biases are always F32), with their GGUF file type."""
@@ -116,7 +119,7 @@ class ExportReport:
         if kquant not in KQUANT_FALLBACK:
             raise ValueError(f"unknown k-quant {kquant!r}; expected one of {sorted(KQUANT_FALLBACK)}")
         return {
-            name: KQUANT_FALLBACK[kquant] if row % 32 == 0 else "F16"
+            name: KQUANT_FALLBACK[kquant] if row % LEGACY_BLOCK == 0 else "F16"
             for name, row in self.kquant_fallbacks.items()
         }
 
@@ -130,12 +133,16 @@ class ExportReport:
             f"  MLP widths {widths}; (heads, KV heads) {heads}; head_dim {self.head_dim}",
             f"  alignment padded {len(self.padded)} layers",
         ]
-        if self.kquant_fallbacks:
-            fallbacks = self.fallback_types()
-            lines.append(f"  {len(fallbacks)} tensors have no k-quant (row length % 256 != 0), e.g. Q5_K ->:")
-            lines += [f"    {name} (row {self.kquant_fallbacks[name]}) -> {kind}" for name, kind in fallbacks.items()]
-        else:
+        if not self.kquant_fallbacks:
             lines.append("  every matrix takes k-quants")
+        groups: dict[tuple[str, int, str], int] = {}
+        for name, kind in self.fallback_types().items():
+            key = (re.sub(r"^blk\.\d+\.", "", name), self.kquant_fallbacks[name], kind)
+            groups[key] = groups.get(key, 0) + 1
+        lines += [
+            f"  no k-quant for {count} x {tensor} (row length {row} % 256 != 0): Q5_K -> {kind}"
+            for (tensor, row, kind), count in sorted(groups.items())
+        ]
         return "\n".join(lines)
 
 

@@ -26,7 +26,8 @@ class ExportResult:
             q = self.quantized
             lines.append(f"{q.path}: {q.qtype}, stored types {q.type_counts()}")
             if q.fallbacks:
-                lines.append(f"  {len(q.fallbacks)} matrices fell back from k-quants: {q.fallbacks}")
+                kinds = sorted(set(q.fallbacks.values()))
+                lines.append(f"  {len(q.fallbacks)} matrices fell back from k-quants (to {', '.join(kinds)})")
         return "\n".join(lines)
 
 
