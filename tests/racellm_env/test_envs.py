@@ -1,0 +1,211 @@
+"""RaceLLM-v0: registration, Gymnasium's checker, rewards against the simulator, bad actions, seeding, vectors."""
+
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.error import ResetNeeded
+from gymnasium.utils.env_checker import check_env
+
+import racellm_env
+from racellm_env import behaviors, sim
+from racellm_env import params as P
+from racellm_env.envs import RaceLLMEnv
+from racellm_env.prompts import format_answer
+
+FAST = {"track": "training_ring", "duration": 1.5, "warmup": 1.0}
+REVERSE = {"behavior": "reverse"}
+GOOD = format_answer(behaviors.reference_params("reverse"), "Negative speed bounds make the car reverse.")
+
+
+def make(**overrides):
+    return gym.make("RaceLLM-v0", **{**FAST, **overrides})
+
+
+def test_registered_ids_work_after_import_and_with_the_module_prefix_without_it():
+    assert isinstance(gym.make("RaceLLM-v0").unwrapped, RaceLLMEnv)
+    code = "import gymnasium; e = gymnasium.make('racellm_env:RaceLLM-v0'); print(type(e.unwrapped).__name__)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "RaceLLMEnv"
+    racellm_env.register_envs()  # idempotent
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space")
+def test_gymnasium_env_checker_passes():
+    check_env(make(render_mode="rgb_array").unwrapped)
+
+
+def test_one_step_reward_is_the_simulators_improvement_plus_the_text_terms():
+    env = make()
+    obs, info = env.reset(seed=3, options=REVERSE)
+    assert env.observation_space.contains(obs)
+    obs, reward, terminated, truncated, info = env.step(GOOD)
+    assert env.observation_space.contains(obs) and terminated and not truncated
+    task = sim.Task("reverse", track="training_ring", duration=1.5, warmup=1.0)
+    run = sim.simulate(behaviors.reference_params("reverse"), task, info_seed(env))
+    assert info["error"] == run.error and info["default_error"] == run.default_error
+    terms = info["reward_terms"]
+    assert terms == {"format": 1.0, "extraction": 1.0, "validity": 1.0, "driving": run.improvement}
+    assert reward == pytest.approx(3.0 + run.improvement) and run.improvement > 0.2
+    assert info["applied_params"] == {**P.DEFAULTS, **behaviors.reference_params("reverse")}
+    assert "current_mpc_params = {" in obs["prompt"] and "'v_max': -1.0" in obs["prompt"]
+
+
+def info_seed(env):
+    return env.unwrapped._sim_seed
+
+
+@pytest.mark.parametrize(
+    "answer, reason_key, reason",
+    [
+        ("", "parse_reason", "no 'new_mpc_params"),
+        ("\x00\u2603" * 1000, "parse_reason", "no 'new_mpc_params"),
+        ("new_mpc_params = {'qv': __import__('os')}", "validity_issues", "never evaluated"),
+        ("new_mpc_params = {" + "[" * 10_000, "parse_reason", "deeper than"),
+        ("x" * 10_000_000, "parse_reason", "no 'new_mpc_params"),
+    ],
+    ids=["empty", "unicode", "expression", "nested", "10MB"],
+)
+def test_bad_answers_are_legal_score_low_and_say_why(answer, reason_key, reason):
+    env = make()
+    env.reset(seed=0)
+    _, reward, terminated, _, info = env.step(answer)
+    assert reason in str(info[reason_key])
+    assert info["reward_terms"]["format"] == 0.0 and info["reward_terms"]["validity"] == 0.0
+    if not info["driven"]:
+        assert reward == -4.0 and terminated and info["error"] is None
+    else:
+        assert reward < 1.5
+
+
+def test_out_of_bounds_values_are_clipped_applied_and_penalised():
+    env = make()
+    env.reset(seed=1, options=REVERSE)
+    _, _, _, _, info = env.step(format_answer({"v_min": -5.0, "v_max": -1.0}, "reverse"))
+    assert info["applied_params"]["v_min"] == -2.0 and info["clipped"] == {"v_min": [-5.0, -2.0, 4.0]}
+    assert info["reward_terms"]["validity"] == 0.5
+    assert any("v_min = -5.0 is outside [-2, 4]" in issue for issue in info["validity_issues"])
+    assert info["reward_terms"]["driving"] > 0
+
+
+def test_weights_scale_the_terms():
+    env = make(driving_weight=2.0, format_weight=0.0, extraction_weight=0.5, validity_weight=0.25)
+    env.reset(seed=3, options=REVERSE)
+    _, reward, _, _, info = env.step(GOOD)
+    assert reward == pytest.approx(2.0 * info["reward_terms"]["driving"] + 0.5 + 0.25)
+
+
+def test_seeding_is_exact_and_seeds_differ():
+    env = make()
+    a = env.reset(seed=11)
+    b = env.reset(seed=11)
+    c = env.reset(seed=12)
+    assert a[0]["prompt"] == b[0]["prompt"] and np.array_equal(a[0]["history"], b[0]["history"]) and a[1] == b[1]
+    assert a[0]["prompt"] != c[0]["prompt"]
+    answer = format_answer({"qn": 5.0}, "r")
+    env.reset(seed=11)
+    first = env.step(answer)
+    env.reset(seed=11)
+    second = env.step(answer)
+    assert first[1] == second[1] and first[4] == second[4]
+
+
+def test_options_choose_command_track_and_start_parameters():
+    env = make()
+    command = behaviors.commands("eval", "refvel")[0]
+    _, info = env.reset(seed=0, options={"command": command})
+    assert (info["command"], info["target_speed"]) == ("Set the driving speed to 3.5 m/s", 3.5)
+    _, info = env.reset(seed=0, options={"target_speed": 2.5})
+    assert info["behavior"] == "refvel" and info["target_speed"] == 2.5 and "2.5" in info["command"]
+    obs, info = env.reset(seed=0, options={"command": "Go!", "behavior": "smooth", "track": "grand_tour", "params": {"v_max": 3.0}})
+    assert info["track"] == "grand_tour" and info["params"]["v_max"] == 3.0
+    assert "## Human command\nGo!" in obs["prompt"] and "'v_max': 3.0" in obs["prompt"]
+    assert np.abs(obs["history"][-1, 6]) < 5.0
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"speed": 3}, r"unknown reset option\(s\) \['speed'\]"),
+        ({"command": "Drive"}, "needs options\\['behavior'\\] too"),
+        ({"command": "Drive at 2", "behavior": "refvel"}, "target_speed'\\] is required for refvel"),
+        ({"behavior": "fly"}, "unknown behaviour 'fly'"),
+        ({"target_speed": 50}, r"target_speed must be a number in \[0.1, 10\] m/s, got 50"),
+        ({"command": "Fahr schön", "behavior": "smooth"}, "outside the prompt charset"),
+        ({"track": "monza"}, "unknown track 'monza'"),
+        ({"params": {"qv": 1000}}, r"'qv' = 1000.0 is outside its range \[0.0, 100.0\]"),
+    ],
+)
+def test_bad_options_raise_a_clear_error(options, message):
+    with pytest.raises(ValueError, match=message):
+        make().reset(seed=0, options=options)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"tracks": "x"}, r"unknown RaceLLMConfig field\(s\) \['tracks'\]"),
+        ({"split": "test"}, "unknown command split 'test'"),
+        ({"behaviors": ()}, "at least one behaviour"),
+        ({"max_turns": 0}, r"max_turns must be an integer in \[1, 1000\]"),
+        ({"duration": -1.0}, r"duration must be a number of seconds in \(0, 600\]"),
+        ({"format_weight": float("nan")}, "format_weight must be a finite number"),
+        ({"solver": "osqp"}, "unknown solver 'osqp'"),
+    ],
+)
+def test_bad_configuration_is_named(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        RaceLLMEnv(**{**FAST, **overrides})
+
+
+def test_actions_must_be_text_and_steps_need_a_reset():
+    env = RaceLLMEnv(**FAST)
+    with pytest.raises(ResetNeeded):
+        env.step(GOOD)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="actions are text"):
+        env.step(b"bytes")
+    env.step(GOOD)
+    with pytest.raises(ResetNeeded):
+        env.step(GOOD)
+
+
+def test_several_turns_continue_the_drive_and_compare_each_with_the_default_from_the_same_state():
+    env = RaceLLMEnv(**FAST, max_turns=2)
+    env.reset(seed=4, options=REVERSE)
+    obs, _, terminated, _, first = env.step(format_answer({"v_min": -1.0}, "start reversing"))
+    assert not terminated and first["turn"] == 1 and "'v_min': -1.0" in obs["prompt"]
+    twin = env._drive.copy()
+    switch = twin.samples
+    twin.drive(P.DEFAULTS, 1.5)
+    default = twin.trajectory(env._task, P.DEFAULTS, switch, 30).error
+    _, _, terminated, _, second = env.step(format_answer({"v_max": -1.0}, "now reverse"))
+    assert terminated and second["turn"] == 2 and second["default_error"] == default
+    assert second["applied_params"]["v_min"] == -1.0 and second["applied_params"]["v_max"] == -1.0
+
+
+def test_an_answer_without_parameters_ends_a_multi_turn_episode():
+    env = RaceLLMEnv(**FAST, max_turns=3)
+    env.reset(seed=0)
+    assert env.step("I am not sure.")[2]
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_vector_envs_match_single_envs(mode):
+    answers = (GOOD, "nonsense")
+    # Gymnasium 1.4's shared memory reads Text observations only once (its issue #1164): async needs it off.
+    kwargs = {"vector_kwargs": {"shared_memory": False}} if mode == "async" else {}
+    envs = gym.make_vec("RaceLLM-v0", num_envs=2, vectorization_mode=mode, **kwargs, **FAST)
+    try:
+        obs, _ = envs.reset(seed=[5, 6], options=REVERSE)
+        _, rewards, terminated, _, info = envs.step(answers)
+    finally:
+        envs.close()
+    for i, seed in enumerate((5, 6)):
+        env = make()
+        single, _ = env.reset(seed=seed, options=REVERSE)
+        assert obs["prompt"][i] == single["prompt"]
+        assert rewards[i] == env.step(answers[i])[1]
+    assert list(terminated) == [True, True] and list(info["driven"]) == [True, False]

@@ -1,0 +1,81 @@
+"""Prompts come from the single sources (parameter table, formulation, history columns, behaviour rules)."""
+
+import numpy as np
+import pytest
+
+from racellm_env import params as P
+from racellm_env.behaviors import BEHAVIORS
+from racellm_env.envs.history import COLUMNS
+from racellm_env.parsing import check_format, parse_params, parse_verdict
+from racellm_env.prompts import (
+    CHARSET,
+    decision_prompt,
+    explain_decision,
+    format_answer,
+    format_params,
+    format_verdict,
+    formulation_text,
+    history_table,
+    mpc_prompt,
+)
+
+HISTORY = np.arange(4 * len(COLUMNS), dtype=float).reshape(4, len(COLUMNS)) / 7 - 2
+
+
+def test_mpc_prompt_holds_command_history_parameter_table_formulation_and_answer_format():
+    current = {"qv": 3.25, "v_max": 4.0}
+    prompt = mpc_prompt("Drive smoothly", HISTORY, 2.0, current)
+    assert "## Human command\nDrive smoothly" in prompt
+    assert P.markdown_table() in prompt
+    for p in P.PARAMETERS:
+        assert f"| {p.name} | {p.default:g} | [{p.low:g}, {p.high:g}] | {p.unit} | {p.meaning} |" in prompt
+    assert formulation_text() in prompt and "qn n^2 + qalpha alpha^2" in prompt
+    assert format_params(P.validate(current), "current_mpc_params") in prompt
+    assert "last 2 s in 4 samples" in prompt
+    for column in COLUMNS:
+        assert f"{column.name} [{column.unit}]" in prompt and column.meaning in prompt
+    assert f"| {HISTORY[0, 0]:.2f} | {HISTORY[0, 1]:.2f} | {HISTORY[0, 2]:.3f} |" in prompt
+    assert "<reasoning>" in prompt and "new_mpc_params = {'name': value, ...}" in prompt
+    assert set(prompt) <= CHARSET
+    assert "``" not in prompt and ":data:" not in prompt
+
+
+def test_the_format_example_in_the_prompt_is_not_mistaken_for_an_answer():
+    assert not parse_params(mpc_prompt("Drive smoothly", HISTORY, 2.0)).found
+
+
+def test_decision_module_output_is_passed_on():
+    verdict = format_verdict(False, "too fast")
+    assert f"## Decision module's assessment\n{verdict}" in mpc_prompt("Go slower", HISTORY, 1.0, decision=verdict)
+
+
+def test_decision_prompt_states_every_behaviour_rule_with_its_tolerance():
+    prompt = decision_prompt("Reverse the vehicle", HISTORY, 2.0)
+    for b in BEHAVIORS.values():
+        assert f"root mean square of {b.residual} over the samples is at most {b.tolerance:g} {b.unit}" in prompt
+    assert "Adhering to Human: True or False" in prompt
+    assert set(prompt) <= CHARSET
+
+
+def test_answers_written_by_the_templates_are_read_back():
+    params = {"v_max": 3.5, "qv": 0.1 + 0.2, "track_safety_margin": 1e-7}
+    answer = format_answer(params, "  pin the speed  ")
+    assert answer.startswith("<reasoning>\npin the speed\n</reasoning>\n<answer>\nnew_mpc_params = {'qv': ")
+    assert parse_params(answer).values == params and check_format(answer) is None
+    assert list(parse_params(answer).values) == ["qv", "v_max", "track_safety_margin"]
+    for verdict in (True, False):
+        text = format_verdict(verdict, "r")
+        assert text.endswith(f"<answer>\nAdhering to Human: {verdict}\n</answer>")
+        assert parse_verdict(text) == (verdict, None) and check_format(text) is None
+
+
+@pytest.mark.parametrize("error, adheres", [(0.1, True), (0.3, True), (0.31, False)])
+def test_explanations_agree_with_the_tolerance(error, adheres):
+    text = explain_decision("refvel", error, 3.5)
+    assert "v - 3.5" in text and f"{error:.3f} m/s" in text
+    assert text.endswith("adheres to the command.") if adheres else text.endswith("does not adhere to the command.")
+
+
+def test_history_of_the_wrong_shape_is_refused():
+    with pytest.raises(ValueError, match=r"shape \(samples, 9\), got \(4, 3\)"):
+        history_table(np.zeros((4, 3)), 1.0)
