@@ -1,0 +1,143 @@
+"""``bpf-train``: train, evaluate, plot, export and benchmark embodied LLM controllers pruned with BPF.
+
+    bpf-train run --preset cpu-quick --recipe bpf-sft-rl --target 0.3   # the whole pipeline
+    bpf-train sft ... / bpf-train rl ...                                # stop after SFT / after RL
+    bpf-train eval runs/<name> [--decision-run runs/<decision>]         # AvgImprove (and the cascade)
+    bpf-train plot runs/* --out pareto.png                              # Pareto figure + reward curves
+    bpf-train export runs/<name> --quant Q5_K_M                         # GGUF for llama.cpp
+    bpf-train bench a.gguf b.gguf                                       # prefill/decode tok/s, memory
+
+Every flag of run/sft/rl is a field of :class:`bpf_train.config.RunConfig` (and a YAML key of --config).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from bpf_train.config import RunConfig, add_arguments, add_dataclass_arguments, resolve
+
+
+def _training_parser(sub, name: str, help_text: str) -> None:
+    parser = sub.add_parser(name, help=help_text, description=help_text)
+    parser.add_argument("--config", dest="config_file", metavar="YAML", help="YAML file of RunConfig keys.")
+    add_arguments(parser)
+
+
+def _parser() -> argparse.ArgumentParser:
+    from bpf_train.deploy.config import BenchConfig, ExportConfig
+
+    parser = argparse.ArgumentParser(
+        prog="bpf-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    _training_parser(sub, "run", "Data, SFT, RL with the recipe's pruning events, evaluation.")
+    _training_parser(sub, "sft", "Run (or resume) the SFT stage only.")
+    _training_parser(sub, "rl", "Run (or resume) SFT if needed, then the RL stage(s); no evaluation.")
+    evaluate = sub.add_parser("eval", help="Evaluate a run's final model and update its results.json.")
+    evaluate.add_argument("run_dir", type=Path)
+    evaluate.add_argument(
+        "--decision-run", type=Path, help="A decision run whose model feeds the MPC run (the cascade)."
+    )
+    plot = sub.add_parser(
+        "plot", help="Pareto figure of runs (parameters vs AvgImprove) and their reward curves."
+    )
+    plot.add_argument("run_dirs", type=Path, nargs="+")
+    plot.add_argument("--out", type=Path, default=Path("pareto.png"))
+    export = sub.add_parser("export", help="Export a run's final model (or any model) to GGUF.")
+    export.add_argument("source", help="A run folder, or a model spec (embedded:..., HF folder, hub id).")
+    add_dataclass_arguments(export, ExportConfig, skip=("model",))
+    bench = sub.add_parser(
+        "bench", help="llama.cpp benchmark of GGUF files: size, memory, prefill and decode tok/s."
+    )
+    bench.add_argument("models", nargs="+", help="GGUF files; the first is the baseline of the ratios.")
+    add_dataclass_arguments(bench, BenchConfig, skip=("models",))
+    return parser
+
+
+def final_model(run_dir: Path) -> Path:
+    """The model a run ended with (the last finished stage's ``final/``)."""
+    from bpf_train.stages import FINAL
+
+    for stage in ("recovery", "rl", "sft"):
+        if (run_dir / stage / FINAL).is_dir():
+            return run_dir / stage / FINAL
+    raise FileNotFoundError(
+        f"{run_dir} has no finished stage (no */{FINAL}/ folder): train it with bpf-train run"
+    )
+
+
+def _evaluate(run_dir: Path, decision_run: Path | None) -> None:
+    from transformers import AutoTokenizer
+
+    from bpf_train.evaluate import evaluate_decision, evaluate_mpc
+    from bpf_train.progress import console
+    from bpf_train.stages import load_model
+
+    config = RunConfig.load(run_dir / "config.yaml")
+    path = final_model(run_dir)
+    model, tokenizer = load_model(path, config), AutoTokenizer.from_pretrained(path)
+    if config.module == "decision":
+        result = evaluate_decision(model, tokenizer, config)
+        key = "eval"
+    else:
+        decision = load_model(final_model(decision_run), config) if decision_run else None
+        result = evaluate_mpc(model, tokenizer, config, decision_model=decision)
+        key = "eval_cascade" if decision_run else "eval"
+    results_path = run_dir / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    results[key] = result
+    results_path.write_text(json.dumps(results, indent=1, default=str))
+    shown = {k: v for k, v in result.items() if not isinstance(v, list)}
+    console.print_json(json.dumps(shown, default=str))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = vars(_parser().parse_args(argv))
+    command = args.pop("command")
+    try:
+        if command in ("run", "sft", "rl"):
+            from bpf_train.run import run
+
+            config_file, preset = args.pop("config_file", None), args.pop("preset", None)
+            config = resolve(preset, config_file, args)
+            run(
+                config,
+                until={"run": "eval", "sft": "sft", "rl": "recovery" if config.recipe == "ptp+r" else "rl"}[
+                    command
+                ],
+            )
+        elif command == "eval":
+            _evaluate(args["run_dir"], args["decision_run"])
+        elif command == "plot":
+            from bpf_train.plots import pareto, reward_curve
+
+            results = [d / "results.json" for d in args["run_dirs"] if (d / "results.json").is_file()]
+            if not results:
+                raise FileNotFoundError("none of the given folders has a results.json (evaluate them first)")
+            for folder in args["run_dirs"]:
+                reward_curve(folder)
+            print(pareto(results, args["out"]))
+        elif command == "export":
+            from bpf_train.deploy.commands import export_model
+            from bpf_train.deploy.config import ExportConfig
+
+            source = Path(args.pop("source"))
+            model = str(final_model(source)) if (source / "config.yaml").is_file() else str(source)
+            print(export_model(ExportConfig(model=model, **args)).summary())
+        elif command == "bench":
+            from bpf_train.deploy.bench import format_bench_table
+            from bpf_train.deploy.commands import bench
+            from bpf_train.deploy.config import BenchConfig
+
+            print(format_bench_table(bench(BenchConfig(**args))))
+    except (ValueError, FileNotFoundError, TypeError) as error:
+        print(f"bpf-train {command}: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

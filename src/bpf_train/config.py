@@ -1,0 +1,335 @@
+"""Run configuration: one dataclass whose fields are the CLI flags, the YAML keys and the Python arguments.
+
+A run's settings come, each later one overriding, from the field defaults (the paper's setup), a preset
+(:data:`PRESETS`), a YAML file and command-line flags. The pruning settings are
+:class:`bpf_prune.PruneConfig`'s own fields, nested as ``RunConfig.prune`` in Python and prefixed with
+``prune_`` as flags and YAML keys (``--prune-importance magnitude``, ``prune_importance: magnitude``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from bpf_prune import PruneConfig
+from bpf_train.models import EMBEDDED
+
+MODULES = ("mpc", "decision")
+RECIPES = ("dense", "ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl")
+"""The paper's arms: no pruning, prune after RL, prune after RL then recover with RL, prune once during SFT,
+prune iteratively during RL, prune half during SFT and the rest during RL."""
+CONFIG_VERSION = 1
+"""Version of the run-folder layout; a folder written by another version is refused."""
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu-quick": {
+        "sft_steps": 16,
+        "sft_batch_size": 4,
+        "sft_learning_rate": 1e-4,
+        "sft_examples": 256,
+        "teacher_budget": 8,
+        "rl_steps": 12,
+        "rl_prompts_per_step": 2,
+        "num_generations": 4,
+        "max_completion_length": 96,
+        "rl_learning_rate": 1e-5,
+        "reward_duration": 6.0,
+        "calibration_samples": 4,
+        "save_steps": 4,
+        "eval_episodes": 1,
+        "eval_decision_cases": 16,
+    },
+}
+"""Named bundles of settings. ``paper`` is the seed paper's setup (SFT 200 steps, RL 900, its pruning
+steps); ``cpu-quick`` runs end to end on a 2-core CPU with the embedded model, with the same event
+structure scaled down."""
+
+
+def _help(text: str, choices: tuple | None = None) -> dict:
+    return {"help": text, "choices": choices} if choices else {"help": text}
+
+
+@dataclass
+class RunConfig:
+    """Everything a ``bpf-train`` run needs; see each field's help."""
+
+    model: str = field(
+        default=EMBEDDED,
+        metadata=_help("Model: 'embedded:smollm2-135m-instruct', a local HF folder or a hub id."),
+    )
+    module: str = field(default="mpc", metadata=_help("Which LLM module to train.", MODULES))
+    recipe: str = field(default="bpf-sft-rl", metadata=_help("Pruning schedule (the paper's arms).", RECIPES))
+    target: float = field(
+        default=0.3,
+        metadata=_help("Final pruning ratio: fraction of the prunable parameters removed, in [0, 1)."),
+    )
+    preset: str | None = field(
+        default=None,
+        metadata=_help("Preset whose settings the run starts from (then YAML, then flags).", tuple(PRESETS)),
+    )
+    seed: int = field(default=0, metadata=_help("Seed of data, sampling and training."))
+    run_dir: str | None = field(
+        default=None, metadata=_help("Run folder; default runs/<module>-<recipe>-<target>-s<seed>.")
+    )
+    overwrite: bool = field(
+        default=False, metadata=_help("Replace a finished run in run_dir instead of refusing.")
+    )
+    dtype: str = field(
+        default="float32", metadata=_help("Weights' dtype.", ("float32", "bfloat16", "float16"))
+    )
+
+    sft_steps: int = field(default=200, metadata=_help("SFT optimizer steps."))
+    sft_batch_size: int = field(default=8, metadata=_help("SFT examples per step."))
+    sft_learning_rate: float = field(
+        default=2e-5, metadata=_help("SFT peak learning rate (cosine schedule).")
+    )
+    teacher_budget: int = field(
+        default=40,
+        metadata=_help("Simulator trials of the teacher search per behaviour and target (cached)."),
+    )
+    sft_examples: int = field(
+        default=4000, metadata=_help("SFT examples generated (training commands only).")
+    )
+    max_length: int = field(default=4096, metadata=_help("Longest tokenized SFT example (prompt + answer)."))
+    micro_batch_size: int = field(
+        default=4,
+        metadata=_help("Sequences per forward/backward pass (gradient accumulation makes up the batch)."),
+    )
+
+    rl_steps: int = field(default=900, metadata=_help("GRPO optimizer steps."))
+    rl_prompts_per_step: int = field(default=2, metadata=_help("Distinct prompts per GRPO step."))
+    num_generations: int | None = field(
+        default=None, metadata=_help("GRPO group size; default 4 (mpc) or 8 (decision), as in the paper.")
+    )
+    max_completion_length: int | None = field(
+        default=None, metadata=_help("Longest completion in tokens; default 750 (mpc) or 250 (decision).")
+    )
+    temperature: float = field(default=1.0, metadata=_help("Sampling temperature of GRPO generations."))
+    rl_learning_rate: float = field(
+        default=5e-6, metadata=_help("GRPO peak learning rate (cosine schedule).")
+    )
+    beta: float = field(default=0.0, metadata=_help("KL coefficient of GRPO (0: no reference model)."))
+    max_grad_norm: float = field(default=0.1, metadata=_help("Gradient clipping of both stages."))
+    recovery_steps: int | None = field(
+        default=None, metadata=_help("ptp+r: RL steps after pruning; default a third of rl_steps.")
+    )
+    reward_workers: int = field(
+        default=2, metadata=_help("Processes that run the closed-loop simulations of the rewards.")
+    )
+    reward_duration: float | None = field(
+        default=None, metadata=_help("Seconds driven per reward simulation; default: the env's.")
+    )
+    train_track: str = field(
+        default="training_ring", metadata=_help("Track of the training episodes (built-in name or CSV).")
+    )
+
+    prune: PruneConfig = field(
+        default_factory=PruneConfig, metadata=_help("Pruning settings (flags --prune-*).")
+    )
+    calibration_samples: int = field(
+        default=8, metadata=_help("Calibration sequences for SFT-stage importance scores.")
+    )
+    rl_prune_events: int = field(default=3, metadata=_help("Pruning events during RL (BPF-RL, BPF-SFT/RL)."))
+    sft_share: float = field(default=0.5, metadata=_help("BPF-SFT/RL: part of the target pruned during SFT."))
+
+    lora: bool = field(
+        default=False, metadata=_help("Train LoRA adapters instead of all weights (pruning slices them too).")
+    )
+    lora_r: int = field(default=16, metadata=_help("LoRA rank."))
+    lora_alpha: int = field(default=32, metadata=_help("LoRA scaling numerator."))
+
+    eval_track: str = field(default="grand_tour", metadata=_help("Track of the evaluation episodes."))
+    eval_episodes: int = field(default=2, metadata=_help("Episodes (seeds) per evaluation command."))
+    eval_decision_cases: int = field(default=80, metadata=_help("Decision cases in the decision evaluation."))
+    save_steps: int = field(default=50, metadata=_help("Checkpoint every this many steps (resumable)."))
+
+    def __post_init__(self):
+        if isinstance(self.prune, dict):
+            self.prune = PruneConfig(**self.prune)
+        for f in dataclasses.fields(self):
+            choices = f.metadata.get("choices")
+            value = getattr(self, f.name)
+            if choices and value is not None and value not in choices:
+                raise ValueError(
+                    f"{f.name}={value!r} is not allowed; choose one of {', '.join(map(str, choices))}"
+                )
+        if not (isinstance(self.target, int | float) and 0 <= self.target < 1):
+            raise ValueError(
+                f"target={self.target!r} must be in [0, 1) (a fraction of the prunable parameters)"
+            )
+        if self.recipe == "dense" and self.target:
+            self.target = 0.0
+        if self.recipe != "dense" and self.target == 0:
+            raise ValueError(f"recipe {self.recipe!r} prunes: give a target in (0, 1), or use recipe 'dense'")
+        positive = ("teacher_budget", "sft_steps", "sft_batch_size", "sft_examples", "rl_steps", "rl_prompts_per_step", "reward_workers",
+                    "calibration_samples", "rl_prune_events", "eval_episodes", "save_steps", "max_length",
+                    "micro_batch_size")  # fmt: skip
+        for name in positive:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r} must be a positive integer")
+        for name in ("sft_learning_rate", "rl_learning_rate", "max_grad_norm", "temperature"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}={value!r} must be a positive number")
+        if not 0 < self.sft_share < 1:
+            raise ValueError(f"sft_share={self.sft_share!r} must be in (0, 1)")
+        group = self.group_size
+        if group < 2:
+            raise ValueError(
+                f"num_generations={group} must be at least 2 (GRPO compares completions in a group)"
+            )
+
+    @property
+    def group_size(self) -> int:
+        """GRPO completions per prompt."""
+        return self.num_generations or (4 if self.module == "mpc" else 8)
+
+    @property
+    def completion_tokens(self) -> int:
+        """Longest completion, tokens."""
+        return self.max_completion_length or (750 if self.module == "mpc" else 250)
+
+    @property
+    def recovery(self) -> int:
+        """RL steps of the ptp+r recovery run."""
+        return self.recovery_steps or max(1, self.rl_steps // 3)
+
+    @property
+    def folder(self) -> Path:
+        """The run folder."""
+        if self.run_dir:
+            return Path(self.run_dir)
+        return Path("runs") / f"{self.module}-{self.recipe}-{self.target:g}-s{self.seed}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Flat mapping (pruning fields prefixed), as written to ``config.yaml``."""
+        flat = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "prune"}
+        flat.update({f"prune_{f.name}": getattr(self.prune, f.name) for f in dataclasses.fields(PruneConfig)})
+        return flat
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "configuration") -> RunConfig:
+        """Build from a flat mapping; an unknown key is an error naming it and the closest valid keys."""
+        valid = _flat_fields()
+        unknown = [key for key in values if key not in valid]
+        if unknown:
+            key = unknown[0]
+            near = difflib.get_close_matches(key, list(valid), n=3)
+            hint = f"; did you mean {', '.join(near)}?" if near else f"; valid keys: {', '.join(valid)}"
+            raise ValueError(f"{source}: unknown key {key!r}{hint}")
+        prune = {k[len("prune_") :]: v for k, v in values.items() if k.startswith("prune_")}
+        own = {k: v for k, v in values.items() if not k.startswith("prune_")}
+        return cls(**own, prune=PruneConfig(**prune))
+
+    def save(self, path: Path) -> None:
+        path.write_text(yaml.safe_dump({"version": CONFIG_VERSION, **self.to_dict()}, sort_keys=False))
+
+    @classmethod
+    def load(cls, path: Path) -> RunConfig:
+        """A config from YAML (a run's ``config.yaml`` or a user file)."""
+        values = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(values, dict):
+            raise ValueError(f"{path}: a config file is a mapping of keys to values")
+        version = values.pop("version", CONFIG_VERSION)
+        if version != CONFIG_VERSION:
+            raise ValueError(
+                f"{path} was written by config version {version}; this bpf-train reads version {CONFIG_VERSION}"
+            )
+        return cls.from_dict(values, source=str(path))
+
+
+def _flat_fields() -> dict[str, dataclasses.Field]:
+    own = {f.name: f for f in dataclasses.fields(RunConfig) if f.name != "prune"}
+    own.update({f"prune_{f.name}": f for f in dataclasses.fields(PruneConfig)})
+    return own
+
+
+def resolve(
+    preset: str | None = None, yaml_path: str | None = None, overrides: dict[str, Any] | None = None
+) -> RunConfig:
+    """Defaults, then ``preset``, then the YAML file, then ``overrides`` (e.g. CLI flags)."""
+    values: dict[str, Any] = {}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        values.update(PRESETS[preset], preset=preset)
+    if yaml_path is not None:
+        loaded = yaml.safe_load(Path(yaml_path).read_text()) or {}
+        if not isinstance(loaded, dict):
+            raise ValueError(f"{yaml_path}: a config file is a mapping of keys to values")
+        loaded.pop("version", None)
+        RunConfig.from_dict({**values, **loaded}, source=str(yaml_path))  # validate keys early
+        values.update(loaded)
+    values.update(overrides or {})
+    return RunConfig.from_dict(values, source="command line" if overrides else "configuration")
+
+
+def add_dataclass_arguments(
+    parser: argparse.ArgumentParser, cls, prefix: str = "", skip: tuple[str, ...] = ()
+) -> None:
+    """One flag per field of dataclass ``cls`` (``--<prefix><name>``, dashes for underscores), help from the
+    field's metadata. Flags default to 'not given', so what a preset or YAML file set is kept."""
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        name = prefix + f.name
+        kind = _base_type(f.type)
+        kwargs: dict[str, Any] = {
+            "dest": name,
+            "default": argparse.SUPPRESS,
+            "help": f.metadata.get("help", ""),
+        }
+        if kind is bool:
+            parser.add_argument(
+                "--" + name.replace("_", "-"), action=argparse.BooleanOptionalAction, **kwargs
+            )
+            continue
+        if f.metadata.get("choices"):
+            kwargs["choices"] = f.metadata["choices"]
+        if f.name == "layers":
+            kwargs["type"] = _layers
+        elif kind is list:
+            kwargs.update(nargs="+", type=str)
+        else:
+            kwargs["type"] = kind
+        parser.add_argument("--" + name.replace("_", "-"), **kwargs)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of :class:`RunConfig`, with the pruning fields as ``--prune-*``."""
+    add_dataclass_arguments(parser, RunConfig, skip=("prune",))
+    add_dataclass_arguments(parser, PruneConfig, prefix="prune_")
+
+
+def _layers(text: str):
+    if text in ("auto", "all"):
+        return text
+    try:
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"layers: 'auto', 'all' or comma-separated indices, got {text!r}"
+        ) from None
+
+
+def _base_type(annotation) -> type:
+    """The concrete type of a field annotation (``int | None`` -> int)."""
+    hints = {"str": str, "int": int, "float": float, "bool": bool}
+    if isinstance(annotation, str):
+        head = annotation.split("|")[0].strip()
+        return hints.get(head, list if head.startswith("list") else str)
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return next(a for a in typing.get_args(annotation) if a is not type(None))
+    return annotation

@@ -1,0 +1,225 @@
+"""Training data from the simulator itself: teacher parameters, SFT pairs and RL prompts.
+
+- :func:`teacher_params`: for each behaviour (and each training target speed) a search over the 11 MPC
+  parameters in the closed-loop simulator, started from :func:`racellm_env.behaviors.reference_params`;
+  results are cached on disk per simulator version.
+- :func:`sft_examples`: prompt/completion pairs. MPC prompts are RaceLLM-v0 observations for training
+  commands; completions are :func:`racellm_env.prompts.format_answer` of the teacher's parameters with a
+  short reasoning built from the parameter table. Decision prompts are RaceLLMDecision-v0 observations,
+  completions :func:`racellm_env.prompts.format_verdict` of the rule-based label.
+- :func:`rl_prompts`: GRPO prompts with the env seed and options that rebuild each observation exactly,
+  so a reward can drive the very situation the model saw.
+
+Only the ``train`` command split is used here; the evaluation phrasings never reach any training set.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+
+import racellm_env  # noqa: F401  (registers the envs)
+from bpf_train.models import cache_dir
+from racellm_env import behaviors, prompts, sim
+from racellm_env import params as P
+
+Progress = Callable[[Iterable, int, str], Iterable] | None
+"""An optional wrapper that shows progress over an iterable: ``progress(items, total, description)``."""
+
+TEACHER_SEEDS = (0, 1, 2)
+"""Simulator seeds a teacher candidate is scored on (mean error)."""
+PARSIMONY = 0.02
+"""Each changed parameter costs this fraction of a candidate's error, so teachers change few parameters
+and SFT answers stay short."""
+
+
+@dataclass(frozen=True)
+class Teacher:
+    """The best parameter changes found for one behaviour and target, with their error."""
+
+    params: dict[str, float]
+    error: float
+    default_error: float
+
+
+def simulator_fingerprint() -> str:
+    """A hash of the simulator's code and track data: cached teacher results are valid for one version."""
+    digest = hashlib.sha256()
+    root = resources.files("racellm_env")
+    for path in sorted(Path(str(root)).rglob("*")):
+        if path.suffix in (".py", ".csv") and "envs" not in path.parts:
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def _error(
+    params: dict[str, float], behavior: str, target: float | None, track: str, duration: float
+) -> float:
+    task = sim.Task(behavior, target, track, duration)
+    return float(
+        np.mean([sim.simulate(params, task, seed, with_default=False).error for seed in TEACHER_SEEDS])
+    )
+
+
+def _rounded(params: dict[str, float]) -> dict[str, float]:
+    """Values at 2 significant digits inside their bounds, and only those that differ from the default."""
+    out = {}
+    for name, value in params.items():
+        spec = P.BY_NAME[name]
+        short = float(f"{value:.2g}") if value else 0.0
+        short = min(max(short, spec.low), spec.high)
+        if abs(short - spec.default) > 0.01 * (spec.high - spec.low):
+            out[name] = short
+    return out
+
+
+def search_teacher(
+    behavior: str, target: float | None, track: str, budget: int, duration: float = 8.0, seed: int = 0
+) -> Teacher:
+    """(1+1) evolution strategy over the parameters in normalised coordinates, from the reference.
+
+    Each trial perturbs one to three parameters of the best set so far (step size adapted by the 1/5th
+    rule) and keeps the change if the mean error over :data:`TEACHER_SEEDS`, plus :data:`PARSIMONY` per
+    changed parameter, drops.
+    """
+    rng = np.random.default_rng(seed)
+
+    def cost(params: dict[str, float]) -> tuple[float, float]:
+        error = _error(params, behavior, target, track, duration)
+        return error * (1 + PARSIMONY * len(params)), error
+
+    best = _rounded({**behaviors.reference_params(behavior, target)})
+    best_cost, best_error = cost(best)
+    step = 0.15
+    for _ in range(budget):
+        candidate = dict(P.validate(best))
+        names = rng.choice(len(P.NAMES), size=int(rng.integers(1, 4)), replace=False)
+        for i in names:
+            spec = P.PARAMETERS[i]
+            unit = (candidate[spec.name] - spec.low) / (spec.high - spec.low)
+            unit = float(np.clip(unit + step * rng.standard_normal(), 0.0, 1.0))
+            candidate[spec.name] = spec.low + unit * (spec.high - spec.low)
+        candidate = _rounded(candidate)
+        candidate_cost, error = cost(candidate)
+        if candidate_cost < best_cost:
+            best, best_cost, best_error, step = candidate, candidate_cost, error, min(step * 1.5, 0.5)
+        else:
+            step = max(step * 0.85, 0.02)
+    return Teacher(best, best_error, _error({}, behavior, target, track, duration))
+
+
+def teacher_params(
+    track: str, budget: int = 40, progress: Progress = None
+) -> dict[tuple[str, float | None], Teacher]:
+    """Teachers for every training command's (behaviour, target speed) on ``track``, cached on disk."""
+    keys = sorted({(c.behavior, c.target_speed) for c in behaviors.commands("train")}, key=str)
+    path = cache_dir() / "teacher" / f"{Path(track).stem}-{simulator_fingerprint()}-b{budget}.json"
+    cached = json.loads(path.read_text()) if path.is_file() else {}
+    found = {}
+    todo = keys if progress is None else progress(keys, len(keys), "teacher search")
+    for behavior, target in todo:
+        key = f"{behavior}|{target}"
+        if key not in cached:
+            teacher = search_teacher(behavior, target, track, budget)
+            cached[key] = {
+                "params": teacher.params,
+                "error": teacher.error,
+                "default_error": teacher.default_error,
+            }
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(cached, indent=1))
+        entry = cached[key]
+        found[(behavior, target)] = Teacher(entry["params"], entry["error"], entry["default_error"])
+    return found
+
+
+def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
+    """The teacher's short reasoning: what the command asks for, and what each change does."""
+    behavior = behaviors.BEHAVIORS[command.behavior]
+    goal = f"The driver wants the car to {behavior.description}"
+    if command.behavior == "refvel":
+        goal += f" of {command.target_speed:g} m/s"
+    changes = [
+        f"{name} {P.BY_NAME[name].default:g} -> {value:g} ({P.BY_NAME[name].meaning})"
+        for name, value in params.items()
+    ]
+    return (
+        f"{goal}. I change: " + "; ".join(changes) + "."
+        if changes
+        else f"{goal}. The defaults already do it."
+    )
+
+
+def _rows(
+    env_id: str, count: int, seed: int, progress: Progress = None, **env_config
+) -> list[tuple[dict, dict]]:
+    env = gymnasium.make(env_id, split="train", **env_config)
+    rows = []
+    indices = range(count) if progress is None else progress(range(count), count, f"{env_id} episodes")
+    for i in indices:
+        observation, info = env.reset(seed=seed * 1_000_003 + i)
+        rows.append((observation, info))
+    env.close()
+    return rows
+
+
+def sft_examples(
+    module: str, count: int, track: str, seed: int = 0, teacher_budget: int = 40, progress: Progress = None
+) -> list[dict]:
+    """``count`` conversational prompt/completion pairs for SFT of ``module`` ('mpc' or 'decision')."""
+    examples = []
+    if module == "mpc":
+        teachers = teacher_params(track, teacher_budget, progress)
+        for observation, info in _rows("RaceLLM-v0", count, seed, progress, track=track):
+            command = behaviors.Command(info["command"], info["behavior"], info["target_speed"])
+            params = teachers[(command.behavior, command.target_speed)].params
+            examples.append(
+                _pair(observation["prompt"], prompts.format_answer(params, reasoning(command, params)))
+            )
+    elif module == "decision":
+        for observation, info in _rows("RaceLLMDecision-v0", count, seed, progress, track=track):
+            why = prompts.explain_decision(info["behavior"], info["history_error"], info["target_speed"])
+            examples.append(_pair(observation["prompt"], prompts.format_verdict(info["label"], why)))
+    else:
+        raise ValueError(f"unknown module {module!r}; choose 'mpc' or 'decision'")
+    return examples
+
+
+def _pair(prompt: str, completion: str) -> dict:
+    return {
+        "prompt": [{"role": "user", "content": prompt}],
+        "completion": [{"role": "assistant", "content": completion}],
+    }
+
+
+def rl_prompts(module: str, count: int, track: str, seed: int = 1, progress: Progress = None) -> list[dict]:
+    """GRPO rows: the conversational prompt plus ``env_seed`` and ``env_options`` that rebuild it."""
+    env_id = "RaceLLM-v0" if module == "mpc" else "RaceLLMDecision-v0"
+    rows = []
+    for i, (observation, info) in enumerate(_rows(env_id, count, seed, progress, track=track)):
+        speed = info["target_speed"]
+        rows.append(
+            {
+                "prompt": [{"role": "user", "content": observation["prompt"]}],
+                "env_seed": seed * 1_000_003 + i,
+                "command": info["command"],
+                "behavior": info["behavior"],
+                "target_speed": math.nan if speed is None else float(speed),
+            }
+        )
+    return rows
+
+
+def env_options(row: dict) -> dict:
+    """The reset options of a row made by :func:`rl_prompts` (or of its reward keyword arguments)."""
+    speed = row["target_speed"]
+    command = behaviors.Command(row["command"], row["behavior"], None if math.isnan(speed) else float(speed))
+    return {"command": command}

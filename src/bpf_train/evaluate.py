@@ -1,0 +1,177 @@
+"""Control adaptability, decision accuracy and the cascade, as in the paper.
+
+- MPC module: every evaluation command (five per behaviour, unseen in training) on the evaluation
+  track, ``eval_episodes`` seeds each; the model's greedy answer is parsed and driven. Per behaviour the
+  mean error and mean relative improvement over the default parameters; ``avg_improve`` is their mean
+  in percent (the paper's AvgImprove). Also the parse success rate and generated tokens per answer.
+- Decision module: accuracy of the verdicts on ``eval_decision_cases`` decision-env cases of the
+  evaluation commands, format rate, tokens per answer.
+- Cascade: the decision module's answer is put into the MPC module's prompt (the paper's
+  ``y_M = f(c, h_t, y_D, z_M)``) before the MPC module answers; AvgImprove and tokens per stage.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+
+import gymnasium
+import numpy as np
+import torch
+
+import racellm_env  # noqa: F401  (registers the envs)
+from bpf_train.config import RunConfig
+from racellm_env import behaviors, prompts
+
+EVAL_SEED = 10_000
+"""First env seed of the evaluation episodes (training prompts use other seeds)."""
+
+
+@torch.no_grad()
+def generate(
+    model, tokenizer, prompts_: list[str], max_new_tokens: int, batch_size: int = 4
+) -> list[tuple[str, int]]:
+    """Greedy answers to user prompts (chat template applied), with their generated token counts."""
+    model.eval()
+    tokenizer.padding_side = "left"
+    device = next(model.parameters()).device
+    out = []
+    for start in range(0, len(prompts_), batch_size):
+        chunk = prompts_[start : start + batch_size]
+        texts = [
+            tokenizer.apply_chat_template(
+                [{"role": "user", "content": p}], tokenize=False, add_generation_prompt=True
+            )
+            for p in chunk
+        ]
+        batch = tokenizer(texts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
+        generated = model.generate(
+            **batch,
+            max_new_tokens=max_new_tokens,
+            do_sample=False,
+            pad_token_id=tokenizer.pad_token_id,
+            temperature=None,
+            top_p=None,
+            top_k=None,
+        )[:, batch["input_ids"].shape[1] :]
+        for row in generated:
+            ids = _until_eos(row, tokenizer.eos_token_id)
+            out.append((tokenizer.decode(ids, skip_special_tokens=True), len(ids)))
+    return out
+
+
+def _until_eos(row: torch.Tensor, eos: int) -> torch.Tensor:
+    """The generated tokens up to and including the first end-of-sequence token (padding follows it)."""
+    stops = (row == eos).nonzero()
+    return row[: int(stops[0]) + 1] if len(stops) else row
+
+
+def _mpc_episodes(config: RunConfig) -> list[tuple[int, behaviors.Command]]:
+    return [
+        (EVAL_SEED + e, command)
+        for command in behaviors.commands("eval")
+        for e in range(config.eval_episodes)
+    ]
+
+
+def _drive(config: RunConfig, episodes, answers: list[str]) -> list[dict]:
+    env = gymnasium.make("RaceLLM-v0", track=config.eval_track, split="eval")
+    rows = []
+    for (seed, command), answer in zip(episodes, answers, strict=True):
+        env.reset(seed=seed, options={"command": command})
+        _, reward, _, _, info = env.step(answer)
+        rows.append(
+            {
+                "seed": seed,
+                "command": command.text,
+                "behavior": command.behavior,
+                "target_speed": command.target_speed,
+                "answer": answer,
+                "parsed": info["driven"],
+                "error": info["error"],
+                "default_error": info["default_error"],
+                "improvement": info["improvement"],
+                "reward": reward,
+                "parse_reason": info["parse_reason"],
+            }
+        )
+    env.close()
+    return rows
+
+
+def _summary(rows: list[dict], tokens: list[int]) -> dict:
+    by_behavior: dict[str, list[dict]] = defaultdict(list)
+    for row in rows:
+        by_behavior[row["behavior"]].append(row)
+    per_behavior = {}
+    for name, group in by_behavior.items():
+        # An answer that could not be parsed drives nothing: it scores the env's floor improvement (-4).
+        gains = [r["improvement"] if r["parsed"] else -4.0 for r in group]
+        errors = [r["error"] for r in group if r["parsed"]]
+        per_behavior[name] = {
+            "improvement": float(np.mean(gains)),
+            "error": float(np.mean(errors)) if errors else math.nan,
+            "default_error": float(np.mean([r["default_error"] for r in group if r["parsed"]] or [math.nan])),
+            "error_name": behaviors.BEHAVIORS[name].error_name,
+        }
+    return {
+        "avg_improve": behaviors.avg_improve({name: v["improvement"] for name, v in per_behavior.items()}),
+        "per_behavior": per_behavior,
+        "parse_rate": float(np.mean([r["parsed"] for r in rows])),
+        "tokens_per_answer": float(np.mean(tokens)),
+    }
+
+
+def evaluate_mpc(model, tokenizer, config: RunConfig, decision_model=None) -> dict:
+    """AvgImprove of the MPC module on the evaluation commands (through the decision module if given)."""
+    env = gymnasium.make("RaceLLM-v0", track=config.eval_track, split="eval")
+    episodes = _mpc_episodes(config)
+    observations = []
+    for seed, command in episodes:
+        observation, info = env.reset(seed=seed, options={"command": command})
+        observations.append((observation, info))
+    env.close()
+    started = time.perf_counter()
+    stages = {}
+    if decision_model is None:
+        mpc_prompts = [o["prompt"] for o, _ in observations]
+    else:
+        seconds = env.unwrapped.config.history_seconds
+        decision_prompts = [
+            prompts.decision_prompt(i["command"], o["history"], seconds) for o, i in observations
+        ]
+        decisions = generate(decision_model, tokenizer, decision_prompts, config.completion_tokens)
+        stages["decision_tokens"] = float(np.mean([n for _, n in decisions]))
+        mpc_prompts = [
+            prompts.mpc_prompt(i["command"], o["history"], seconds, i["params"], decision=text)
+            for (o, i), (text, _) in zip(observations, decisions, strict=True)
+        ]
+    answers = generate(model, tokenizer, mpc_prompts, config.completion_tokens)
+    generation_seconds = time.perf_counter() - started
+    rows = _drive(config, episodes, [text for text, _ in answers])
+    summary = _summary(rows, [n for _, n in answers])
+    return {**summary, **stages, "generation_seconds": generation_seconds, "episodes": rows}
+
+
+def evaluate_decision(model, tokenizer, config: RunConfig) -> dict:
+    """Verdict accuracy of the decision module on decision-env cases of the evaluation commands."""
+    env = gymnasium.make("RaceLLMDecision-v0", track=config.eval_track, split="eval")
+    cases = []
+    for i in range(config.eval_decision_cases):
+        observation, info = env.reset(seed=EVAL_SEED + i)
+        cases.append((observation["prompt"], info))
+    answers = generate(model, tokenizer, [p for p, _ in cases], config.completion_tokens)
+    rows = []
+    for (_, info), (text, tokens) in zip(cases, answers, strict=True):
+        env.reset(seed=EVAL_SEED + len(rows))
+        _, _, _, _, result = env.step(text)
+        rows.append({"command": info["command"], "label": info["label"], "verdict": result["verdict"], "correct": result["correct"],
+                     "format_ok": result["format_reason"] is None, "tokens": tokens, "answer": text})  # fmt: skip
+    env.close()
+    return {
+        "accuracy": float(np.mean([r["correct"] for r in rows])),
+        "format_rate": float(np.mean([r["format_ok"] for r in rows])),
+        "tokens_per_answer": float(np.mean([r["tokens"] for r in rows])),
+        "cases": rows,
+    }

@@ -1,0 +1,86 @@
+"""The run's pictures: RL reward curves with the pruning events marked, and the paper's Pareto figure."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+RECIPE_STYLE = {
+    "dense": ("black", "s"),
+    "ptp": ("tab:orange", "o"),
+    "ptp+r": ("tab:red", "o"),
+    "sft-stage": ("tab:green", "^"),
+    "bpf-rl": ("tab:purple", "D"),
+    "bpf-sft-rl": ("tab:blue", "D"),
+}
+"""Colour and marker of each recipe (the paper's colours where it has them)."""
+
+
+def _save(figure: Figure, path: Path) -> Path:
+    FigureCanvasAgg(figure)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    return path
+
+
+def reward_curve(folder: Path) -> Path | None:
+    """``reward_curve.png`` of a run: mean reward per GRPO step (RL then recovery), pruning events marked."""
+    folder = Path(folder)
+    points, events, offset = [], [], 0
+    for stage in ("rl", "recovery"):
+        log_path = folder / stage / "log.json"
+        if not log_path.is_file():
+            continue
+        log = json.loads(log_path.read_text())
+        steps = [entry["step"] for entry in log if "reward" in entry]
+        points += [(offset + entry["step"], entry["reward"]) for entry in log if "reward" in entry]
+        events += [(offset + entry["step"], entry["prune/ratio"]) for entry in log if "prune/ratio" in entry]
+        offset += max(steps, default=0)
+    if not points:
+        return None
+    figure = Figure(figsize=(6.4, 3.6))
+    axes = figure.add_subplot()
+    axes.plot(*zip(*points, strict=True), color="tab:blue", label="mean reward")
+    for step, ratio in events:
+        axes.axvline(step, color="tab:red", linestyle="--", linewidth=1)
+        axes.annotate(
+            f"{ratio:.0%}", (step, axes.get_ylim()[1]), color="tab:red", fontsize=8, ha="left", va="top"
+        )
+    axes.set_xlabel("GRPO step")
+    axes.set_ylabel("reward")
+    axes.set_title(folder.name)
+    return _save(figure, folder / "reward_curve.png")
+
+
+def pareto(results_files: Iterable[Path], out: Path, title: str = "Control adaptability vs size") -> Path:
+    """Parameters vs AvgImprove (MPC) or accuracy (decision) of runs, one marker style per recipe."""
+    figure = Figure(figsize=(6.4, 4.4))
+    axes = figure.add_subplot()
+    seen = set()
+    for path in results_files:
+        results = json.loads(Path(path).read_text())
+        colour, marker = RECIPE_STYLE.get(results["recipe"], ("grey", "x"))
+        evaluation = results["eval"]
+        score = evaluation["avg_improve"] if "avg_improve" in evaluation else 100 * evaluation["accuracy"]
+        label = results["recipe"] if results["recipe"] not in seen else None
+        seen.add(results["recipe"])
+        axes.scatter(results["params"] / 1e6, score, color=colour, marker=marker, label=label, s=40)
+        axes.annotate(
+            f"{results['target']:.0%}",
+            (results["params"] / 1e6, score),
+            fontsize=7,
+            xytext=(3, 3),
+            textcoords="offset points",
+        )
+    axes.set_xlabel("parameters (M)")
+    axes.set_ylabel("AvgImprove (%)")
+    axes.set_title(title)
+    axes.legend(fontsize=8)
+    axes.grid(alpha=0.3)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return _save(figure, out)

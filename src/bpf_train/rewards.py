@@ -1,0 +1,155 @@
+"""GRPO rewards from the Gymnasium envs, computed in worker processes.
+
+Each reward term of the env (RaceLLM-v0: driving, format, extraction, validity; RaceLLMDecision-v0:
+correctness, format) is one TRL reward function, so TRL logs every term; the env is stepped once per
+completion and the terms are shared between the functions. A completion is scored by resetting the env
+with the seed and options of its prompt's row (the same observation the model saw) and stepping it with
+the completion's text. All completions of one prompt go to one worker, so the default-parameter run
+they are compared with is simulated once.
+
+:meth:`EnvRewards.rollout_loss` turns the last scored batch into the loss that RL-stage pruning events
+score importance with: the reward-weighted negative log-likelihood of those completions.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+from collections import defaultdict
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+
+import gymnasium
+import torch
+
+from bpf_train.data import env_options
+
+ENV_IDS = {"mpc": "RaceLLM-v0", "decision": "RaceLLMDecision-v0"}
+TERMS = {"mpc": ("driving", "format", "extraction", "validity"), "decision": ("correctness", "format")}
+
+_worker_env = None
+
+
+def _start_worker(env_id: str, env_config: dict) -> None:
+    global _worker_env
+    import racellm_env  # noqa: F401  (registers the envs in the worker)
+
+    _worker_env = gymnasium.make(env_id, **env_config)
+
+
+def _score_group(jobs: list[tuple[int, dict, str]]) -> list[dict]:
+    """Reset and step the worker's env once per (seed, options, completion)."""
+    results = []
+    for seed, options, text in jobs:
+        _worker_env.reset(seed=seed, options=options)
+        _, reward, _, _, info = _worker_env.step(text)
+        results.append(
+            {
+                "reward": float(reward),
+                "terms": dict(info["reward_terms"]),
+                "error": info.get("error", math.nan),
+                "default_error": info.get("default_error", math.nan),
+                "correct": info.get("correct"),
+            }
+        )
+    return results
+
+
+def completion_text(completion) -> str:
+    """The text of a TRL completion (a string, or a conversational list of messages)."""
+    if isinstance(completion, str):
+        return completion
+    return "".join(message.get("content", "") for message in completion)
+
+
+class EnvRewards:
+    """TRL reward functions of one module, backed by a pool of env worker processes.
+
+    ``functions`` are the reward functions (one per term, named ``<term>``); ``last`` holds the last
+    scored batch (prompts, completions, rewards and per-completion env results).
+    """
+
+    def __init__(self, module: str, workers: int = 2, **env_config):
+        if module not in ENV_IDS:
+            raise ValueError(f"unknown module {module!r}; choose one of {', '.join(ENV_IDS)}")
+        self.module, self.terms = module, TERMS[module]
+        context = multiprocessing.get_context("spawn")
+        self.pool = ProcessPoolExecutor(
+            workers, mp_context=context, initializer=_start_worker, initargs=(ENV_IDS[module], env_config)
+        )
+        self.last: dict | None = None
+        self._key = None
+        self.functions = [self._term_function(term) for term in self.terms]
+
+    def _term_function(self, term: str) -> Callable:
+        def reward(prompts, completions, **kwargs):
+            return [entry["terms"][term] for entry in self.score(prompts, completions, **kwargs)]
+
+        reward.__name__ = term
+        return reward
+
+    def score(self, prompts, completions, env_seed, command, behavior, target_speed, **_) -> list[dict]:
+        """Env results of every completion (computed once per batch, whatever term is asked first)."""
+        texts = [completion_text(c) for c in completions]
+        key = (tuple(texts), tuple(env_seed))
+        if key != self._key:
+            groups: dict[int, list[int]] = defaultdict(list)
+            for i, seed in enumerate(env_seed):
+                groups[int(seed)].append(i)
+            jobs = {
+                seed: [
+                    (
+                        seed,
+                        env_options(
+                            {"command": command[i], "behavior": behavior[i], "target_speed": target_speed[i]}
+                        ),
+                        texts[i],
+                    )
+                    for i in members
+                ]
+                for seed, members in groups.items()
+            }
+            futures = {seed: self.pool.submit(_score_group, batch) for seed, batch in jobs.items()}
+            results: list[dict] = [{}] * len(texts)
+            for seed, members in groups.items():
+                for i, result in zip(members, futures[seed].result(), strict=True):
+                    results[i] = result
+            self._key = key
+            self.last = {"prompts": list(prompts), "completions": texts, "results": results}
+        return self.last["results"]
+
+    def rollout_loss(self, tokenizer) -> Callable[[torch.nn.Module], torch.Tensor]:
+        """Importance loss of RL-stage pruning events: reward-weighted NLL of the last batch's completions.
+
+        Weights are the rewards shifted to be positive and normalised (so a batch whose rewards are all
+        equal still scores by the plain likelihood of its rollouts); the NLL is per completion token.
+        """
+
+        def loss_fn(model: torch.nn.Module) -> torch.Tensor:
+            if self.last is None:
+                raise RuntimeError(
+                    "no batch has been scored yet: RL pruning events need one generation first"
+                )
+            rewards = torch.tensor([r["reward"] for r in self.last["results"]], dtype=torch.float32)
+            weights = rewards - rewards.min() + 1e-3
+            weights = weights / weights.sum()
+            total = 0.0
+            device = next(model.parameters()).device
+            for prompt, text, weight in zip(
+                self.last["prompts"], self.last["completions"], weights, strict=True
+            ):
+                context = tokenizer.apply_chat_template(prompt, tokenize=False, add_generation_prompt=True)
+                prompt_ids = tokenizer(context, add_special_tokens=False)["input_ids"]
+                answer_ids = tokenizer(text, add_special_tokens=False)["input_ids"] or [
+                    tokenizer.eos_token_id
+                ]
+                ids = torch.tensor([prompt_ids + answer_ids], device=device)
+                logits = model(input_ids=ids).logits[0, len(prompt_ids) - 1 : -1]
+                nll = torch.nn.functional.cross_entropy(logits.float(), ids[0, len(prompt_ids) :])
+                total = total + weight.to(device) * nll
+            return total
+
+        return loss_fn
+
+    def close(self) -> None:
+        self.pool.shutdown(cancel_futures=True)

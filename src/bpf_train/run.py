@@ -1,0 +1,166 @@
+"""A whole run: data, SFT, GRPO (with the recipe's pruning events), recovery, evaluation, results.
+
+The run folder holds everything, so an interrupted run resumes where it stopped::
+
+    runs/<name>/config.yaml          the configuration (a different one in the same folder is refused)
+    runs/<name>/sft/                 SFT checkpoints, log.json, final/ (the model after SFT)
+    runs/<name>/rl/                  GRPO checkpoints, log.json, final/
+    runs/<name>/recovery/            ptp+r only
+    runs/<name>/results.json         evaluation, sizes, pruning reports, timings, versions
+    runs/<name>/reward_curve.png     RL reward with the pruning events marked
+
+A finished stage (its ``final/`` exists) is skipped; a stage with checkpoints resumes from the newest.
+Nothing finished is overwritten unless ``config.overwrite`` is set.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from bpf_prune import count_parameters
+from bpf_train import data, recipes
+from bpf_train.config import CONFIG_VERSION, RunConfig
+from bpf_train.evaluate import evaluate_decision, evaluate_mpc
+from bpf_train.models import load_model_and_tokenizer
+from bpf_train.progress import RichProgress, console, summary_table, track
+from bpf_train.stages import FINAL, load_model, run_rl, run_sft
+
+RESULTS = "results.json"
+STAGE_ORDER = ("sft", "rl", "recovery", "eval")
+
+
+def prepare_folder(config: RunConfig) -> Path:
+    """Create or check the run folder: refuse another config's or version's folder, and finished results."""
+    folder = config.folder
+    saved = folder / "config.yaml"
+    if saved.is_file():
+        previous = RunConfig.load(saved)  # raises on another version
+        finished = (folder / RESULTS).is_file()
+        same = {k: v for k, v in previous.to_dict().items() if k != "overwrite"} == {
+            k: v for k, v in config.to_dict().items() if k != "overwrite"
+        }
+        if config.overwrite:
+            shutil.rmtree(folder)
+        elif not same:
+            changed = sorted(
+                k for k, v in config.to_dict().items() if previous.to_dict().get(k) != v and k != "overwrite"
+            )
+            raise ValueError(
+                f"{folder} holds a run with another configuration (differs in {', '.join(changed)}); "
+                "choose another --run-dir, or pass --overwrite to replace it"
+            )
+        elif finished:
+            raise ValueError(f"{folder} holds a finished run ({RESULTS}); pass --overwrite to train it again")
+    elif folder.exists() and any(folder.iterdir()):
+        if not config.overwrite:
+            raise ValueError(f"{folder} exists and is not a bpf-train run folder; choose another --run-dir")
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    config.save(saved)
+    return folder
+
+
+def _versions() -> dict[str, str]:
+    names = ("before-parc-ferme", "torch", "transformers", "trl", "peft", "casadi", "gymnasium")
+    found = {}
+    for name in names:
+        try:
+            found[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            found[name] = "not installed"
+    return found
+
+
+def run(config: RunConfig, until: str = "eval") -> dict | None:
+    """Run (or resume) ``config`` up to and including stage ``until`` ('sft', 'rl', 'recovery', 'eval')."""
+    if until not in STAGE_ORDER:
+        raise ValueError(f"until={until!r}: choose one of {', '.join(STAGE_ORDER)}")
+    folder = prepare_folder(config)
+    schedule = recipes.schedule(config)
+    model, tokenizer = load_model_and_tokenizer(config.model, config.dtype)
+    dense = count_parameters(model)
+    seconds: dict[str, float] = {}
+    logs: dict[str, list] = {}
+    for stage in recipes.stages(config):
+        stage_dir = folder / stage
+        started = time.perf_counter()
+        if (stage_dir / FINAL).is_dir():
+            model = load_model(stage_dir / FINAL, config)
+            logs[stage] = json.loads((stage_dir / "log.json").read_text())
+        else:
+            console.rule(f"[bold]{stage}")
+            model, logs[stage] = _train(stage, model, tokenizer, config, schedule, stage_dir)
+            (stage_dir / "log.json").write_text(json.dumps(logs[stage], indent=1))
+        seconds[stage] = time.perf_counter() - started
+        if stage == until:
+            return None
+    console.rule("[bold]evaluation")
+    started = time.perf_counter()
+    evaluation = (
+        evaluate_mpc(model, tokenizer, config)
+        if config.module == "mpc"
+        else evaluate_decision(model, tokenizer, config)
+    )
+    seconds["eval"] = time.perf_counter() - started
+    results = {
+        "module": config.module,
+        "recipe": config.recipe,
+        "target": config.target,
+        "seed": config.seed,
+        "model": config.model,
+        "params": count_parameters(model),
+        "params_dense": dense,
+        "pruning": [
+            entry for log in logs.values() for entry in log if any(k.startswith("prune/") for k in entry)
+        ],
+        "eval": evaluation,
+        "seconds": seconds,
+        "config": config.to_dict(),
+        "config_version": CONFIG_VERSION,
+        "command": " ".join(sys.argv),
+        "versions": _versions(),
+    }
+    (folder / RESULTS).write_text(json.dumps(results, indent=1, default=str))
+    from bpf_train.plots import reward_curve
+
+    reward_curve(folder)
+    console.print(summary_table(results))
+    return results
+
+
+def _train(stage: str, model, tokenizer, config: RunConfig, schedule, folder: Path):
+    folder.mkdir(parents=True, exist_ok=True)
+    if stage == "sft":
+        examples = data.sft_examples(
+            config.module,
+            config.sft_examples,
+            config.train_track,
+            config.seed,
+            config.teacher_budget,
+            progress=track,
+        )
+        return run_sft(model, tokenizer, config, examples, schedule, folder, RichProgress("SFT"))
+    steps = config.rl_steps if stage == "rl" else config.recovery
+    count = steps * config.rl_prompts_per_step
+    rows = data.rl_prompts(
+        config.module,
+        count,
+        config.train_track,
+        seed=config.seed + (1 if stage == "rl" else 2),
+        progress=track,
+    )
+    return run_rl(
+        model,
+        tokenizer,
+        config,
+        rows,
+        schedule if stage == "rl" else None,
+        folder,
+        steps,
+        RichProgress(stage.upper()),
+    )

@@ -1,0 +1,203 @@
+"""The two training stages, SFT and GRPO, on TRL's trainers, with pruning events as a callback.
+
+Each stage trains in its own folder with checkpoints every ``save_steps``; an interrupted stage resumes
+from its last checkpoint, pruned architecture and optimizer state included (the model is rebuilt from
+the checkpoint's config with :func:`bpf_prune.load_pruned` before TRL restores the optimizer).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import torch
+from datasets import Dataset
+
+from bpf_prune import BPFCallback, Schedule, load_pruned
+from bpf_train.config import RunConfig
+from bpf_train.rewards import EnvRewards
+
+FINAL = "final"
+"""Sub-folder holding a finished stage's model and tokenizer."""
+
+
+def last_checkpoint(folder: Path) -> Path | None:
+    """The newest ``checkpoint-N`` in ``folder``, if any."""
+    checkpoints = sorted(folder.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))
+    return checkpoints[-1] if checkpoints else None
+
+
+def load_model(path: Path, config: RunConfig):
+    """A (possibly pruned) model saved by a stage or a checkpoint."""
+    return load_pruned(path, dtype=getattr(torch, config.dtype)).train()
+
+
+def _common(config: RunConfig, folder: Path, steps: int, learning_rate: float) -> dict:
+    cuda = torch.cuda.is_available()
+    return {
+        "output_dir": str(folder),
+        "max_steps": steps,
+        "learning_rate": learning_rate,
+        "lr_scheduler_type": "cosine",
+        "warmup_steps": max(1, steps // 20),
+        "max_grad_norm": config.max_grad_norm,
+        "logging_steps": 1,
+        "save_steps": config.save_steps,
+        "save_total_limit": 2,
+        "report_to": "none",
+        "seed": config.seed,
+        "use_cpu": not cuda,
+        "bf16": cuda and config.dtype == "bfloat16",
+        "fp16": cuda and config.dtype == "float16",
+        "activation_checkpointing": False,
+        "disable_tqdm": True,
+    }
+
+
+def _prune_callbacks(config: RunConfig, schedule: Schedule | None, stage: str, loss_fn) -> list[BPFCallback]:
+    if schedule is None or not (schedule.for_stage(stage) or (stage == "rl" and schedule.for_stage("post"))):
+        return []
+    options = {**dataclasses.asdict(config.prune), "seed": config.seed}
+    return [BPFCallback(schedule, stage=stage, loss_fn=loss_fn, **options)]
+
+
+def completion_loss(tokenizer, examples: list[dict], max_length: int):
+    """SFT-stage importance loss: the next-token loss on the answers of a few SFT examples."""
+    batch = []
+    for example in examples:
+        context = tokenizer.apply_chat_template(example["prompt"], tokenize=False, add_generation_prompt=True)
+        prompt_ids = tokenizer(context, add_special_tokens=False)["input_ids"]
+        answer_ids = tokenizer(example["completion"][0]["content"], add_special_tokens=False)["input_ids"]
+        ids = (prompt_ids + answer_ids + [tokenizer.eos_token_id])[-max_length:]
+        labels = ([-100] * len(prompt_ids) + answer_ids + [tokenizer.eos_token_id])[-max_length:]
+        batch.append((torch.tensor([ids]), torch.tensor([labels])))
+
+    def loss_fn(model: torch.nn.Module) -> torch.Tensor:
+        device = next(model.parameters()).device
+        total = 0.0
+        for ids, labels in batch:
+            total = total + model(input_ids=ids.to(device), labels=labels.to(device)).loss
+        return total / len(batch)
+
+    return loss_fn
+
+
+def run_sft(
+    model,
+    tokenizer,
+    config: RunConfig,
+    examples: list[dict],
+    schedule: Schedule | None,
+    folder: Path,
+    *extra_callbacks,
+):
+    """SFT for ``config.sft_steps`` steps; returns the trained (and maybe pruned) model and the log."""
+    from trl import SFTConfig, SFTTrainer
+
+    resume = last_checkpoint(folder)
+    if resume is not None:
+        model = load_model(resume, config)
+    calibration = completion_loss(tokenizer, examples[: config.calibration_samples], config.max_length)
+    micro = min(config.micro_batch_size, config.sft_batch_size)
+    args = SFTConfig(
+        per_device_train_batch_size=micro,
+        gradient_accumulation_steps=max(1, config.sft_batch_size // micro),
+        max_length=config.max_length,
+        completion_only_loss=True,
+        **_common(config, folder, config.sft_steps, config.sft_learning_rate),
+    )
+    trainer = SFTTrainer(
+        model=model,
+        args=args,
+        train_dataset=Dataset.from_list(examples),
+        processing_class=tokenizer,
+        callbacks=[*_prune_callbacks(config, schedule, "sft", calibration), *extra_callbacks],
+        peft_config=_lora(config) if resume is None else None,
+    )
+    trainer.train(resume_from_checkpoint=str(resume) if resume else None)
+    return _finish(trainer, tokenizer, folder)
+
+
+def run_rl(
+    model,
+    tokenizer,
+    config: RunConfig,
+    rows: list[dict],
+    schedule: Schedule | None,
+    folder: Path,
+    steps: int,
+    *extra_callbacks,
+):
+    """GRPO for ``steps`` steps against the env's rewards; returns the model and the log."""
+    from trl import GRPOConfig, GRPOTrainer
+
+    resume = last_checkpoint(folder)
+    if resume is not None:
+        model = load_model(resume, config)
+    rewards = EnvRewards(config.module, config.reward_workers, **env_config(config, config.train_track))
+    group = config.group_size
+    generation = config.rl_prompts_per_step * group
+    micro = min(config.micro_batch_size, generation)
+    if generation % micro:
+        raise ValueError(
+            f"micro_batch_size={micro} must divide rl_prompts_per_step * num_generations = {generation}"
+        )
+    args = GRPOConfig(
+        per_device_train_batch_size=micro,
+        gradient_accumulation_steps=generation // micro,
+        num_generations=group,
+        max_completion_length=config.completion_tokens,
+        temperature=config.temperature,
+        beta=config.beta,
+        **_common(config, folder, steps, config.rl_learning_rate),
+    )
+    trainer = GRPOTrainer(
+        model=model,
+        reward_funcs=rewards.functions,
+        args=args,
+        train_dataset=Dataset.from_list(rows),
+        processing_class=tokenizer,
+        callbacks=[
+            *_prune_callbacks(config, schedule, "rl", rewards.rollout_loss(tokenizer)),
+            *extra_callbacks,
+        ],
+        peft_config=_lora(config) if resume is None else None,
+    )
+    try:
+        trainer.train(resume_from_checkpoint=str(resume) if resume else None)
+    finally:
+        rewards.close()
+    return _finish(trainer, tokenizer, folder)
+
+
+def env_config(config: RunConfig, track: str) -> dict:
+    """Keyword arguments of the env for ``config`` on ``track``."""
+    extra = {"duration": config.reward_duration} if config.module == "mpc" and config.reward_duration else {}
+    return {"track": track, **extra}
+
+
+def _lora(config: RunConfig):
+    if not config.lora:
+        return None
+    from peft import LoraConfig
+
+    targets = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+    return LoraConfig(
+        r=config.lora_r, lora_alpha=config.lora_alpha, target_modules=targets, task_type="CAUSAL_LM"
+    )
+
+
+def _finish(trainer, tokenizer, folder: Path):
+    model = trainer.model
+    if hasattr(model, "merge_and_unload"):
+        model = model.merge_and_unload()
+    final = folder / FINAL
+    model.save_pretrained(final)
+    tokenizer.save_pretrained(final)
+    log = [
+        entry
+        for entry in trainer.state.log_history
+        if all(not isinstance(v, float) or math.isfinite(v) for v in entry.values())
+    ]
+    return model, log
