@@ -2,8 +2,8 @@
 
 1. Score + surgery: for each ratio, a fresh model is Taylor-scored on 8 x 128 calibration tokens and pruned
    (default: uniform allocation, 'auto' layers). Reported: wall time, peak extra memory (RSS sampled every
-   5 ms), parameters before/after, transformers forward throughput pruned vs dense (batch 8 x 128, no grad,
-   best of --repeats, interleaved), and the greedy answer to "What is the capital of France?".
+   5 ms), parameters before/after, transformers forward throughput pruned vs dense (batch 2 x 128, no grad,
+   best of 8, interleaved), and the greedy answer to "What is the capital of France?".
 2. An event inside training: HF Trainer with AdamW, batch 8 x 128, a BPFCallback event at step 2 of 4.
    Reported: median training step, the event's time, and their ratio (target <= 2).
 
@@ -97,7 +97,7 @@ def answer(model, tokenizer) -> str:
     return tokenizer.decode(output[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True).strip()
 
 
-def bench_pruning(path, tokenizer, batch, ratios, repeats):
+def bench_pruning(path, tokenizer, batch, ratios, repeats, throughput_batch):
     dense = load(path)
     loss_fn = next_token_loss(batch)
     loss_fn(dense).mean().backward()  # warm-up: the first backward pass of a process allocates its pools
@@ -112,7 +112,7 @@ def bench_pruning(path, tokenizer, batch, ratios, repeats):
         model = copy.deepcopy(dense)
         with PeakMemory() as memory:
             report = Pruner(model, loss_fn).prune_to(ratio)
-        tps, dense_tps = forward_throughput([model, dense], batch["input_ids"], repeats)
+        tps, dense_tps = forward_throughput([model, dense], batch["input_ids"][:throughput_batch], repeats)
         print(
             f"| {report.ratio:.3f} | {report.ratio_of_all:.3f} | {report.params_after:,} | {report.seconds:.1f} "
             f"| {memory.extra_mib:.0f} | {tps:,.0f} / {dense_tps:,.0f} | {tps / dense_tps:.2f}x "
@@ -172,7 +172,10 @@ def main():
     parser.add_argument("--ratios", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.45])
     parser.add_argument("--samples", type=int, default=8)
     parser.add_argument("--seq-len", type=int, default=128)
-    parser.add_argument("--repeats", type=int, default=3, help="timed forward passes per model (best counts)")
+    parser.add_argument("--repeats", type=int, default=8, help="timed forward passes per model (best counts)")
+    parser.add_argument(
+        "--throughput-batch", type=int, default=2, help="sequences of seq-len per forward pass"
+    )
     parser.add_argument("--train-steps", type=int, default=4)
     parser.add_argument("--output-dir", default="/tmp/bench_prune")
     args = parser.parse_args()
@@ -184,7 +187,7 @@ def main():
         f"SmolLM2-135M-Instruct, calibration {args.samples} x {args.seq_len} tokens, "
         f"{torch.get_num_threads()} threads, torch {torch.__version__}, load average {os.getloadavg()[0]:.1f}"
     )
-    bench_pruning(path, tokenizer, batch, args.ratios, args.repeats)
+    bench_pruning(path, tokenizer, batch, args.ratios, args.repeats, args.throughput_batch)
     bench_training_event(path, tokenizer, batch, args.train_steps, args.output_dir)
 
 

@@ -91,7 +91,8 @@ class BPFCallback(TrainerCallback):
     def on_train_end(self, args, state, control, optimizer=None, **kwargs):
         if self.pending:
             warnings.warn(
-                f"{', '.join(map(str, self.pending))} never reached a generation boundary; applied at the end",
+                f"{', '.join(map(str, self.pending))} not applied during training (no generation boundary "
+                "after it, or training stopped early): applied now, at the end",
                 stacklevel=2,
             )
         events, self.pending, self.post = self.pending + self.post, [], []

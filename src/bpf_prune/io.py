@@ -17,6 +17,11 @@ import torch
 from safetensors.torch import load_file
 from transformers import AutoConfig, AutoModelForCausalLM, GenerationConfig, PreTrainedModel
 
+try:
+    from transformers.initialization import no_init_weights
+except ImportError:  # transformers < 5
+    from transformers.modeling_utils import no_init_weights
+
 from .groups import layer_families
 from .surgery import slice_family, sync_config
 
@@ -49,14 +54,18 @@ def load_pruned(
             f"{path}: config.bpf_layer_sizes lists {len(sizes)} layers but num_hidden_layers is "
             f"{config.num_hidden_layers}"
         )
-    model = AutoModelForCausalLM.from_config(config, dtype=dtype or getattr(config, "dtype", None))
+    with no_init_weights():  # every weight is loaded below
+        model = AutoModelForCausalLM.from_config(config, dtype=dtype or getattr(config, "dtype", None))
     for index, layer in enumerate(sizes):
         attention, mlp = layer_families(model, index)
         for family, count in ((attention, layer["num_key_value_heads"]), (mlp, layer["intermediate_size"])):
             if count < family.count:
                 slice_family(family, torch.arange(count))
     state = _state_dict(path)
-    missing, unexpected = model.load_state_dict(state, strict=False)
+    if dtype is not None:
+        state = {key: value.to(dtype) if value.is_floating_point() else value for key, value in state.items()}
+    missing, unexpected = model.load_state_dict(state, strict=False, assign=True)  # no copy
+    model.tie_weights()  # no_init_weights also skipped the tying
     params = dict(model.named_parameters(remove_duplicate=False))
     untied = [
         name for name in missing if not any(params.get(name) is params[key] for key in state if key in params)

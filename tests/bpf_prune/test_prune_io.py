@@ -59,3 +59,13 @@ def test_load_pruned_names_what_is_wrong(tmp_path, batch_loss):
     (tmp_path / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="lists 3 layers but num_hidden_layers is 8"):
         load_pruned(tmp_path)
+
+
+def test_load_pruned_keeps_or_converts_the_dtype(tmp_path, tokens, batch_loss):
+    model = tiny_model("qwen2", layers=8)
+    Pruner(model, batch_loss).prune_to(0.3)
+    model.to(torch.bfloat16).save_pretrained(tmp_path)
+    assert {p.dtype for p in load_pruned(tmp_path).parameters()} == {torch.bfloat16}
+    converted = load_pruned(tmp_path, dtype=torch.float32)
+    assert {p.dtype for p in converted.parameters()} == {torch.float32}
+    assert torch.isfinite(logits(converted, tokens)).all()
