@@ -90,6 +90,10 @@ class RaceLLMEnv(gym.Env):
     **Arguments**: ``gymnasium.make("RaceLLM-v0", config=RaceLLMConfig(...), render_mode=...)`` or any
     config field as a keyword, e.g. ``gymnasium.make("RaceLLM-v0", track="training_ring", duration=5.0)``.
     ``render_mode``: ``"rgb_array"`` (track, racing line and the drive coloured by speed) or ``"ansi"``.
+
+    **Vector envs**: ``gymnasium.make_vec(..., vectorization_mode="sync")`` works as is; for ``"async"``
+    pass ``vector_kwargs={"shared_memory": False}``: Gymnasium 1.4's shared memory decodes ``Text``
+    observations only once, at construction, so every later prompt would read as blank.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": list(common.RENDER_MODES), "render_fps": 1}
