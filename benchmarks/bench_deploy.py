@@ -16,13 +16,14 @@
    These models are not fine-tuned, so their text is not meaningful: the table shows the measurement
    (how output length moves end-to-end latency), not task quality.
 
-Run: ``python benchmarks/bench_deploy.py`` (about 10 minutes on 2 cores).
+Run: ``python benchmarks/bench_deploy.py`` (about 10 minutes on 2 cores; 1 llama.cpp thread by default).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -73,16 +74,22 @@ def build_models(ratios: list[float], cases: list[CascadeCase], out: Path, threa
 
     def export(name, model, tokenizer, align):
         start = time.perf_counter()
-        result = export_model(ExportConfig(output=str(out / f"{name}.gguf"), align_mlp=align, threads=threads),
-                              model, tokenizer)
+        result = export_model(
+            ExportConfig(output=str(out / f"{name}.gguf"), align_mlp=align, threads=threads), model, tokenizer
+        )
         widths = sorted({layer.n_ff for layer in result.export.layers})
-        print(f"  {name}: {result.export.arch}, MLP widths {widths}, stored {result.quantized.type_counts()} "
-              f"({time.perf_counter() - start:.0f} s)", flush=True)
+        print(
+            f"  {name}: {result.export.arch}, MLP widths {widths}, stored {result.quantized.type_counts()} "
+            f"({time.perf_counter() - start:.0f} s)",
+            flush=True,
+        )
         files[name] = result.path
 
     model, tokenizer = load_model_and_tokenizer(EMBEDDED)
     export("dense", model, tokenizer, 256)
-    texts = [c.decision_prompt for c in cases] + [c.build_mpc_prompt("Adhering to Human: False") for c in cases]
+    texts = [c.decision_prompt for c in cases] + [
+        c.build_mpc_prompt("Adhering to Human: False") for c in cases
+    ]
     loss = next_token_loss(calibration_batch(tokenizer, texts, num_samples=4, seq_len=128))
     for align in (1, 256):
         model, tokenizer = load_model_and_tokenizer(EMBEDDED)
@@ -107,23 +114,37 @@ def target_lines(results) -> list[str]:
     for r in results[1:]:
         ratio, speedup = base.weights_mib / r.weights_mib, r.decode_tok_s / base.decode_tok_s
         verdict = "meets" if speedup >= TARGET * ratio else "FALLS SHORT of"
-        lines.append(f"- {r.name}: speedup {speedup:.3f} vs bytes ratio {ratio:.3f} -> {speedup / ratio:.2f} of "
-                     f"ideal: {verdict} the {TARGET} target")
+        lines.append(
+            f"- {r.name}: speedup {speedup:.3f} vs bytes ratio {ratio:.3f} -> {speedup / ratio:.2f} of "
+            f"ideal: {verdict} the {TARGET} target"
+        )
     return lines
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ratios", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.45])
-    parser.add_argument("--threads", type=int, default=1, help="llama.cpp threads (1: stable on shared cores)")
-    parser.add_argument("--n-prompt", type=int, default=256)
-    parser.add_argument("--n-gen", type=int, default=128)
-    parser.add_argument("--repetitions", type=int, default=5)
+    parser.add_argument(
+        "--threads", type=int, default=1, help="llama.cpp threads (1: stable on shared cores)"
+    )
+    parser.add_argument("--n-prompt", type=int, default=128)
+    parser.add_argument("--n-gen", type=int, default=64)
+    parser.add_argument("--repetitions", type=int, default=7)
     parser.add_argument("--cascade-tokens", type=int, default=128, help="max tokens per cascade stage")
-    parser.add_argument("--out", type=Path, default=None, help="folder for the GGUF files (default: temporary)")
+    parser.add_argument(
+        "--cascade-models",
+        nargs="+",
+        default=["dense", "bpf-20%-aligned", "bpf-45%-aligned"],
+        help="rows of the throughput table to run the cascade with (both stages)",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="folder for the GGUF files (default: temporary)"
+    )
     args = parser.parse_args()
-    torch.set_num_threads(1)  # transformers only scores and exports here; one thread avoids fighting llama.cpp
+    # transformers only scores and exports here; one thread avoids fighting llama.cpp for the cores
+    torch.set_num_threads(1)
 
+    print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores; other work shares them)", flush=True)
     cases = racing_cases()
     with tempfile.TemporaryDirectory(prefix="bench-deploy-") as scratch:
         out = args.out or Path(scratch)
@@ -131,21 +152,37 @@ def main() -> None:
         print("## Building models", flush=True)
         files = build_models(args.ratios, cases, out, args.threads)
 
-        print(f"\n## Throughput (llama.cpp, Q5_K_M, {args.threads} thread(s), pp{args.n_prompt} + tg{args.n_gen}, "
-              f"median of {args.repetitions})", flush=True)
-        results = bench_models(list(files.values()), n_prompt=args.n_prompt, n_gen=args.n_gen,
-                               repetitions=args.repetitions, threads=args.threads)
+        print(
+            f"\n## Throughput (llama.cpp, Q5_K_M, {args.threads} thread(s), pp{args.n_prompt} + tg{args.n_gen}, "
+            f"median of {args.repetitions})",
+            flush=True,
+        )
+        results = bench_models(
+            list(files.values()),
+            n_prompt=args.n_prompt,
+            n_gen=args.n_gen,
+            repetitions=args.repetitions,
+            threads=args.threads,
+        )
         print(format_bench_table(results))
         print("\n" + "\n".join(target_lines(results)))
 
-        print(f"\n## Cascade latency (decision -> MPC, same ratio, greedy, <= {args.cascade_tokens} tokens a stage)")
+        print(
+            f"\n## Cascade latency (decision -> MPC, same ratio, greedy, <= {args.cascade_tokens} tokens a stage)"
+        )
         rows = []
-        for name in [n for n in files if n == "dense" or n.endswith("-aligned")]:
+        for name in args.cascade_models:
             with LlamaCppRunner(files[name], n_ctx=4096, threads=args.threads) as runner:
-                for result in run_cascade(runner, runner, cases, decision_max_tokens=args.cascade_tokens,
-                                          mpc_max_tokens=args.cascade_tokens):
+                for result in run_cascade(
+                    runner,
+                    runner,
+                    cases,
+                    decision_max_tokens=args.cascade_tokens,
+                    mpc_max_tokens=args.cascade_tokens,
+                ):
                     rows.append(dataclasses.replace(result, case=f"{name} / {result.case}"))
         print(format_cascade_table(rows))
+    print(f"\nload average at end: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -76,9 +76,7 @@ _LAYER_NAME = re.compile(r"model\.layers\.(\d+)\.(.+)")
 
 # Byte-level BPE pre-tokenizers (tokenizer.json "pre_tokenizer") -> llama.cpp's name for the same splitting.
 _GPT2_REGEX = "gpt2-regex"
-_QWEN2_SPLIT = (
-    r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"
-)
+_QWEN2_SPLIT = r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"
 _LLAMA3_SPLIT = _QWEN2_SPLIT.replace(r"\p{N}|", r"\p{N}{1,3}|")
 _PRE_TOKENIZERS = {
     (("byte_level", _GPT2_REGEX),): "gpt-2",
@@ -86,7 +84,9 @@ _PRE_TOKENIZERS = {
     (("split", _QWEN2_SPLIT), ("byte_level", None)): "qwen2",
     (("split", _LLAMA3_SPLIT), ("byte_level", None)): "llama-bpe",
 }
-_PRE_TOKENIZER_NAMES = "gpt-2 (ByteLevel), smollm (Digits + ByteLevel), qwen2 and llama-bpe (Split + ByteLevel)"
+_PRE_TOKENIZER_NAMES = (
+    "gpt-2 (ByteLevel), smollm (Digits + ByteLevel), qwen2 and llama-bpe (Split + ByteLevel)"
+)
 
 
 @dataclass(frozen=True)
@@ -128,8 +128,8 @@ class ExportReport:
         widths = sorted({layer.n_ff for layer in self.layers})
         heads = sorted({(layer.n_head, layer.n_head_kv) for layer in self.layers})
         lines = [
-            f"{self.path} ({self.arch}, {self.dtype}, {self.n_params / 1e6:.1f} M params, "
-            f"{len(self.layers)} layers, tokenizer pre {self.tokenizer_pre})",
+            f"{self.path}: GGUF {self.arch}, {self.n_params / 1e6:.1f} M params in {len(self.layers)} layers "
+            f"written as {self.dtype}, tokenizer pre {self.tokenizer_pre}",
             f"  MLP widths {widths}; (heads, KV heads) {heads}; head_dim {self.head_dim}",
             f"  alignment padded {len(self.padded)} layers",
         ]
@@ -221,7 +221,9 @@ def gguf_arch(config) -> str:
             f"{sorted(SUPPORTED_MODEL_TYPES)} (Llama, Mistral and Qwen2 families)"
         )
     if getattr(config, "hidden_act", "silu") != "silu":
-        raise ValueError(f"hidden_act {config.hidden_act!r} is not supported; llama.cpp's {model_type} uses silu")
+        raise ValueError(
+            f"hidden_act {config.hidden_act!r} is not supported; llama.cpp's {model_type} uses silu"
+        )
     rope = getattr(config, "rope_parameters", None) or getattr(config, "rope_scaling", None) or {}
     rope_type = rope.get("rope_type", rope.get("type", "default"))
     if rope_type != "default":
@@ -245,7 +247,9 @@ def _arch_for_shapes(native: str, layers: list[LayerShape], head_dim: int, hidde
     return native
 
 
-def pad_mlp(tensors: dict[str, torch.Tensor], layers: list[LayerShape], multiple: int) -> dict[int, tuple[int, int]]:
+def pad_mlp(
+    tensors: dict[str, torch.Tensor], layers: list[LayerShape], multiple: int
+) -> dict[int, tuple[int, int]]:
     """Zero-pad, in place, each layer's MLP (GGUF-named ``tensors``) up to a width that is a multiple of ``multiple``.
 
     Exact: an added channel has zero gate and up rows and a zero down column, so it adds ``silu(0) * 0 = 0``.
@@ -307,12 +311,18 @@ def _layer_shapes(tensors: dict[str, torch.Tensor], n_layers: int, head_dim: int
     hidden = tensors["token_embd.weight"].shape[1]
     layers = []
     for i in range(n_layers):
-        shape = {name: tuple(tensors[f"blk.{i}.{name}.weight"].shape) for name in
-                 ("attn_q", "attn_k", "attn_v", "attn_output", "ffn_gate", "ffn_up", "ffn_down")}
+        shape = {
+            name: tuple(tensors[f"blk.{i}.{name}.weight"].shape)
+            for name in ("attn_q", "attn_k", "attn_v", "attn_output", "ffn_gate", "ffn_up", "ffn_down")
+        }
         q_rows, k_rows, n_ff = shape["attn_q"][0], shape["attn_k"][0], shape["ffn_gate"][0]
         expected = {
-            "attn_q": (q_rows, hidden), "attn_k": (k_rows, hidden), "attn_v": (k_rows, hidden),
-            "attn_output": (hidden, q_rows), "ffn_gate": (n_ff, hidden), "ffn_up": (n_ff, hidden),
+            "attn_q": (q_rows, hidden),
+            "attn_k": (k_rows, hidden),
+            "attn_v": (k_rows, hidden),
+            "attn_output": (hidden, q_rows),
+            "ffn_gate": (n_ff, hidden),
+            "ffn_up": (n_ff, hidden),
             "ffn_down": (hidden, n_ff),
         }
         for name, want in expected.items():
@@ -375,7 +385,9 @@ def _add_tokenizer(writer: gguf.GGUFWriter, tokenizer, vocab_size: int) -> str:
 
     vocab = tokenizer.get_vocab()
     if max(vocab.values()) >= vocab_size:
-        raise ValueError(f"the tokenizer has token ids up to {max(vocab.values())} but the embedding only {vocab_size}")
+        raise ValueError(
+            f"the tokenizer has token ids up to {max(vocab.values())} but the embedding only {vocab_size}"
+        )
     tokens = [f"[PAD{i}]" for i in range(vocab_size)]
     types = [gguf.TokenType.UNUSED] * vocab_size
     for token, index in vocab.items():

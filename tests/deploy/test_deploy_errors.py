@@ -22,10 +22,19 @@ def gguf_file(smol_tokenizer, tmp_path_factory):
 def test_unsupported_architecture_names_the_supported_ones(smol_tokenizer, tmp_path):
     import transformers
 
-    config = transformers.Qwen3Config(vocab_size=49152, hidden_size=32, num_attention_heads=2,
-                                      num_key_value_heads=1, head_dim=16, intermediate_size=64, num_hidden_layers=1)
+    config = transformers.Qwen3Config(
+        vocab_size=49152,
+        hidden_size=32,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        head_dim=16,
+        intermediate_size=64,
+        num_hidden_layers=1,
+    )
     model = transformers.AutoModelForCausalLM.from_config(config)
-    with pytest.raises(ValueError, match=r"model_type 'qwen3' is not supported.*\['llama', 'mistral', 'qwen2'\]"):
+    with pytest.raises(
+        ValueError, match=r"model_type 'qwen3' is not supported.*\['llama', 'mistral', 'qwen2'\]"
+    ):
         export_gguf(model, smol_tokenizer, tmp_path / "model.gguf")
 
 
@@ -33,7 +42,10 @@ def test_unsupported_architecture_names_the_supported_ones(smol_tokenizer, tmp_p
     ("overrides", "message"),
     [
         (dict(hidden_act="gelu"), "hidden_act 'gelu' is not supported"),
-        (dict(rope_parameters={"rope_type": "linear", "factor": 2.0, "rope_theta": 1e4}), "rope_type 'linear'"),
+        (
+            dict(rope_parameters={"rope_type": "linear", "factor": 2.0, "rope_theta": 1e4}),
+            "rope_type 'linear'",
+        ),
     ],
 )
 def test_unsupported_config_features(overrides, message, smol_tokenizer, tmp_path):
@@ -52,12 +64,16 @@ def test_corrupted_weights_name_the_tensor(smol_tokenizer, tmp_path):
     model = tiny_model("llama", num_hidden_layers=2)
     with torch.no_grad():
         model.model.layers[1].mlp.down_proj.weight = torch.nn.Parameter(torch.zeros(64, 95))
-    with pytest.raises(ValueError, match=r"blk\.1\.ffn_down\.weight has shape \(64, 95\), expected \(64, 96\)"):
+    with pytest.raises(
+        ValueError, match=r"blk\.1\.ffn_down\.weight has shape \(64, 95\), expected \(64, 96\)"
+    ):
         export_gguf(model, smol_tokenizer, tmp_path / "model.gguf")
     model = tiny_model("llama", num_hidden_layers=2)
     model.model.layers[0].self_attn.k_proj = torch.nn.Linear(64, 24, bias=False)
     model.model.layers[0].self_attn.v_proj = torch.nn.Linear(64, 24, bias=False)
-    with pytest.raises(ValueError, match="layer 0: q rows 64 and k rows 24 must be positive multiples of head_dim=16"):
+    with pytest.raises(
+        ValueError, match="layer 0: q rows 64 and k rows 24 must be positive multiples of head_dim=16"
+    ):
         export_gguf(model, smol_tokenizer, tmp_path / "model.gguf")
     model = tiny_model("llama", num_hidden_layers=2)
     model.model.layers[1].mlp.down_proj = torch.nn.Identity()
@@ -67,7 +83,9 @@ def test_corrupted_weights_name_the_tensor(smol_tokenizer, tmp_path):
 
 def test_unexpected_tensor_is_named(smol_tokenizer, tmp_path):
     model = tiny_model("llama", num_hidden_layers=1, mlp_bias=True)
-    with pytest.raises(ValueError, match=r"tensor 'model\.layers\.0\.mlp\.gate_proj\.bias' has no GGUF counterpart"):
+    with pytest.raises(
+        ValueError, match=r"tensor 'model\.layers\.0\.mlp\.gate_proj\.bias' has no GGUF counterpart"
+    ):
         export_gguf(model, smol_tokenizer, tmp_path / "model.gguf")
 
 
@@ -81,7 +99,10 @@ def test_unsupported_tokenizers(embedded_model_dir, tmp_path):
     with pytest.raises(ValueError, match=r"only byte-level BPE tokenizers .* got model 'WordLevel'"):
         export_gguf(model, PreTrainedTokenizerFast(tokenizer_object=word_level), tmp_path / "a.gguf")
     spec = json.loads((embedded_model_dir / "tokenizer.json").read_text())
-    spec["pre_tokenizer"] = {"type": "Sequence", "pretokenizers": [{"type": "Whitespace"}, spec["pre_tokenizer"]]}
+    spec["pre_tokenizer"] = {
+        "type": "Sequence",
+        "pretokenizers": [{"type": "Whitespace"}, spec["pre_tokenizer"]],
+    }
     folder = tmp_path / "tok"
     folder.mkdir()
     (folder / "tokenizer.json").write_text(json.dumps(spec))
@@ -101,7 +122,9 @@ def test_bad_export_settings(smol_tokenizer, tmp_path):
 def test_corrupted_and_missing_files(gguf_file, tmp_path):
     truncated = tmp_path / "truncated.gguf"
     truncated.write_bytes(gguf_file.read_bytes()[:100_000])
-    with pytest.raises(ValueError, match=r"llama\.cpp could not load .*truncated\.gguf: not a complete GGUF model"):
+    with pytest.raises(
+        ValueError, match=r"llama\.cpp could not load .*truncated\.gguf: not a complete GGUF model"
+    ):
         LlamaCppRunner(truncated)
     with pytest.raises(RuntimeError, match=r"could not quantize .*truncated\.gguf to Q5_K_M"):
         quantize(truncated, tmp_path / "q.gguf")
@@ -118,5 +141,8 @@ def test_bad_runtime_settings(gguf_file, tmp_path):
         bench_models([gguf_file], n_prompt=8, n_gen=0, repetitions=1, threads=1)
     with pytest.raises(ValueError, match="a prompt must be a string or a non-empty list"):
         as_messages([{"role": "user"}])
-    with LlamaCppRunner(gguf_file, n_ctx=32, threads=1) as runner, pytest.raises(RuntimeError, match="logits_all"):
+    with (
+        LlamaCppRunner(gguf_file, n_ctx=32, threads=1) as runner,
+        pytest.raises(RuntimeError, match="logits_all"),
+    ):
         runner.logits([1, 2])

@@ -36,7 +36,9 @@ def _check_against_transformers(model, tokenizer, path, rtol=1e-2):
         sequence = ids + expected_tokens
         got, want = runner.logits(sequence), hf_logits(model, sequence)
     scale = np.abs(want).max()
-    assert np.abs(got - want).max() <= rtol * scale, f"max |diff| {np.abs(got - want).max():.2e}, scale {scale:.1f}"
+    assert np.abs(got - want).max() <= rtol * scale, (
+        f"max |diff| {np.abs(got - want).max():.2e}, scale {scale:.1f}"
+    )
     assert (got.argmax(-1) == want.argmax(-1)).all()
 
 

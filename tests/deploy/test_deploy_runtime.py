@@ -34,7 +34,9 @@ def pruned_folder(smol_tokenizer, tmp_path_factory):
 
 def test_export_command_from_saved_pruned_folder(pruned_folder, smol_tokenizer, tmp_path):
     folder, model = pruned_folder
-    f16 = export_model(ExportConfig(model=str(folder), output=str(tmp_path / "f16.gguf"), quant="F16", align_mlp=32))
+    f16 = export_model(
+        ExportConfig(model=str(folder), output=str(tmp_path / "f16.gguf"), quant="F16", align_mlp=32)
+    )
     assert f16.quantized is None and f16.export.arch == "deci"
     ids = smol_tokenizer.encode(PROMPT)
     with exact_runner(f16.path) as runner:
@@ -60,9 +62,12 @@ def test_quantized_models_run(qtype, smol_tokenizer, tmp_path):
 
 def test_bench_reports_sizes_and_medians(smol_tokenizer, tmp_path):
     dense = export_gguf(tiny_model("llama"), smol_tokenizer, tmp_path / "dense.gguf", align_mlp=0)
-    small = export_gguf(tiny_model("llama", intermediate_size=32), smol_tokenizer, tmp_path / "small.gguf",
-                        align_mlp=0)
-    config = BenchConfig(models=[str(dense.path), str(small.path)], n_prompt=16, n_gen=8, repetitions=3, threads=1)
+    small = export_gguf(
+        tiny_model("llama", intermediate_size=32), smol_tokenizer, tmp_path / "small.gguf", align_mlp=0
+    )
+    config = BenchConfig(
+        models=[str(dense.path), str(small.path)], n_prompt=16, n_gen=8, repetitions=3, threads=1
+    )
     results = bench(config)
     assert [r.name for r in results] == ["dense.gguf", "small.gguf"]
     for r in results:
@@ -83,14 +88,20 @@ def test_cascade_feeds_the_decision_text_to_the_mpc_stage(smol_tokenizer, tmp_pa
         return [{"role": "system", "content": "Tune the MPC."}, {"role": "user", "content": decision_text}]
 
     cases = [CascadeCase("overtake", "Car ahead is slower. Decide.", build_mpc_prompt)]
-    with LlamaCppRunner(report.path, n_ctx=256, threads=1) as decision, \
-            LlamaCppRunner(report.path, n_ctx=256, threads=1) as mpc:
+    with (
+        LlamaCppRunner(report.path, n_ctx=256, threads=1) as decision,
+        LlamaCppRunner(report.path, n_ctx=256, threads=1) as mpc,
+    ):
         results = run_cascade(decision, mpc, cases, decision_max_tokens=12, mpc_max_tokens=7)
     (result,) = results
     assert seen == [result.decision.text]
     messages = [{"role": "user", "content": "Car ahead is slower. Decide."}]
-    template_ids = smol_tokenizer.apply_chat_template(messages, add_generation_prompt=True, return_dict=True)["input_ids"]
-    assert result.decision.prompt_tokens == len(template_ids), "llama.cpp renders the GGUF's chat template as HF"
+    template_ids = smol_tokenizer.apply_chat_template(messages, add_generation_prompt=True, return_dict=True)[
+        "input_ids"
+    ]
+    assert result.decision.prompt_tokens == len(template_ids), (
+        "llama.cpp renders the GGUF's chat template as HF"
+    )
     assert 1 <= result.decision.generated_tokens <= 12 and 1 <= result.mpc.generated_tokens <= 7
     assert result.seconds == result.decision.seconds + result.mpc.seconds > 0
     assert "| overtake |" in format_cascade_table(results)

@@ -22,7 +22,9 @@ def smollm2(embedded_model_dir):
 
 def test_f16_export_matches_transformers(smollm2, tmp_path):
     model, tokenizer = smollm2
-    result = export_model(ExportConfig(output=str(tmp_path / "smollm2-f16.gguf"), quant="F16"), model, tokenizer)
+    result = export_model(
+        ExportConfig(output=str(tmp_path / "smollm2-f16.gguf"), quant="F16"), model, tokenizer
+    )
     assert result.export.arch == "llama" and result.export.padded == {}  # 1536 is already a multiple of 256
     with exact_runner(result.path) as runner:
         for question in QUESTIONS:
@@ -37,7 +39,9 @@ def test_f16_export_matches_transformers(smollm2, tmp_path):
 
 def test_q5_k_m_still_answers(smollm2, tmp_path):
     model, tokenizer = smollm2
-    result = export_model(ExportConfig(output=str(tmp_path / "smollm2-q5km.gguf"), quant="Q5_K_M"), model, tokenizer)
+    result = export_model(
+        ExportConfig(output=str(tmp_path / "smollm2-q5km.gguf"), quant="Q5_K_M"), model, tokenizer
+    )
     assert result.path.stat().st_size < 0.45 * 2 * result.export.n_params  # F16: 2 bytes a weight
     with LlamaCppRunner(result.path, n_ctx=256, threads=1) as runner:
         answer = runner.chat(QUESTIONS[0], max_tokens=24)

@@ -45,7 +45,12 @@ def bench_models(
     ``n_prompt`` random tokens in one batch, then ``n_gen`` tokens decoded one at a time after it. One warm-up
     run per model first. Reports the median over repetitions.
     """
-    for name, value in (("n_prompt", n_prompt), ("n_gen", n_gen), ("repetitions", repetitions), ("threads", threads)):
+    for name, value in (
+        ("n_prompt", n_prompt),
+        ("n_gen", n_gen),
+        ("repetitions", repetitions),
+        ("threads", threads),
+    ):
         if value < 1:
             raise ValueError(f"{name}={value} must be >= 1")
     if not paths:
@@ -58,13 +63,15 @@ def bench_models(
             runners.append(runner)
             tokens = _tokens(runner.n_vocab, n_prompt + n_gen, seed)
             _run(runner, tokens, n_prompt)
-            results.append(BenchResult(
-                name=Path(path).name,
-                file_mib=Path(path).stat().st_size / MIB,
-                weights_mib=runner.weight_bytes() / MIB,
-                rss_mib=(_rss_bytes() - before) / MIB,
-                n_params=runner.n_params(),
-            ))
+            results.append(
+                BenchResult(
+                    name=Path(path).name,
+                    file_mib=Path(path).stat().st_size / MIB,
+                    weights_mib=runner.weight_bytes() / MIB,
+                    rss_mib=(_rss_bytes() - before) / MIB,
+                    n_params=runner.n_params(),
+                )
+            )
         for _ in range(repetitions):
             for runner, result in zip(runners, results, strict=True):
                 prefill_s, decode_s = _run(runner, _tokens(runner.n_vocab, n_prompt + n_gen, seed), n_prompt)

@@ -53,14 +53,15 @@ def run_cascade(
 
 
 def format_cascade_table(results: list[CascadeResult]) -> str:
-    """A Markdown table: per case, tokens and seconds of each stage and the total."""
+    """A Markdown table: per case and stage, prompt tokens, generated tokens and seconds; the total."""
     lines = [
-        "| case | decision tokens | decision s | MPC tokens | MPC s | total s |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| case | decision prompt | decision tokens | decision s | MPC prompt | MPC tokens | MPC s | total s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
+        d, m = r.decision, r.mpc
         lines.append(
-            f"| {r.case} | {r.decision.generated_tokens} | {r.decision.seconds:.2f} | {r.mpc.generated_tokens} "
-            f"| {r.mpc.seconds:.2f} | {r.seconds:.2f} |"
+            f"| {r.case} | {d.prompt_tokens} | {d.generated_tokens} | {d.seconds:.2f} | {m.prompt_tokens} "
+            f"| {m.generated_tokens} | {m.seconds:.2f} | {r.seconds:.2f} |"
         )
     return "\n".join(lines)

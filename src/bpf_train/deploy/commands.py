@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +15,8 @@ from bpf_train.deploy.quantize import QuantizeResult, file_type, quantize
 
 @dataclass
 class ExportResult:
-    """The written GGUF file, the export's report and, when quantized, what llama.cpp stored."""
+    """The written GGUF file, the export's report (of the F16 file a quantized export starts from) and, when
+    quantized, what llama.cpp stored."""
 
     path: Path
     export: ExportReport
@@ -24,7 +26,7 @@ class ExportResult:
         lines = [self.export.summary()]
         if self.quantized is not None:
             q = self.quantized
-            lines.append(f"{q.path}: {q.qtype}, stored types {q.type_counts()}")
+            lines.append(f"  quantized by llama.cpp to {q.qtype}: stored types {q.type_counts()}")
             if q.fallbacks:
                 kinds = sorted(set(q.fallbacks.values()))
                 lines.append(f"  {len(q.fallbacks)} matrices fell back from k-quants (to {', '.join(kinds)})")
@@ -43,9 +45,11 @@ def export_model(config: ExportConfig, model=None, tokenizer=None) -> ExportResu
         return ExportResult(path=output, export=report, quantized=None)
     file_type(config.quant)  # an unknown quant type fails before the export, not after it
     with tempfile.TemporaryDirectory(dir=output.parent, prefix=".export-") as scratch:
-        report = export_gguf(model, tokenizer, Path(scratch) / "f16.gguf", dtype="f16", align_mlp=config.align_mlp)
+        report = export_gguf(
+            model, tokenizer, Path(scratch) / "f16.gguf", dtype="f16", align_mlp=config.align_mlp
+        )
         quantized = quantize(report.path, output, config.quant, threads=config.threads)
-    return ExportResult(path=output, export=report, quantized=quantized)
+    return ExportResult(path=output, export=dataclasses.replace(report, path=output), quantized=quantized)
 
 
 def load_for_export(spec: str):

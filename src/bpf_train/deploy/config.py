@@ -19,13 +19,17 @@ class ExportConfig:
     output: str = field(default="model.gguf", metadata={"help": "Path of the GGUF file to write."})
     quant: str = field(
         default="Q5_K_M",
-        metadata={"help": "F16 or F32 (written directly), or a llama.cpp quant type (Q5_K_M, Q4_K_M, Q6_K, Q8_0, "
-                          "...): then an F16 export is quantized by llama.cpp's own quantizer."},
+        metadata={
+            "help": "F16 or F32 (written directly), or a llama.cpp quant type (Q5_K_M, Q4_K_M, Q6_K, Q8_0, "
+            "...): then an F16 export is quantized by llama.cpp's own quantizer."
+        },
     )
     align_mlp: int = field(
         default=KQUANT_BLOCK,
-        metadata={"help": "Zero-pad every MLP width to a multiple of this (exact; 256 lets k-quants apply to "
-                          "ffn_down). 0 turns the pass off; aligned layers are left alone."},
+        metadata={
+            "help": "Zero-pad every MLP width to a multiple of this (exact; 256 lets k-quants apply to "
+            "ffn_down). 0 turns the pass off; aligned layers are left alone."
+        },
     )
     threads: int = field(default=2, metadata={"help": "CPU threads for llama.cpp's quantizer."})
 
@@ -38,8 +42,16 @@ class BenchConfig:
         default_factory=list,
         metadata={"help": "GGUF files to compare; the first is the baseline of the ratios."},
     )
-    n_prompt: int = field(default=256, metadata={"help": "Prompt length of the prefill test (tokens, one batch)."})
+    n_prompt: int = field(
+        default=256, metadata={"help": "Prompt length of the prefill test (tokens, one batch)."}
+    )
     n_gen: int = field(default=128, metadata={"help": "Tokens decoded one at a time after the prompt."})
     repetitions: int = field(default=5, metadata={"help": "Repetitions per model; the median is reported."})
-    threads: int = field(default=2, metadata={"help": "llama.cpp CPU threads (prefill and decode)."})
+    threads: int = field(
+        default=1,
+        metadata={
+            "help": "llama.cpp CPU threads (prefill and decode). 1 is stable when other work shares the "
+            "cores: llama.cpp's threads spin-wait on each other and slow down many times over."
+        },
+    )
     seed: int = field(default=0, metadata={"help": "Seed of the random prompt and decode tokens."})

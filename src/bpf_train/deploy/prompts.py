@@ -10,8 +10,13 @@ def as_messages(prompt: Prompt) -> list[dict[str, str]]:
     """Chat messages for ``prompt``; ``ValueError`` when it is neither a string nor role/content dicts."""
     if isinstance(prompt, str):
         return [{"role": "user", "content": prompt}]
-    if isinstance(prompt, list) and prompt and all(
-        isinstance(m, dict) and isinstance(m.get("role"), str) and isinstance(m.get("content"), str) for m in prompt
+    if (
+        isinstance(prompt, list)
+        and prompt
+        and all(
+            isinstance(m, dict) and isinstance(m.get("role"), str) and isinstance(m.get("content"), str)
+            for m in prompt
+        )
     ):
         return prompt
     raise ValueError(

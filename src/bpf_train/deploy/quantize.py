@@ -7,8 +7,22 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-COMMON_TYPES = ("Q4_0", "Q4_1", "Q5_0", "Q5_1", "Q8_0", "Q2_K", "Q3_K_M", "Q4_K_S", "Q4_K_M", "Q5_K_S", "Q5_K_M",
-                "Q6_K", "F16", "BF16")
+COMMON_TYPES = (
+    "Q4_0",
+    "Q4_1",
+    "Q5_0",
+    "Q5_1",
+    "Q8_0",
+    "Q2_K",
+    "Q3_K_M",
+    "Q4_K_S",
+    "Q4_K_M",
+    "Q5_K_S",
+    "Q5_K_M",
+    "Q6_K",
+    "F16",
+    "BF16",
+)
 """Quant types most used with llama.cpp (any other ``LLAMA_FTYPE_MOSTLY_*`` name is accepted too)."""
 
 
@@ -26,7 +40,11 @@ class QuantizeResult:
         """Matrices stored in a non-k-quant type although ``qtype`` is a k-quant mix (row length not % 256)."""
         if "_K" not in self.qtype:
             return {}
-        return {name: kind for name, kind in self.tensor_types.items() if kind != "F32" and not kind.endswith("_K")}
+        return {
+            name: kind
+            for name, kind in self.tensor_types.items()
+            if kind != "F32" and not kind.endswith("_K")
+        }
 
     def type_counts(self) -> dict[str, int]:
         """How many tensors have each stored type."""
@@ -46,7 +64,9 @@ def file_type(qtype: str) -> int:
     return int(value)
 
 
-def quantize(source: str | Path, target: str | Path, qtype: str = "Q5_K_M", *, threads: int = 2) -> QuantizeResult:
+def quantize(
+    source: str | Path, target: str | Path, qtype: str = "Q5_K_M", *, threads: int = 2
+) -> QuantizeResult:
     """Quantize the GGUF file ``source`` (F32/F16/BF16) into ``target`` as ``qtype`` with llama.cpp's quantizer."""
     import llama_cpp
 
@@ -60,7 +80,9 @@ def quantize(source: str | Path, target: str | Path, qtype: str = "Q5_K_M", *, t
     level = logger.level
     logger.setLevel(logging.ERROR)
     try:
-        status = llama_cpp.llama_model_quantize(str(source).encode(), str(target).encode(), ctypes.byref(params))
+        status = llama_cpp.llama_model_quantize(
+            str(source).encode(), str(target).encode(), ctypes.byref(params)
+        )
     finally:
         logger.setLevel(level)
     if status != 0:

@@ -95,7 +95,9 @@ class LlamaCppRunner:
         """Greedy chat completion with the chat template stored in the GGUF file, from a cold KV cache."""
         self.llm.reset()
         start = time.perf_counter()
-        response = self.llm.create_chat_completion(as_messages(prompt), temperature=0.0, max_tokens=max_tokens)
+        response = self.llm.create_chat_completion(
+            as_messages(prompt), temperature=0.0, max_tokens=max_tokens
+        )
         seconds = time.perf_counter() - start
         usage = response["usage"]
         return Completion(
