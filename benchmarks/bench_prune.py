@@ -8,7 +8,7 @@
    Reported: median training step, the event's time, and their ratio (target <= 2).
 
 Targets: score + surgery <= 30 s; one event <= 2 training steps.
-Run: ``python benchmarks/bench_prune.py`` (about 3-4 minutes on 2 cores).
+Run: ``python benchmarks/bench_prune.py`` (6-12 minutes on 2 shared cores).
 """
 
 from __future__ import annotations

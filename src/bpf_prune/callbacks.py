@@ -74,6 +74,8 @@ class BPFCallback(TrainerCallback):
                 f"schedule {self.schedule.name!r}: {', '.join(map(str, late))} is after the last step "
                 f"({state.max_steps}) of this {self.stage} run"
             )
+        # A run resumed from a checkpoint saved after step N already holds the events up to N.
+        self.pending = [event for event in self.pending if event.step > state.global_step]
         self.pruner = Pruner(model, self.loss_fn, config=self.config)
         if self.config.mode == "unstructured":
             self.pruner.apply_masks()

@@ -223,3 +223,14 @@ def test_generation_boundaries_follow_grpo_buffering():
     grpo = SimpleNamespace(steps_per_generation=2, num_iterations=1, gradient_accumulation_steps=1)
     assert [s for s in range(1, 7) if at_generation_boundary(grpo, s)] == [2, 4, 6]
     assert at_generation_boundary(SimpleNamespace(gradient_accumulation_steps=3), 5)  # not GRPO: any step
+
+
+def test_a_resumed_run_skips_the_events_its_checkpoint_holds(tmp_path, small_model, calibration_loss):
+    from transformers import TrainerControl, TrainerState, TrainingArguments
+
+    bpf = BPFCallback(
+        schedules.custom([("rl", 2, 0.1), ("rl", 4, 0.2)]), stage="rl", loss_fn=calibration_loss
+    )
+    state = TrainerState(global_step=3, max_steps=6)
+    bpf.on_train_begin(TrainingArguments(tmp_path, **COMMON), state, TrainerControl(), model=small_model)
+    assert [event.step for event in bpf.pending] == [4]
