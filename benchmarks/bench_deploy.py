@@ -11,6 +11,9 @@
 2. Throughput, llama-bench style: prefill of ``--n-prompt`` random tokens in one batch, then ``--n-gen`` tokens
    decoded one at a time; ``--repetitions`` rounds over all models in turn, median reported.
    Target: decode speedup >= 0.9 x the ratio of weight bytes (decode reads every weight once per token).
+   Rates are by wall clock (llama-bench's) and per CPU-second of the process; with one llama.cpp thread
+   the second is what an idle machine's wall clock would show, and other work on the shared cores barely
+   moves it, so the target is checked on it.
 3. Cascade latency: decision then MPC on llama.cpp, both modules at the same ratio, on racing prompts built
    with ``racellm_env.prompts`` from simulated state histories; tokens generated and seconds per stage.
    These models are not fine-tuned, so their text is not meaningful: the table shows the measurement
@@ -108,11 +111,12 @@ def build_models(ratios: list[float], cases: list[CascadeCase], out: Path, threa
 
 
 def target_lines(results) -> list[str]:
-    """Per pruned model: decode speedup vs the ideal (bytes ratio), and whether it meets the target."""
+    """Per pruned model: decode speedup (CPU time) vs the ideal (bytes ratio), and whether it meets the target."""
     base = results[0]
     lines = []
     for r in results[1:]:
-        ratio, speedup = base.weights_mib / r.weights_mib, r.decode_tok_s / base.decode_tok_s
+        ratio = base.weights_mib / r.weights_mib
+        speedup = r.decode_tok_cpu_s / base.decode_tok_cpu_s
         verdict = "meets" if speedup >= TARGET * ratio else "FALLS SHORT of"
         lines.append(
             f"- {r.name}: speedup {speedup:.3f} vs bytes ratio {ratio:.3f} -> {speedup / ratio:.2f} of "

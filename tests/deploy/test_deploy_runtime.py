@@ -76,7 +76,8 @@ def test_bench_reports_sizes_and_medians(smol_tokenizer, tmp_path):
     assert results[1].weights_mib < results[0].weights_mib <= results[0].file_mib
     assert results[0].n_params == dense.n_params
     table = format_bench_table(results)
-    assert "| dense.gguf |" in table and "| 1.000 | 1.000 | 1.00 |" in table
+    assert "| dense.gguf |" in table and "| 1.000 | 1.000 | 1.000 | 1.00 |" in table
+    assert all(len(r.decode_cpu) == 3 and r.decode_tok_cpu_s > 0 for r in results)
 
 
 def test_cascade_feeds_the_decision_text_to_the_mpc_stage(smol_tokenizer, tmp_path):

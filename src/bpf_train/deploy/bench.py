@@ -25,7 +25,12 @@ class BenchResult:
     """Resident memory the process gained by loading the model and running it once (weights, KV cache, buffers)."""
     n_params: int
     prefill: list[float] = field(default_factory=list)
+    """Prefill tok/s (wall clock), one value per repetition."""
     decode: list[float] = field(default_factory=list)
+    """Decode tok/s (wall clock), one value per repetition."""
+    decode_cpu: list[float] = field(default_factory=list)
+    """Decoded tokens per CPU-second of this process, one value per repetition. With one llama.cpp thread
+    this is what the wall clock would show on idle cores, and it barely moves when other work shares them."""
 
     @property
     def prefill_tok_s(self) -> float:
@@ -34,6 +39,10 @@ class BenchResult:
     @property
     def decode_tok_s(self) -> float:
         return statistics.median(self.decode)
+
+    @property
+    def decode_tok_cpu_s(self) -> float:
+        return statistics.median(self.decode_cpu)
 
 
 def bench_models(
@@ -74,9 +83,12 @@ def bench_models(
             )
         for _ in range(repetitions):
             for runner, result in zip(runners, results, strict=True):
-                prefill_s, decode_s = _run(runner, _tokens(runner.n_vocab, n_prompt + n_gen, seed), n_prompt)
+                (prefill_s, _), (decode_s, decode_cpu_s) = _run(
+                    runner, _tokens(runner.n_vocab, n_prompt + n_gen, seed), n_prompt
+                )
                 result.prefill.append(n_prompt / prefill_s)
                 result.decode.append(n_gen / decode_s)
+                result.decode_cpu.append(n_gen / decode_cpu_s)
     finally:
         for runner in runners:
             runner.close()
@@ -86,26 +98,30 @@ def bench_models(
 def format_bench_table(results: list[BenchResult]) -> str:
     """A Markdown table; ratios are against the first result (the dense baseline).
 
-    ``bytes ratio`` = baseline weight bytes / these weight bytes (decode is memory-bound: the ideal speedup);
-    ``speedup`` = decode tok/s / baseline decode tok/s; ``of ideal`` = speedup / bytes ratio (target >= 0.9).
+    ``bytes ratio`` = baseline weight bytes / these weight bytes (the ideal decode speedup if decode is
+    memory-bound); ``speedup`` = decode rate / baseline decode rate, by wall clock and by CPU time;
+    ``of ideal`` = CPU-time speedup / bytes ratio (target >= 0.9).
     """
     base = results[0]
     lines = [
-        "| model | file MiB | weights MiB | RSS MiB | prefill tok/s | decode tok/s | bytes ratio | decode speedup "
-        "| of ideal |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| model | file MiB | weights MiB | RSS MiB | prefill tok/s | decode tok/s | decode tok/CPU-s "
+        "| bytes ratio | speedup (wall) | speedup (CPU) | of ideal |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
         ratio = base.weights_mib / r.weights_mib
-        speedup = r.decode_tok_s / base.decode_tok_s
+        wall = r.decode_tok_s / base.decode_tok_s
+        cpu = r.decode_tok_cpu_s / base.decode_tok_cpu_s
         lines.append(
             f"| {r.name} | {r.file_mib:.1f} | {r.weights_mib:.1f} | {r.rss_mib:.0f} | {r.prefill_tok_s:.0f} "
-            f"| {r.decode_tok_s:.1f} | {ratio:.3f} | {speedup:.3f} | {speedup / ratio:.2f} |"
+            f"| {r.decode_tok_s:.1f} | {r.decode_tok_cpu_s:.1f} | {ratio:.3f} | {wall:.3f} | {cpu:.3f} "
+            f"| {cpu / ratio:.2f} |"
         )
     return "\n".join(lines)
 
 
-def _run(runner: LlamaCppRunner, tokens: list[int], n_prompt: int) -> tuple[float, float]:
+def _run(runner: LlamaCppRunner, tokens: list[int], n_prompt: int):
+    """((wall, CPU) seconds of the prefill, (wall, CPU) seconds of the decode)."""
     runner.reset()
     prefill = runner.timed_eval(tokens[:n_prompt], one_by_one=False)
     decode = runner.timed_eval(tokens[n_prompt:], one_by_one=True)

@@ -107,12 +107,13 @@ class LlamaCppRunner:
             seconds=seconds,
         )
 
-    def timed_eval(self, tokens: list[int], *, one_by_one: bool) -> float:
-        """Seconds to decode ``tokens`` after the current context: as one batch (prefill) or one at a time."""
-        start = time.perf_counter()
+    def timed_eval(self, tokens: list[int], *, one_by_one: bool) -> tuple[float, float]:
+        """Wall-clock and CPU seconds (this process, all threads) to decode ``tokens`` after the current
+        context: as one batch (prefill) or one at a time (decode)."""
+        wall, cpu = time.perf_counter(), time.process_time()
         for chunk in ([t] for t in tokens) if one_by_one else [tokens]:
             self.llm.eval(chunk)
-        return time.perf_counter() - start
+        return time.perf_counter() - wall, time.process_time() - cpu
 
     def reset(self) -> None:
         """Forget the context (the KV cache is overwritten from position 0 on the next eval)."""
