@@ -8,7 +8,12 @@ the next generation boundary, so buffered rollouts and their old log-probs never
 An ``rl`` callback also applies the schedule's ``post`` events when training ends. In unstructured mode the
 masks are re-applied after every optimizer step.
 
-Single process only: structure changes under DDP/FSDP/ZeRO would need re-wrapping the model.
+More than one process (``accelerate launch``): callbacks receive the unwrapped model but not the trainer,
+and the DDP wrapper the trainer built must follow every cut, so call :meth:`BPFCallback.attach` with the
+trainer before ``trainer.train()``. Every rank then prunes the same groups (scores averaged over the ranks,
+agreement checked around each event; see :mod:`bpf_prune.distributed`), the same
+``DistributedDataParallel`` object gets a new reducer (``trainer.model_wrapped`` stays valid) and every
+rank's optimizer carries its state. DeepSpeed, FSDP and other sharding engines fail in ``on_train_begin``.
 """
 
 from __future__ import annotations
@@ -16,8 +21,10 @@ from __future__ import annotations
 import logging
 import warnings
 
+from torch.nn.parallel import DistributedDataParallel
 from transformers import TrainerCallback
 
+from . import distributed
 from .importance import LossFn
 from .pruner import PruneConfig, Pruner, PruneReport
 from .schedules import PruneEvent, Schedule
@@ -41,7 +48,8 @@ class BPFCallback(TrainerCallback):
 
     ``loss_fn(model) -> loss`` scores the groups (required for Taylor importance; for RL pass e.g. the NLL of
     recent high-reward rollouts). Other keywords are :class:`bpf_prune.PruneConfig` fields.
-    ``reports`` lists one :class:`bpf_prune.PruneReport` per event applied.
+    ``reports`` lists one :class:`bpf_prune.PruneReport` per event applied. With more than one process,
+    :meth:`attach` the callback to its trainer.
     """
 
     def __init__(self, schedule: Schedule, stage: str, loss_fn: LossFn | None = None, **prune_options):
@@ -61,12 +69,30 @@ class BPFCallback(TrainerCallback):
         self.schedule, self.stage, self.loss_fn = schedule, stage, loss_fn
         self.pruner: Pruner | None = None
         self.reports: list[PruneReport] = []
+        self.trainer = None
+
+    def attach(self, trainer) -> BPFCallback:
+        """Let the callback reach ``trainer.model_wrapped`` (required with more than one process).
+
+        Adds the callback to the trainer's callbacks if it is not there yet; returns the callback.
+        """
+        self.trainer = trainer
+        if self not in trainer.callback_handler.callbacks:
+            trainer.add_callback(self)
+        return self
 
     def on_train_begin(self, args, state, control, model=None, **kwargs):
-        if args.world_size > 1:
+        wrapped = model if self.trainer is None else self.trainer.model_wrapped
+        distributed.check_engine(wrapped)
+        if args.world_size > 1 and not isinstance(wrapped, DistributedDataParallel):
+            if self.trainer is None:
+                raise ValueError(
+                    f"BPFCallback with {args.world_size} processes needs the trainer's DDP wrapper, which "
+                    "callbacks do not receive: call callback.attach(trainer) before trainer.train()"
+                )
             raise NotImplementedError(
-                f"BPFCallback runs in a single process; world_size={args.world_size} would need the model "
-                "re-wrapped after every structure change"
+                f"BPFCallback with {args.world_size} processes expects trainer.model_wrapped to be a "
+                f"DistributedDataParallel, got {type(wrapped).__name__}: {distributed.USE_INSTEAD}"
             )
         late = [event for event in self.pending if event.step > state.max_steps]
         if late:
@@ -76,7 +102,8 @@ class BPFCallback(TrainerCallback):
             )
         # A run resumed from a checkpoint saved after step N already holds the events up to N.
         self.pending = [event for event in self.pending if event.step > state.global_step]
-        self.pruner = Pruner(model, self.loss_fn, config=self.config)
+        ddp = isinstance(wrapped, DistributedDataParallel)
+        self.pruner = Pruner(wrapped if ddp else model, self.loss_fn, config=self.config)
         if self.config.mode == "unstructured":
             self.pruner.apply_masks()
 

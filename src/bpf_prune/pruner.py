@@ -16,6 +16,10 @@ Allocation of the structured ratio:
 
 ``mlp_align`` rounds every kept intermediate size to the nearest multiple (e.g. 256 for llama.cpp k-quants,
 64 or 32 for small models), so a deployment needs no padding.
+
+With more than one process (``torch.distributed`` initialised), ``prune_to`` is a collective: scores are
+averaged over the ranks, the ranks are checked to agree before and after the cut, and a DDP wrapper passed
+as the model gets a new reducer (see :mod:`bpf_prune.distributed`).
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from dataclasses import dataclass, field, fields
 import torch
 from torch import nn
 
+from . import distributed
 from . import groups as G
 from .importance import IMPORTANCE, TAYLOR_VARIANTS, LossFn, family_scores, weight_scores
 from .optim import carry_state
@@ -158,7 +163,9 @@ class Pruner:
 
     ``loss_fn(model)`` returns the loss to score with (needed for ``importance='taylor'``). Pass the training
     optimizer to :meth:`prune_to` so its state follows the weights; in unstructured mode call
-    :meth:`apply_masks` after every optimizer step.
+    :meth:`apply_masks` after every optimizer step. Under DDP pass the ``DistributedDataParallel`` wrapper as
+    ``model``: the pruner works on its module (``loss_fn`` gets the module) and rebuilds the wrapper's
+    reducer after every cut.
     """
 
     def __init__(
@@ -169,6 +176,8 @@ class Pruner:
         self.config = config or PruneConfig.from_options(**options)
         if self.config.importance == "taylor" and loss_fn is None:
             raise ValueError("importance='taylor' needs loss_fn(model) -> loss tensor")
+        distributed.check_engine(model)
+        self.wrapper, model = distributed.unwrap_ddp(model)
         self.model = model
         self.loss_fn = loss_fn
         self.generator = torch.Generator().manual_seed(self.config.seed)
@@ -239,6 +248,7 @@ class Pruner:
                 f"ratio={ratio!r}: must be a number in [0, 1) (the fraction of prunable params removed)"
             )
         start = time.perf_counter()
+        distributed.check_ranks_agree(self.model, ratio, "before")
         before = self._remaining_parameters()
         dense_prunable, _ = self.prunable_counts()
         removed = {}
@@ -246,6 +256,9 @@ class Pruner:
             self._mask_to(ratio)
         else:
             removed = self._remove_to(ratio, optimizer)
+        distributed.check_ranks_agree(self.model, ratio, "after")
+        if removed and self.wrapper is not None:
+            distributed.rebuild_ddp(self.wrapper)
         after = self._remaining_parameters()
         if after == before and ratio < self.ratio - 1e-6:
             warnings.warn(
@@ -335,7 +348,8 @@ class Pruner:
 
     def _family_scores(self, families: Sequence[G.Family]) -> list[torch.Tensor]:
         c = self.config
-        return family_scores(self.model, families, self.loss_fn, c.importance, c.taylor, self.generator)
+        scores = family_scores(self.model, families, self.loss_fn, c.importance, c.taylor, self.generator)
+        return distributed.average_across_ranks(scores)
 
     # ----------------------------------------------------------------- unstructured
     def _mask_to(self, ratio: float) -> None:
@@ -349,6 +363,7 @@ class Pruner:
             return
         c = self.config
         scores = weight_scores(self.model, self.modules, self.loss_fn, c.importance, c.taylor, self.generator)
+        scores = distributed.average_across_ranks(scores)
         # Already-masked weights sort first, so masks only ever grow.
         scores = [
             s.float().masked_fill(~m, -math.inf).flatten().cpu() for s, m in zip(scores, masks, strict=True)
