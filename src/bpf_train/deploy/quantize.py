@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import ctypes
-import logging
+import os
+import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -76,21 +80,32 @@ def quantize(
     params = llama_cpp.llama_model_quantize_default_params()
     params.ftype = file_type(qtype)
     params.nthread = threads
-    logger = logging.getLogger("llama-cpp-python")  # llama.cpp logs a line per tensor through it
-    level = logger.level
-    logger.setLevel(logging.ERROR)
-    try:
-        status = llama_cpp.llama_model_quantize(
-            str(source).encode(), str(target).encode(), ctypes.byref(params)
-        )
-    finally:
-        logger.setLevel(level)
-    if status != 0:
-        raise RuntimeError(
-            f"llama.cpp could not quantize {source} to {qtype} (status {status}): is it a complete GGUF model file "
-            "in F32, F16 or BF16?"
-        )
+    with tempfile.TemporaryFile(mode="w+") as log:
+        with _stderr_to(log):  # llama.cpp writes a line (and a fallback warning) per tensor
+            status = llama_cpp.llama_model_quantize(
+                str(source).encode(), str(target).encode(), ctypes.byref(params)
+            )
+        if status != 0:
+            log.seek(0)
+            raise RuntimeError(
+                f"llama.cpp could not quantize {source} to {qtype} (status {status}): is it a complete GGUF "
+                f"model file in F32, F16 or BF16? llama.cpp said: {log.read().strip()[-400:]}"
+            )
     return QuantizeResult(path=target, qtype=qtype.upper(), tensor_types=tensor_types(target))
+
+
+@contextmanager
+def _stderr_to(file) -> Iterator[None]:
+    """Send this process's file descriptor 2 (where C code writes its stderr) to ``file`` meanwhile."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    os.dup2(file.fileno(), 2)
+    try:
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def tensor_types(path: str | Path) -> dict[str, str]:
