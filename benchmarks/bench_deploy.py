@@ -19,7 +19,7 @@
    These models are not fine-tuned, so their text is not meaningful: the table shows the measurement
    (how output length moves end-to-end latency), not task quality.
 
-Run: ``python benchmarks/bench_deploy.py`` (about 10 minutes on 2 cores; 1 llama.cpp thread by default).
+Run: ``python benchmarks/bench_deploy.py`` (about 20 minutes on 2 shared cores; 1 llama.cpp thread by default).
 """
 
 from __future__ import annotations
