@@ -147,7 +147,9 @@ def scenario_sharded_engines(rank):
     fully_shard(sharded)
     bpf = BPFCallback(schedules.sft_stage(0.2, sft_steps=10), stage="sft", importance="magnitude")
     # TrainingArguments reads the world from the environment that accelerate launch / torchrun would set
-    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(WORLD), LOCAL_WORLD_SIZE=str(WORLD))
+    os.environ.update(
+        RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(WORLD), LOCAL_WORLD_SIZE=str(WORLD)
+    )
     args = TrainingArguments("unused", use_cpu=True, report_to="none")
     begin = lambda model: bpf.on_train_begin(args, TrainerState(max_steps=10), TrainerControl(), model=model)  # noqa: E731
     return {
@@ -211,18 +213,21 @@ def test_agreement_check_names_what_differs_on_every_rank(ranks):
         assert errors["sizes"].endswith("decoder layer 0 has intermediate_size 64 on rank 0, 63 on rank 1")
 
 
+def _lowest(scores: torch.Tensor, count: int) -> list[int]:
+    return sorted(scores.argsort(stable=True)[:count].tolist())
+
+
 def test_ranks_remove_the_groups_of_their_averaged_scores(ranks):
     first, second = (record["ddp_pruning"] for record in ranks)
     assert first["removed"] == second["removed"] and first["removed"]
     layers = sorted(first["removed"])
     kinds = [(layer, kind) for layer in layers for kind in ("attention", "mlp")]
-    local_choices = []
-    for (layer, kind), score_0, score_1 in zip(kinds, first["local_scores"], second["local_scores"], strict=True):
+    alone = []  # what each rank would have removed from its own scores
+    for (layer, kind), mine, theirs in zip(kinds, first["local_scores"], second["local_scores"], strict=True):
         removed = first["removed"][layer].get(kind, [])
-        lowest = lambda scores: sorted(scores.argsort(stable=True)[: len(removed)].tolist())  # noqa: E731
-        assert lowest((score_0 + score_1) / 2) == removed
-        local_choices.append((lowest(score_0), lowest(score_1)))
-    assert any(mine != theirs for mine, theirs in local_choices)  # alone, the ranks would have cut differently
+        assert _lowest((mine + theirs) / 2, len(removed)) == removed
+        alone.append(_lowest(mine, len(removed)) != _lowest(theirs, len(removed)))
+    assert any(alone)
 
 
 def test_ddp_keeps_the_ranks_in_sync_after_the_cut_and_the_pruned_weights_train(ranks):
@@ -259,3 +264,41 @@ def test_sharded_engines_and_an_unattached_callback_fail_at_the_start(ranks):
             "ValueError: BPFCallback with 2 processes needs the trainer's DDP wrapper, which callbacks do not "
             "receive: call callback.attach(trainer) before trainer.train()"
         )
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_sft_under_accelerate_launch_prunes_the_same_groups_on_both_ranks(tmp_path):
+    record = tmp_path / "ranks"
+    command = [
+        *(sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(WORLD)),
+        *("--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no"),
+        *("--main_process_port", str(_free_port())),
+        str(REPO / "examples" / "distributed_sft_pruning.py"),
+        *("--tiny", "--cpu", "--steps", "6", "--prune-step", "3", "--ratio", "0.3"),
+        *("--output", str(tmp_path / "run"), "--record", str(record)),
+    ]
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    done = subprocess.run(command, env=environment, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-4000:]
+    ranks = [json.loads((record / f"rank{rank}.json").read_text()) for rank in range(WORLD)]
+    assert [r["distributed_type"] for r in ranks] == ["DistributedType.MULTI_CPU"] * WORLD
+    assert [r["world_size"] for r in ranks] == [WORLD] * WORLD
+    first, second = ranks
+    assert [e["step"] for e in first["prune_log"]] == [3] == [e["step"] for e in second["prune_log"]]
+    assert first["removed"] == second["removed"] and first["removed"][0]
+    for step in map(str, range(1, 7)):  # every step: same sizes and bit-identical weights on both ranks
+        assert first["steps"][step] == second["steps"][step]
+    steps = first["steps"]
+    assert steps["3"]["pruned_weight_shape"][1] < steps["2"]["pruned_weight_shape"][1] == 64
+    after = [steps[s]["pruned_weight"] for s in ("3", "4", "5", "6")]
+    assert len(set(after)) == len(after)  # the pruned weights keep training after the event
+    losses = [first["losses"][s] for s in ("4", "5", "6")]
+    assert all(math.isfinite(loss) for loss in losses)
