@@ -1,19 +1,20 @@
-"""SFT with a pruning event under DDP: launch it with ``accelerate launch`` on any number of GPUs or nodes.
+"""SFT or GRPO with a pruning event under DDP: launch it with ``accelerate launch`` on any GPUs or nodes.
 
-TRL's SFTTrainer fine-tunes a causal LM (the embedded SmolLM2-135M-Instruct, a folder given with --model, or
-a tiny random Qwen2 with --tiny) on a few sentences; a BPFCallback prunes --ratio of the prunable
-parameters after step --prune-step. Every rank scores its own share of the calibration texts, the scores
-are averaged over the ranks, so all ranks cut the same groups; the check after the event compares layer
-sizes and weight checksums across ranks; the DDP wrapper gets a new reducer and every rank's AdamW state
-is carried. With --record DIR each rank writes DIR/rank<N>.json (per step: loss, layer sizes, a hash of all
-weights and of one pruned weight), so the ranks can be compared afterwards.
+TRL's SFTTrainer (``--stage sft``) or GRPOTrainer (``--stage rl``, a toy reward) trains a causal LM (the
+embedded SmolLM2-135M-Instruct, a folder given with --model, or a tiny random Qwen2 with --tiny), all
+weights or LoRA adapters (--lora); a BPFCallback prunes --ratio of the prunable parameters after step
+--prune-step (under GRPO at the next generation boundary). Every rank scores its own share of the
+calibration texts and the scores are averaged over the ranks, so all ranks cut the same groups; the
+ranks' layer sizes and weight checksums are compared around the event; the DDP wrapper gets a new reducer
+and every rank's optimizer state is carried. With --record DIR each rank writes DIR/rank<N>.json (per step:
+layer sizes, a hash of all weights and of one pruned weight; losses; what was removed) to compare the ranks.
 
     accelerate launch --multi_gpu --num_processes 4 examples/distributed_sft_pruning.py        # 4 GPUs
     accelerate launch --multi_gpu --num_processes 2 examples/distributed_sft_pruning.py --tiny --cpu
 
-On a machine without GPUs, ``--multi_gpu`` with ``--cpu`` (``use_cpu=True`` in the training arguments)
-runs the processes on the CPU over gloo: accelerate's own ``--cpu`` flag starts more than one process only
-through ``mpirun``.
+On a machine without GPUs, ``--multi_gpu`` with the script's ``--cpu`` (``use_cpu=True`` in the training
+arguments) runs the processes on the CPU over gloo: accelerate's own ``--cpu`` flag starts more than one
+process only through ``mpirun``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from accelerate import PartialState
 from transformers import AutoModelForCausalLM, AutoTokenizer, TrainerCallback, set_seed
 
 from bpf_prune import BPFCallback, calibration_batch, next_token_loss, schedules
-from bpf_prune.groups import base_linear, decoder_layers
+from bpf_prune.groups import base_linear, decoder_layers, lora_adapters
 from bpf_prune.surgery import layer_sizes
 
 TEXTS = [
@@ -52,7 +53,7 @@ def digest(tensors) -> str:
 
 
 class RankRecord(TrainerCallback):
-    """Per step (after the pruning callback): loss, layer sizes, hashes of all weights and of one pruned weight."""
+    """Per step (after the pruning callback): layer sizes, hashes of all weights and of one pruned trainable weight."""
 
     def __init__(self, bpf: BPFCallback):
         self.bpf, self.steps, self.losses = bpf, {}, {}
@@ -62,8 +63,9 @@ class RankRecord(TrainerCallback):
             self.losses[state.global_step] = logs["loss"]
 
     def on_step_end(self, args, state, control, model=None, **kwargs):
-        layer = self.bpf.pruner.layers[0]
-        down = base_linear(decoder_layers(model)[layer].mlp.down_proj).weight
+        down = decoder_layers(model)[self.bpf.pruner.layers[0]].mlp.down_proj
+        adapters = lora_adapters(down)  # with LoRA the base weight is frozen: follow the adapter's A factor
+        down = down.lora_A[adapters[0]].weight if adapters else base_linear(down).weight
         self.steps[state.global_step] = {
             "layer_sizes": layer_sizes(model),
             "weights": digest(p for _, p in sorted(model.named_parameters())),
@@ -101,10 +103,63 @@ def tiny_qwen2(vocab_size: int):
     return AutoModelForCausalLM.from_config(config, dtype=torch.float32)
 
 
-def main(options: argparse.Namespace) -> None:
-    from datasets import Dataset
-    from trl import SFTConfig, SFTTrainer
+def distinct_characters(completions, **kwargs) -> list[float]:
+    """A toy GRPO reward (bpf_train uses the racing env's reward terms instead)."""
+    return [len(set(text)) / 20 for text in completions]
 
+
+def build_trainer(options, model, tokenizer, callbacks):
+    """TRL's SFTTrainer (stage sft) or GRPOTrainer (stage rl) with the options shared by both."""
+    from datasets import Dataset
+    from trl import GRPOConfig, GRPOTrainer, SFTConfig, SFTTrainer
+
+    cuda = torch.cuda.is_available() and not options.cpu
+    common = dict(
+        output_dir=options.output,
+        max_steps=options.steps,
+        learning_rate=options.learning_rate,
+        logging_steps=1,
+        save_strategy="no",
+        report_to="none",
+        use_cpu=not cuda,
+        bf16=cuda and torch.cuda.is_bf16_supported(),
+        activation_checkpointing=False,
+        ddp_find_unused_parameters=False,  # every trainable parameter takes part in the loss
+        disable_tqdm=True,
+    )
+    peft_config = None
+    if options.lora:
+        from peft import LoraConfig
+
+        targets = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+        peft_config = LoraConfig(r=8, lora_alpha=16, target_modules=targets, task_type="CAUSAL_LM")
+    if options.stage == "sft":
+        args = SFTConfig(per_device_train_batch_size=2, max_length=48, **common)
+        dataset = Dataset.from_dict({"text": TEXTS})
+        return SFTTrainer(
+            model=model,
+            args=args,
+            train_dataset=dataset,
+            processing_class=tokenizer,
+            callbacks=callbacks,
+            peft_config=peft_config,
+        )
+    # GRPO regenerates rollouts every num_iterations steps: pruning events wait for that boundary
+    args = GRPOConfig(
+        per_device_train_batch_size=4, num_generations=4, max_completion_length=8, num_iterations=2, **common
+    )
+    return GRPOTrainer(
+        model=model,
+        reward_funcs=distinct_characters,
+        args=args,
+        train_dataset=Dataset.from_dict({"prompt": TEXTS}),
+        processing_class=tokenizer,
+        callbacks=callbacks,
+        peft_config=peft_config,
+    )
+
+
+def main(options: argparse.Namespace) -> None:
     state = PartialState(cpu=options.cpu)
     set_seed(0)
     with state.main_process_first():  # the embedded model is converted once, by the main process
@@ -120,34 +175,16 @@ def main(options: argparse.Namespace) -> None:
         model = AutoModelForCausalLM.from_pretrained(options.model, dtype=torch.float32)
 
     # each rank scores its own share of the calibration texts; BPFCallback averages the scores over the ranks
+    # (in RL this would be the likelihood of each rank's recent high-reward rollouts)
     share = TEXTS[state.process_index :: state.num_processes]
     loss_fn = next_token_loss(calibration_batch(tokenizer, share, num_samples=2, seq_len=32))
-    schedule = schedules.custom([("sft", options.prune_step, options.ratio)], sft_steps=options.steps)
-    bpf = BPFCallback(schedule, stage="sft", loss_fn=loss_fn, layers="all" if options.tiny else "auto")
+    event = (options.stage, options.prune_step, options.ratio)
+    schedule = schedules.custom([event], **{f"{options.stage}_steps": options.steps})
+    bpf = BPFCallback(
+        schedule, stage=options.stage, loss_fn=loss_fn, layers="all" if options.tiny else "auto"
+    )
     record = RankRecord(bpf)
-    cuda = torch.cuda.is_available() and not options.cpu
-    args = SFTConfig(
-        output_dir=options.output,
-        max_steps=options.steps,
-        per_device_train_batch_size=2,
-        learning_rate=options.learning_rate,
-        max_length=48,
-        logging_steps=1,
-        save_strategy="no",
-        report_to="none",
-        use_cpu=not cuda,
-        bf16=cuda and torch.cuda.is_bf16_supported(),
-        activation_checkpointing=False,
-        ddp_find_unused_parameters=False,  # every parameter takes part in the loss
-        disable_tqdm=True,
-    )
-    trainer = SFTTrainer(
-        model=model,
-        args=args,
-        train_dataset=Dataset.from_dict({"text": TEXTS}),
-        processing_class=tokenizer,
-        callbacks=[bpf, record],
-    )
+    trainer = build_trainer(options, model, tokenizer, [bpf, record])
     bpf.attach(trainer)  # callbacks get the unwrapped model; the DDP wrapper is reached through the trainer
     trainer.train()
     if state.is_main_process:
@@ -163,6 +200,8 @@ def parse(argv=None) -> argparse.Namespace:
         "--tiny", action="store_true", help="train a tiny random Qwen2 (tokenizer of --model)"
     )
     parser.add_argument("--cpu", action="store_true", help="run on the CPU (gloo), even with GPUs present")
+    parser.add_argument("--stage", choices=("sft", "rl"), default="sft", help="SFTTrainer or GRPOTrainer")
+    parser.add_argument("--lora", action="store_true", help="train LoRA adapters instead of all weights")
     parser.add_argument("--steps", type=int, default=8, help="optimizer steps")
     parser.add_argument("--prune-step", type=int, default=4, help="prune after this many steps")
     parser.add_argument("--ratio", type=float, default=0.2, help="fraction of prunable parameters removed")

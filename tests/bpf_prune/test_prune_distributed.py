@@ -275,15 +275,20 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-def test_sft_under_accelerate_launch_prunes_the_same_groups_on_both_ranks(tmp_path):
+@pytest.mark.parametrize(
+    ("options", "event_step"),
+    [(("--stage", "sft"), 3), (("--stage", "rl", "--lora"), 4)],  # GRPO: the next generation boundary
+    ids=["sft", "grpo-lora"],
+)
+def test_training_under_accelerate_launch_prunes_the_same_groups_on_both_ranks(tmp_path, options, event_step):
     record = tmp_path / "ranks"
     command = [
         *(sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", str(WORLD)),
         *("--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no"),
         *("--main_process_port", str(_free_port())),
         str(REPO / "examples" / "distributed_sft_pruning.py"),
-        *("--tiny", "--cpu", "--steps", "6", "--prune-step", "3", "--ratio", "0.3"),
-        *("--output", str(tmp_path / "run"), "--record", str(record)),
+        *("--tiny", "--cpu", "--steps", "6", "--prune-step", "3", "--ratio", "0.3", *options),
+        *("--learning-rate", "5e-3", "--output", str(tmp_path / "run"), "--record", str(record)),
     ]
     environment = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
     done = subprocess.run(command, env=environment, capture_output=True, text=True, timeout=240)
@@ -292,13 +297,14 @@ def test_sft_under_accelerate_launch_prunes_the_same_groups_on_both_ranks(tmp_pa
     assert [r["distributed_type"] for r in ranks] == ["DistributedType.MULTI_CPU"] * WORLD
     assert [r["world_size"] for r in ranks] == [WORLD] * WORLD
     first, second = ranks
-    assert [e["step"] for e in first["prune_log"]] == [3] == [e["step"] for e in second["prune_log"]]
+    assert [e["step"] for e in first["prune_log"]] == [event_step] == [e["step"] for e in second["prune_log"]]
     assert first["removed"] == second["removed"] and first["removed"][0]
     for step in map(str, range(1, 7)):  # every step: same sizes and bit-identical weights on both ranks
         assert first["steps"][step] == second["steps"][step]
     steps = first["steps"]
-    assert steps["3"]["pruned_weight_shape"][1] < steps["2"]["pruned_weight_shape"][1] == 64
-    after = [steps[s]["pruned_weight"] for s in ("3", "4", "5", "6")]
+    before, at = steps[str(event_step - 1)], steps[str(event_step)]
+    assert at["pruned_weight_shape"][1] < before["pruned_weight_shape"][1] == 64
+    after = [steps[str(step)]["pruned_weight"] for step in range(event_step, 7)]
     assert len(set(after)) == len(after)  # the pruned weights keep training after the event
-    losses = [first["losses"][s] for s in ("4", "5", "6")]
+    losses = [first["losses"][str(step)] for step in range(event_step + 1, 7)]
     assert all(math.isfinite(loss) for loss in losses)
