@@ -173,6 +173,8 @@ def _unsupported_wrapper(module: nn.Module) -> str | None:
     name = type(module).__name__
     if name in UNSUPPORTED_WRAPPERS:
         return f"the model is wrapped in {name}: {UNSUPPORTED_WRAPPERS[name]}"
+    if not dist.is_available():
+        return None
     from torch.distributed.tensor import DTensor
 
     if any(isinstance(p, DTensor) for p in module.parameters()):
@@ -204,8 +206,9 @@ def rebuild_ddp(wrapper: DistributedDataParallel) -> None:
     """Give ``wrapper`` a new gradient reducer for its module's current parameters, in place.
 
     Takes the steps ``DistributedDataParallel.__setstate__`` takes (build the parameter list, bucket it, make
-    the reducer and logger, re-apply ``static_graph``), after removing the old reducer's autograd hooks, and
-    registers its stateless communication hooks (allreduce, fp16/bf16 compression) on the new reducer.
+    the reducer and logger) after removing the old reducer's autograd hooks, sets ``static_graph`` up as
+    from new (the first iteration records the graph again), and registers the stateless communication hooks
+    (allreduce, fp16/bf16 compression) on the new reducer.
     Options (bucket sizes, ``find_unused_parameters``, ``gradient_as_bucket_view``, process group) are kept.
     Call it on every rank at the same point, with no backward pass in flight.
     """
@@ -213,15 +216,15 @@ def rebuild_ddp(wrapper: DistributedDataParallel) -> None:
     hooks = list(getattr(wrapper, "_comm_hooks", []))
     wrapper._remove_autograd_hooks()
     parameters, expect_sparse_gradient = wrapper._build_params_for_reducer()
+    static_graph, wrapper.static_graph = wrapper.static_graph, False
     wrapper._ddp_init_helper(
         parameters,
         expect_sparse_gradient,
         wrapper._build_debug_param_to_name_mapping(parameters),
-        wrapper.static_graph,
+        static_graph,
     )
-    if wrapper.static_graph:
-        wrapper.reducer._set_static_graph()
-        wrapper.logger._set_static_graph()
+    if static_graph:  # also re-arms the delayed all-reduce of the first (graph-recording) iteration
+        wrapper._set_static_graph()
     wrapper._has_rebuilt_buckets = False
     wrapper._comm_hooks = []
     for hook, state in hooks:

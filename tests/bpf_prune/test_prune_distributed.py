@@ -111,7 +111,7 @@ def scenario_ddp_pruning(rank):
     }
 
 
-def scenario_comm_hooks(rank):
+def scenario_ddp_options(rank):
     from prune_helpers import tiny_model
     from torch.distributed.algorithms.ddp_comm_hooks import default_hooks, powerSGD_hook
     from torch.nn.parallel import DistributedDataParallel
@@ -119,17 +119,27 @@ def scenario_comm_hooks(rank):
     from bpf_prune import Pruner
     from bpf_prune.distributed import fingerprint
 
-    model = tiny_model("llama", layers=2).train()
-    ddp = DistributedDataParallel(model)
-    ddp.register_comm_hook(None, default_hooks.fp16_compress_hook)
-    optimizer = torch.optim.SGD(model.parameters(), lr=0.05, momentum=0.9)
-    Pruner(ddp, importance="magnitude", layers="all").prune_to(0.25, optimizer=optimizer)
-    _train_step(ddp, optimizer, _tokens(300 + rank))
+    def prune_and_train(ddp, optimizer):
+        _train_step(ddp, optimizer, _tokens(300 + rank))
+        Pruner(ddp, importance="magnitude", layers="all").prune_to(0.25, optimizer=optimizer)
+        weight = ddp.module.model.layers[0].mlp.up_proj.weight
+        cut = weight.detach().clone()
+        _train_step(ddp, optimizer, _tokens(310 + rank))
+        return {"fingerprint": fingerprint(ddp.module, 0.25), "trained": not torch.equal(cut, weight)}
+
+    hooked = DistributedDataParallel(tiny_model("llama", layers=2).train())
+    hooked.register_comm_hook(None, default_hooks.fp16_compress_hook)
+    hooked_run = prune_and_train(hooked, torch.optim.SGD(hooked.parameters(), lr=0.05, momentum=0.9))
+    static = DistributedDataParallel(
+        tiny_model("mistral", layers=2).train(), static_graph=True, gradient_as_bucket_view=True
+    )
+    static_run = prune_and_train(static, torch.optim.AdamW(static.parameters(), lr=1e-2))
     powersgd = DistributedDataParallel(tiny_model("llama", layers=2))
     powersgd.register_comm_hook(powerSGD_hook.PowerSGDState(None), powerSGD_hook.powerSGD_hook)
     return {
-        "hook_after_rebuild": ddp._get_ddp_logging_data().get("comm_hook"),
-        "fingerprint": fingerprint(model, 0.25),
+        "hook_after_rebuild": hooked._get_ddp_logging_data().get("comm_hook"),
+        "fp16_hook": hooked_run,
+        "static_graph": static_run,
         "powersgd": _error(lambda: Pruner(powersgd, importance="magnitude")),
     }
 
@@ -164,7 +174,7 @@ SCENARIOS = {
     "averaging": scenario_averaging,
     "agreement": scenario_agreement,
     "ddp_pruning": scenario_ddp_pruning,
-    "comm_hooks": scenario_comm_hooks,
+    "ddp_options": scenario_ddp_options,
     "sharded_engines": scenario_sharded_engines,
 }
 
@@ -244,10 +254,12 @@ def test_ddp_keeps_the_ranks_in_sync_after_the_cut_and_the_pruned_weights_train(
         assert record["same_wrapper_trains"]
 
 
-def test_stateless_comm_hooks_survive_and_stateful_ones_are_refused(ranks):
-    first, second = (record["comm_hooks"] for record in ranks)
+def test_rebuilt_ddp_keeps_its_options_and_refuses_stateful_comm_hooks(ranks):
+    first, second = (record["ddp_options"] for record in ranks)
     assert first["hook_after_rebuild"] == "fp16_compress_hook"
-    assert torch.equal(first["fingerprint"], second["fingerprint"])
+    for run in ("fp16_hook", "static_graph"):
+        assert torch.equal(first[run]["fingerprint"], second[run]["fingerprint"])
+        assert first[run]["trained"] and second[run]["trained"]
     assert "DDP communication hook powerSGD_hook keeps per-bucket state" in first["powersgd"]
     assert first["powersgd"].startswith("NotImplementedError") and "use DDP" in first["powersgd"]
 
