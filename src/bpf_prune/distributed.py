@@ -3,8 +3,9 @@
 Contract, when ``torch.distributed`` is initialised with more than one process:
 
 - ``Pruner.prune_to`` is a collective: every rank calls it at the same point with the same ratio. Importance
-  scores are averaged over the ranks before the selection (:func:`average_across_ranks`), so each rank's
-  calibration or rollout batch counts and every rank selects the same groups.
+  scores are averaged over the ranks before the selection (:func:`scores_of_every_rank`), so each rank's
+  calibration or rollout batch counts and every rank selects the same groups; a loss closure that raises on
+  one rank stops every rank instead of leaving the others waiting.
 - Before and after every event :func:`check_ranks_agree` gathers a fingerprint of each rank's model (the
   target ratio; per decoder layer the head, KV-head and intermediate counts and two checksums of the q/k/v/o
   and gate/up/down weights) and raises on every rank, naming the first layer and ranks that differ.
@@ -22,6 +23,8 @@ Contract, when ``torch.distributed`` is initialised with more than one process:
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 import torch.distributed as dist
@@ -61,6 +64,32 @@ def _collective_device() -> torch.device:
         return torch.device("cpu")
     accelerator = torch.accelerator.current_accelerator()
     return torch.device(accelerator.type, torch.accelerator.current_device_index())
+
+
+def scores_of_every_rank(score: Callable[[], list[torch.Tensor]]) -> list[torch.Tensor]:
+    """``score()`` averaged over the ranks; if it raises on any rank, every rank raises (none is left waiting).
+
+    The rank that failed re-raises its own error; the others raise ``RuntimeError`` naming it.
+    """
+    error = None
+    try:
+        scores = score()
+    except Exception as caught:
+        if world_size() == 1:
+            raise
+        error, scores = caught, []
+    if world_size() > 1:
+        device = _collective_device()
+        flags = [torch.zeros(1, device=device) for _ in range(world_size())]
+        dist.all_gather(flags, torch.tensor([float(error is not None)], device=device))
+        if error is not None:
+            raise error
+        failed = [rank for rank, flag in enumerate(flags) if flag.item()]
+        if failed:
+            raise RuntimeError(
+                f"bpf_prune: scoring the groups failed on rank(s) {failed} (see their error); every rank stops"
+            )
+    return average_across_ranks(scores)
 
 
 def average_across_ranks(tensors: list[torch.Tensor]) -> list[torch.Tensor]:

@@ -348,8 +348,9 @@ class Pruner:
 
     def _family_scores(self, families: Sequence[G.Family]) -> list[torch.Tensor]:
         c = self.config
-        scores = family_scores(self.model, families, self.loss_fn, c.importance, c.taylor, self.generator)
-        return distributed.average_across_ranks(scores)
+        return distributed.scores_of_every_rank(
+            lambda: family_scores(self.model, families, self.loss_fn, c.importance, c.taylor, self.generator)
+        )
 
     # ----------------------------------------------------------------- unstructured
     def _mask_to(self, ratio: float) -> None:
@@ -362,8 +363,11 @@ class Pruner:
         if self.config.allocation == "uniform" and all(t <= z for t, z in zip(targets, zeros, strict=True)):
             return
         c = self.config
-        scores = weight_scores(self.model, self.modules, self.loss_fn, c.importance, c.taylor, self.generator)
-        scores = distributed.average_across_ranks(scores)
+        scores = distributed.scores_of_every_rank(
+            lambda: weight_scores(
+                self.model, self.modules, self.loss_fn, c.importance, c.taylor, self.generator
+            )
+        )
         # Already-masked weights sort first, so masks only ever grow.
         scores = [
             s.float().masked_fill(~m, -math.inf).flatten().cpu() for s, m in zip(scores, masks, strict=True)

@@ -74,6 +74,22 @@ def scenario_agreement(rank):
     return errors
 
 
+def scenario_one_rank_fails_to_score(rank):
+    from prune_helpers import tiny_model
+
+    from bpf_prune import Pruner, next_token_loss
+
+    healthy = next_token_loss({"input_ids": _tokens(rank)})
+
+    def loss_fn(model):
+        if rank == 1:
+            raise RuntimeError("no batch has been scored yet")
+        return healthy(model)
+
+    pruner = Pruner(tiny_model("qwen2", layers=2), loss_fn, layers="all")
+    return _error(lambda: pruner.prune_to(0.3))
+
+
 def scenario_ddp_pruning(rank):
     """Each rank scores its own calibration batch and trains on its own data, through DDP."""
     from prune_helpers import tiny_model
@@ -173,6 +189,7 @@ def scenario_sharded_engines(rank):
 SCENARIOS = {
     "averaging": scenario_averaging,
     "agreement": scenario_agreement,
+    "one_rank_fails": scenario_one_rank_fails_to_score,
     "ddp_pruning": scenario_ddp_pruning,
     "ddp_options": scenario_ddp_options,
     "sharded_engines": scenario_sharded_engines,
@@ -221,6 +238,13 @@ def test_agreement_check_names_what_differs_on_every_rank(ranks):
         assert "decoder layer 1 has different kept weights (sum |w| = " in errors["weights"]
         assert "the replicas diverged" in errors["weights"]
         assert errors["sizes"].endswith("decoder layer 0 has intermediate_size 64 on rank 0, 63 on rank 1")
+
+
+def test_a_loss_that_fails_on_one_rank_stops_every_rank(ranks):
+    assert ranks[1]["one_rank_fails"] == "RuntimeError: no batch has been scored yet"
+    assert ranks[0]["one_rank_fails"] == (
+        "RuntimeError: bpf_prune: scoring the groups failed on rank(s) [1] (see their error); every rank stops"
+    )
 
 
 def _lowest(scores: torch.Tensor, count: int) -> list[int]:
