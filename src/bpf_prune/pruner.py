@@ -10,8 +10,9 @@ again by a new ``Pruner`` (SFT stage, then RL stage) keeps counting from the den
 Allocation of the structured ratio:
 
 - ``uniform`` (default): every prunable layer loses the same fraction of its prunable parameters. Attention
-  is removed in whole KV groups (the nearest count to the ratio, at least one group kept), the MLP makes up
-  the rest, so all prunable layers keep equal shapes.
+  is removed in whole KV groups (the nearest count to the ratio, at least one group kept, and never more than
+  the MLP left by earlier events can make up for), the MLP makes up the rest, so all prunable layers keep
+  equal shapes.
 - ``global``: groups of all prunable layers are ranked together by score per parameter.
 
 ``mlp_align`` rounds every kept intermediate size to the nearest multiple (e.g. 256 for llama.cpp k-quants,
@@ -186,7 +187,9 @@ class Pruner:
         record = getattr(self.model_config, "bpf_dense", None)
         if self.config.mode == "structured" and record is not None:
             recorded = record["prunable_layers"]
-            if self.config.layers not in ("auto", recorded):
+            if self.config.layers != "auto" and G.resolve_layers(self.config.layers, num_layers) != list(
+                recorded
+            ):
                 raise ValueError(
                     f"layers={self.config.layers!r}, but this model was pruned with prunable layers {recorded}: "
                     "pass layers='auto' to continue counting from its dense sizes"
@@ -282,7 +285,10 @@ class Pruner:
             att_pp, mlp_pp = attention.params_per_group(), mlp.params_per_group()
             dense_att, dense_mlp = self._dense_count(attention), self._dense_count(mlp)
             budget = (1 - ratio) * (dense_att * att_pp + dense_mlp * mlp_pp)
-            keep_att = min(max(_round_half_up((1 - ratio) * dense_att), 1), attention.count)
+            # The nearest count of KV groups, but never so few that the MLP, which cannot grow back after an
+            # earlier event, would have to exceed its current size: that would overshoot the ratio.
+            least = math.ceil((budget - mlp.count * mlp_pp) / att_pp - 1e-9)
+            keep_att = min(max(_round_half_up((1 - ratio) * dense_att), least, 1), attention.count)
             keep_mlp = self._align(max(budget - keep_att * att_pp, 0) / mlp_pp, mlp.count)
             counts += [keep_att, keep_mlp]
         return counts

@@ -33,18 +33,21 @@ CONFIG_VERSION = 1
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu-quick": {
-        "sft_steps": 16,
+        "sft_steps": 8,
         "sft_batch_size": 4,
         "sft_learning_rate": 1e-4,
-        "sft_examples": 256,
+        "sft_examples": 64,
         "teacher_budget": 8,
-        "rl_steps": 12,
-        "rl_prompts_per_step": 2,
+        "rl_steps": 8,
+        "rl_prompts_per_step": 1,
         "num_generations": 4,
-        "max_completion_length": 96,
+        "max_completion_length": 128,
         "rl_learning_rate": 1e-5,
         "reward_duration": 6.0,
         "calibration_samples": 4,
+        "history_samples": 3,
+        "compact_prompt": True,
+        "micro_batch_size": 2,
         "save_steps": 4,
         "eval_episodes": 1,
         "eval_decision_cases": 16,
@@ -95,7 +98,9 @@ class RunConfig:
     )
     teacher_budget: int = field(
         default=40,
-        metadata=_help("Simulator trials of the teacher search per behaviour and target (cached)."),
+        metadata=_help(
+            "Simulator trials of the teacher search per behaviour and target (cached); 0 = hand-tuned reference."
+        ),
     )
     sft_examples: int = field(
         default=4000, metadata=_help("SFT examples generated (training commands only).")
@@ -128,6 +133,13 @@ class RunConfig:
     )
     reward_duration: float | None = field(
         default=None, metadata=_help("Seconds driven per reward simulation; default: the env's.")
+    )
+    history_samples: int = field(default=10, metadata=_help("Rows of state history in the prompts."))
+    compact_prompt: bool = field(
+        default=False,
+        metadata=_help(
+            "Short prompts (no MPC formulation, column legend or parameter meanings) for small models on CPUs."
+        ),
     )
     train_track: str = field(
         default="training_ring", metadata=_help("Track of the training episodes (built-in name or CSV).")
@@ -171,13 +183,19 @@ class RunConfig:
             self.target = 0.0
         if self.recipe != "dense" and self.target == 0:
             raise ValueError(f"recipe {self.recipe!r} prunes: give a target in (0, 1), or use recipe 'dense'")
-        positive = ("teacher_budget", "sft_steps", "sft_batch_size", "sft_examples", "rl_steps", "rl_prompts_per_step", "reward_workers",
+        positive = ("sft_steps", "sft_batch_size", "sft_examples", "rl_steps", "rl_prompts_per_step", "reward_workers",
                     "calibration_samples", "rl_prune_events", "eval_episodes", "save_steps", "max_length",
-                    "micro_batch_size")  # fmt: skip
+                    "micro_batch_size", "history_samples")  # fmt: skip
         for name in positive:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}={value!r} must be a positive integer")
+        if (
+            isinstance(self.teacher_budget, bool)
+            or not isinstance(self.teacher_budget, int)
+            or self.teacher_budget < 0
+        ):
+            raise ValueError(f"teacher_budget={self.teacher_budget!r} must be a non-negative integer")
         for name in ("sft_learning_rate", "rl_learning_rate", "max_grad_norm", "temperature"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -211,6 +229,18 @@ class RunConfig:
         if self.run_dir:
             return Path(self.run_dir)
         return Path("runs") / f"{self.module}-{self.recipe}-{self.target:g}-s{self.seed}"
+
+    def env_kwargs(self, split: str, track: str | None = None) -> dict[str, Any]:
+        """Keyword arguments of ``gymnasium.make`` for this run's module on ``track`` (default: the training track)."""
+        kwargs: dict[str, Any] = {
+            "split": split,
+            "track": track or self.train_track,
+            "history_samples": self.history_samples,
+            "compact_prompt": self.compact_prompt,
+        }
+        if self.module == "mpc" and self.reward_duration and split == "train":
+            kwargs["duration"] = self.reward_duration
+        return kwargs
 
     def to_dict(self) -> dict[str, Any]:
         """Flat mapping (pruning fields prefixed), as written to ``config.yaml``."""

@@ -86,10 +86,14 @@ def search_teacher(
 ) -> Teacher:
     """(1+1) evolution strategy over the parameters in normalised coordinates, from the reference.
 
+    ``budget`` is the number of trials; 0 returns the hand-tuned reference unchanged (no simulation).
+
     Each trial perturbs one to three parameters of the best set so far (step size adapted by the 1/5th
     rule) and keeps the change if the mean error over :data:`TEACHER_SEEDS`, plus :data:`PARSIMONY` per
     changed parameter, drops.
     """
+    if budget == 0:
+        return Teacher(_rounded(behaviors.reference_params(behavior, target)), math.nan, math.nan)
     rng = np.random.default_rng(seed)
 
     def cost(params: dict[str, float]) -> tuple[float, float]:
@@ -159,33 +163,53 @@ def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
 
 
 def _rows(
-    env_id: str, count: int, seed: int, progress: Progress = None, **env_config
-) -> list[tuple[dict, dict]]:
-    env = gymnasium.make(env_id, split="train", **env_config)
+    env_id: str, count: int, seed: int, env_kwargs: dict, progress: Progress
+) -> list[tuple[int, dict, dict]]:
+    """``(env_seed, options, (observation, info))`` of ``count`` resets with explicit training commands.
+
+    The command is drawn here and passed as a reset option, so resetting with the same seed and options
+    rebuilds the very same observation (a reset that samples its own command draws differently).
+    """
+    if env_kwargs.get("split") != "train":
+        raise ValueError(
+            "training data comes from training commands only: env_kwargs['split'] must be 'train'"
+        )
+    env = gymnasium.make(env_id, **env_kwargs)
+    rng = np.random.default_rng(seed)
+    behaviors_ = env.unwrapped.config.behaviors
     rows = []
     indices = range(count) if progress is None else progress(range(count), count, f"{env_id} episodes")
     for i in indices:
-        observation, info = env.reset(seed=seed * 1_000_003 + i)
-        rows.append((observation, info))
+        behavior = behaviors_[int(rng.integers(len(behaviors_)))]
+        options = {"command": behaviors.sample_command(rng, "train", behavior)}
+        env_seed = seed * 1_000_003 + i
+        rows.append((env_seed, options, env.reset(seed=env_seed, options=options)))
     env.close()
     return rows
 
 
 def sft_examples(
-    module: str, count: int, track: str, seed: int = 0, teacher_budget: int = 40, progress: Progress = None
+    module: str,
+    count: int,
+    env_kwargs: dict,
+    seed: int = 0,
+    teacher_budget: int = 40,
+    progress: Progress = None,
 ) -> list[dict]:
-    """``count`` conversational prompt/completion pairs for SFT of ``module`` ('mpc' or 'decision')."""
+    """``count`` conversational prompt/completion pairs for SFT of ``module`` ('mpc' or 'decision').
+
+    ``env_kwargs`` configure the env that makes the prompts (``split`` must be ``"train"``).
+    """
     examples = []
     if module == "mpc":
-        teachers = teacher_params(track, teacher_budget, progress)
-        for observation, info in _rows("RaceLLM-v0", count, seed, progress, track=track):
+        teachers = teacher_params(env_kwargs["track"], teacher_budget, progress)
+        for _, _, (observation, info) in _rows("RaceLLM-v0", count, seed, env_kwargs, progress):
             command = behaviors.Command(info["command"], info["behavior"], info["target_speed"])
             params = teachers[(command.behavior, command.target_speed)].params
-            examples.append(
-                _pair(observation["prompt"], prompts.format_answer(params, reasoning(command, params)))
-            )
+            answer = prompts.format_answer(params, reasoning(command, params))
+            examples.append(_pair(observation["prompt"], answer))
     elif module == "decision":
-        for observation, info in _rows("RaceLLMDecision-v0", count, seed, progress, track=track):
+        for _, _, (observation, info) in _rows("RaceLLMDecision-v0", count, seed, env_kwargs, progress):
             why = prompts.explain_decision(info["behavior"], info["history_error"], info["target_speed"])
             examples.append(_pair(observation["prompt"], prompts.format_verdict(info["label"], why)))
     else:
@@ -200,16 +224,18 @@ def _pair(prompt: str, completion: str) -> dict:
     }
 
 
-def rl_prompts(module: str, count: int, track: str, seed: int = 1, progress: Progress = None) -> list[dict]:
-    """GRPO rows: the conversational prompt plus ``env_seed`` and ``env_options`` that rebuild it."""
+def rl_prompts(
+    module: str, count: int, env_kwargs: dict, seed: int = 1, progress: Progress = None
+) -> list[dict]:
+    """GRPO rows: the conversational prompt plus the env seed and command that rebuild its observation."""
     env_id = "RaceLLM-v0" if module == "mpc" else "RaceLLMDecision-v0"
     rows = []
-    for i, (observation, info) in enumerate(_rows(env_id, count, seed, progress, track=track)):
+    for env_seed, _, (observation, info) in _rows(env_id, count, seed, env_kwargs, progress):
         speed = info["target_speed"]
         rows.append(
             {
                 "prompt": [{"role": "user", "content": observation["prompt"]}],
-                "env_seed": seed * 1_000_003 + i,
+                "env_seed": env_seed,
                 "command": info["command"],
                 "behavior": info["behavior"],
                 "target_speed": math.nan if speed is None else float(speed),

@@ -76,7 +76,7 @@ def _mpc_episodes(config: RunConfig) -> list[tuple[int, behaviors.Command]]:
 
 
 def _drive(config: RunConfig, episodes, answers: list[str]) -> list[dict]:
-    env = gymnasium.make("RaceLLM-v0", track=config.eval_track, split="eval")
+    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track))
     rows = []
     for (seed, command), answer in zip(episodes, answers, strict=True):
         env.reset(seed=seed, options={"command": command})
@@ -125,7 +125,7 @@ def _summary(rows: list[dict], tokens: list[int]) -> dict:
 
 def evaluate_mpc(model, tokenizer, config: RunConfig, decision_model=None) -> dict:
     """AvgImprove of the MPC module on the evaluation commands (through the decision module if given)."""
-    env = gymnasium.make("RaceLLM-v0", track=config.eval_track, split="eval")
+    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track))
     episodes = _mpc_episodes(config)
     observations = []
     for seed, command in episodes:
@@ -139,12 +139,15 @@ def evaluate_mpc(model, tokenizer, config: RunConfig, decision_model=None) -> di
     else:
         seconds = env.unwrapped.config.history_seconds
         decision_prompts = [
-            prompts.decision_prompt(i["command"], o["history"], seconds) for o, i in observations
+            prompts.decision_prompt(i["command"], o["history"], seconds, config.compact_prompt)
+            for o, i in observations
         ]
         decisions = generate(decision_model, tokenizer, decision_prompts, config.completion_tokens)
         stages["decision_tokens"] = float(np.mean([n for _, n in decisions]))
         mpc_prompts = [
-            prompts.mpc_prompt(i["command"], o["history"], seconds, i["params"], decision=text)
+            prompts.mpc_prompt(
+                i["command"], o["history"], seconds, i["params"], text, compact=config.compact_prompt
+            )
             for (o, i), (text, _) in zip(observations, decisions, strict=True)
         ]
     answers = generate(model, tokenizer, mpc_prompts, config.completion_tokens)
@@ -156,7 +159,7 @@ def evaluate_mpc(model, tokenizer, config: RunConfig, decision_model=None) -> di
 
 def evaluate_decision(model, tokenizer, config: RunConfig) -> dict:
     """Verdict accuracy of the decision module on decision-env cases of the evaluation commands."""
-    env = gymnasium.make("RaceLLMDecision-v0", track=config.eval_track, split="eval")
+    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track))
     cases = []
     for i in range(config.eval_decision_cases):
         observation, info = env.reset(seed=EVAL_SEED + i)

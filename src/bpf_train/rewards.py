@@ -73,7 +73,10 @@ class EnvRewards:
         if module not in ENV_IDS:
             raise ValueError(f"unknown module {module!r}; choose one of {', '.join(ENV_IDS)}")
         self.module, self.terms = module, TERMS[module]
-        context = multiprocessing.get_context("spawn")
+        # fork where there is one: workers start in milliseconds and never re-import the caller's script
+        # (they only run numpy and CasADi, so torch's threads in the parent do not matter to them).
+        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+        context = multiprocessing.get_context(method)
         self.pool = ProcessPoolExecutor(
             workers, mp_context=context, initializer=_start_worker, initargs=(ENV_IDS[module], env_config)
         )

@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from accelerate import PartialState
+
 from bpf_prune import count_parameters
 from bpf_train import data, recipes
 from bpf_train.config import CONFIG_VERSION, RunConfig
@@ -31,6 +33,8 @@ from bpf_train.progress import RichProgress, console, summary_table, track
 from bpf_train.stages import FINAL, load_model, run_rl, run_sft
 
 RESULTS = "results.json"
+LOCAL_KEYS = ("overwrite", "run_dir")
+"""Settings that do not change what a run trains (a run folder may be moved, or re-run with --overwrite)."""
 STAGE_ORDER = ("sft", "rl", "recovery", "eval")
 
 
@@ -41,15 +45,11 @@ def prepare_folder(config: RunConfig) -> Path:
     if saved.is_file():
         previous = RunConfig.load(saved)  # raises on another version
         finished = (folder / RESULTS).is_file()
-        same = {k: v for k, v in previous.to_dict().items() if k != "overwrite"} == {
-            k: v for k, v in config.to_dict().items() if k != "overwrite"
-        }
+        old, new = previous.to_dict(), config.to_dict()
+        changed = sorted(k for k in new if k not in LOCAL_KEYS and old.get(k) != new[k])
         if config.overwrite:
             shutil.rmtree(folder)
-        elif not same:
-            changed = sorted(
-                k for k, v in config.to_dict().items() if previous.to_dict().get(k) != v and k != "overwrite"
-            )
+        elif changed:
             raise ValueError(
                 f"{folder} holds a run with another configuration (differs in {', '.join(changed)}); "
                 "choose another --run-dir, or pass --overwrite to replace it"
@@ -80,7 +80,9 @@ def run(config: RunConfig, until: str = "eval") -> dict | None:
     """Run (or resume) ``config`` up to and including stage ``until`` ('sft', 'rl', 'recovery', 'eval')."""
     if until not in STAGE_ORDER:
         raise ValueError(f"until={until!r}: choose one of {', '.join(STAGE_ORDER)}")
-    folder = prepare_folder(config)
+    state = PartialState()  # one process, or one of the ranks of `accelerate launch`
+    with state.main_process_first():
+        folder = prepare_folder(config) if state.is_main_process else config.folder
     schedule = recipes.schedule(config)
     model, tokenizer = load_model_and_tokenizer(config.model, config.dtype)
     dense = count_parameters(model)
@@ -94,11 +96,14 @@ def run(config: RunConfig, until: str = "eval") -> dict | None:
             logs[stage] = json.loads((stage_dir / "log.json").read_text())
         else:
             console.rule(f"[bold]{stage}")
-            model, logs[stage] = _train(stage, model, tokenizer, config, schedule, stage_dir)
-            (stage_dir / "log.json").write_text(json.dumps(logs[stage], indent=1))
+            model, logs[stage] = _train(stage, model, tokenizer, config, schedule, stage_dir, state)
+            if state.is_main_process:
+                (stage_dir / "log.json").write_text(json.dumps(logs[stage], indent=1))
         seconds[stage] = time.perf_counter() - started
         if stage == until:
             return None
+    if not state.is_main_process:  # evaluation and results belong to the main process
+        return None
     console.rule("[bold]evaluation")
     started = time.perf_counter()
     evaluation = (
@@ -133,27 +138,30 @@ def run(config: RunConfig, until: str = "eval") -> dict | None:
     return results
 
 
-def _train(stage: str, model, tokenizer, config: RunConfig, schedule, folder: Path):
+def _train(stage: str, model, tokenizer, config: RunConfig, schedule, folder: Path, state: PartialState):
     folder.mkdir(parents=True, exist_ok=True)
+    # Every rank builds the same (seeded) data; the main process first, so it alone fills the teacher cache.
+    with state.main_process_first():
+        if stage == "sft":
+            examples = data.sft_examples(
+                config.module,
+                config.sft_examples,
+                config.env_kwargs("train"),
+                config.seed,
+                config.teacher_budget,
+                progress=track,
+            )
+        else:
+            steps = config.rl_steps if stage == "rl" else config.recovery
+            rows = data.rl_prompts(
+                config.module,
+                steps * config.rl_prompts_per_step * state.num_processes,
+                config.env_kwargs("train"),
+                seed=config.seed + (1 if stage == "rl" else 2),
+                progress=track,
+            )
     if stage == "sft":
-        examples = data.sft_examples(
-            config.module,
-            config.sft_examples,
-            config.train_track,
-            config.seed,
-            config.teacher_budget,
-            progress=track,
-        )
         return run_sft(model, tokenizer, config, examples, schedule, folder, RichProgress("SFT"))
-    steps = config.rl_steps if stage == "rl" else config.recovery
-    count = steps * config.rl_prompts_per_step
-    rows = data.rl_prompts(
-        config.module,
-        count,
-        config.train_track,
-        seed=config.seed + (1 if stage == "rl" else 2),
-        progress=track,
-    )
     return run_rl(
         model,
         tokenizer,

@@ -52,6 +52,7 @@ def _common(config: RunConfig, folder: Path, steps: int, learning_rate: float) -
         "fp16": cuda and config.dtype == "float16",
         "activation_checkpointing": False,
         "disable_tqdm": True,
+        "ddp_find_unused_parameters": False,
     }
 
 
@@ -107,16 +108,16 @@ def run_sft(
         completion_only_loss=True,
         **_common(config, folder, config.sft_steps, config.sft_learning_rate),
     )
+    prune = _prune_callbacks(config, schedule, "sft", calibration)
     trainer = SFTTrainer(
         model=model,
         args=args,
         train_dataset=Dataset.from_list(examples),
         processing_class=tokenizer,
-        callbacks=[*_prune_callbacks(config, schedule, "sft", calibration), *extra_callbacks],
+        callbacks=[*prune, *extra_callbacks],
         peft_config=_lora(config) if resume is None else None,
     )
-    trainer.train(resume_from_checkpoint=str(resume) if resume else None)
-    return _finish(trainer, tokenizer, folder)
+    return _fit(trainer, prune, resume, tokenizer, folder)
 
 
 def run_rl(
@@ -135,7 +136,7 @@ def run_rl(
     resume = last_checkpoint(folder)
     if resume is not None:
         model = load_model(resume, config)
-    rewards = EnvRewards(config.module, config.reward_workers, **env_config(config, config.train_track))
+    rewards = EnvRewards(config.module, config.reward_workers, **config.env_kwargs("train"))
     group = config.group_size
     generation = config.rl_prompts_per_step * group
     micro = min(config.micro_batch_size, generation)
@@ -152,29 +153,20 @@ def run_rl(
         beta=config.beta,
         **_common(config, folder, steps, config.rl_learning_rate),
     )
+    prune = _prune_callbacks(config, schedule, "rl", rewards.rollout_loss(tokenizer))
     trainer = GRPOTrainer(
         model=model,
         reward_funcs=rewards.functions,
         args=args,
         train_dataset=Dataset.from_list(rows),
         processing_class=tokenizer,
-        callbacks=[
-            *_prune_callbacks(config, schedule, "rl", rewards.rollout_loss(tokenizer)),
-            *extra_callbacks,
-        ],
+        callbacks=[*prune, *extra_callbacks],
         peft_config=_lora(config) if resume is None else None,
     )
     try:
-        trainer.train(resume_from_checkpoint=str(resume) if resume else None)
+        return _fit(trainer, prune, resume, tokenizer, folder)
     finally:
         rewards.close()
-    return _finish(trainer, tokenizer, folder)
-
-
-def env_config(config: RunConfig, track: str) -> dict:
-    """Keyword arguments of the env for ``config`` on ``track``."""
-    extra = {"duration": config.reward_duration} if config.module == "mpc" and config.reward_duration else {}
-    return {"track": track, **extra}
 
 
 def _lora(config: RunConfig):
@@ -188,13 +180,23 @@ def _lora(config: RunConfig):
     )
 
 
-def _finish(trainer, tokenizer, folder: Path):
+def _fit(trainer, prune: list[BPFCallback], resume: Path | None, tokenizer, folder: Path):
+    """Train (resuming from ``resume``), then save the final model from the main process only.
+
+    Pruning callbacks are attached to the trainer: under DDP they re-build the wrapper after each event.
+    """
+    for callback in prune:
+        callback.attach(trainer)
+    trainer.train(resume_from_checkpoint=str(resume) if resume else None)
     model = trainer.model
     if hasattr(model, "merge_and_unload"):
         model = model.merge_and_unload()
-    final = folder / FINAL
-    model.save_pretrained(final)
-    tokenizer.save_pretrained(final)
+    accelerator = trainer.accelerator
+    accelerator.wait_for_everyone()
+    if accelerator.is_main_process:
+        model.save_pretrained(folder / FINAL)
+        tokenizer.save_pretrained(folder / FINAL)
+    accelerator.wait_for_everyone()
     log = [
         entry
         for entry in trainer.state.log_history

@@ -83,10 +83,17 @@ def as_vector(params: Mapping[str, float]) -> np.ndarray:
     return np.array([params[name] for name in NAMES], dtype=float)
 
 
-def markdown_table() -> str:
-    """The parameter table as Markdown, for prompts and docs."""
-    rows = ["| name | default | range | unit | meaning |", "|---|---|---|---|---|"]
-    rows += [
-        f"| {p.name} | {p.default:g} | [{p.low:g}, {p.high:g}] | {p.unit} | {p.meaning} |" for p in PARAMETERS
-    ]
+def markdown_table(meanings: bool = True) -> str:
+    """The parameter table as Markdown, for prompts and docs (``meanings=False`` drops that column)."""
+    columns = ["name", "default", "range", "unit", *(["meaning"] if meanings else [])]
+    rows = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for p in PARAMETERS:
+        cells = [
+            p.name,
+            f"{p.default:g}",
+            f"[{p.low:g}, {p.high:g}]",
+            p.unit,
+            *([p.meaning] if meanings else []),
+        ]
+        rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows)

@@ -72,8 +72,9 @@ def _blocks(reasoning: str, answer: str) -> str:
     return f"{REASONING[0]}\n{reasoning.strip()}\n{REASONING[1]}\n{ANSWER[0]}\n{answer}\n{ANSWER[1]}"
 
 
-def history_table(history: np.ndarray, seconds: float) -> str:
-    """The state history as a Markdown table with a legend of its columns (see :mod:`racellm_env.envs.history`)."""
+def history_table(history: np.ndarray, seconds: float, legend: bool = True) -> str:
+    """The state history as a Markdown table with (unless ``legend`` is False) a legend of its columns
+    (see :mod:`racellm_env.envs.history`)."""
     history = np.asarray(history, dtype=float)
     if history.ndim != 2 or history.shape[1] != len(COLUMNS):
         raise ValueError(f"a state history has shape (samples, {len(COLUMNS)}), got {history.shape}")
@@ -82,10 +83,10 @@ def history_table(history: np.ndarray, seconds: float) -> str:
     for row in history:
         cells = (f"{value:.{c.digits}f}" for value, c in zip(row, COLUMNS, strict=True))
         rows.append("| " + " | ".join(cells) + " |")
-    legend = "\n".join(f"- {c.name} [{c.unit}]: {c.meaning}" for c in COLUMNS)
-    return (
-        f"The last {seconds:g} s in {len(history)} samples, oldest first:\n" + "\n".join(rows) + "\n" + legend
-    )
+    text = f"The last {seconds:g} s in {len(history)} samples, oldest first:\n" + "\n".join(rows)
+    if legend:
+        text += "\n" + "\n".join(f"- {c.name} [{c.unit}]: {c.meaning}" for c in COLUMNS)
+    return text
 
 
 def mpc_prompt(
@@ -94,21 +95,24 @@ def mpc_prompt(
     seconds: float,
     current: Mapping[str, float] | None = None,
     decision: str | None = None,
+    compact: bool = False,
 ) -> str:
     """The MPC module's prompt: command, state history, current parameters, parameter table,
-    MPC formulation and answer format. ``decision`` is the decision module's answer, when there is one."""
+    MPC formulation and answer format. ``decision`` is the decision module's answer, when there is one.
+    ``compact`` leaves out the formulation, the history's column legend and the table's meanings (about
+    a third of the full prompt's tokens, for small models on CPUs)."""
     current = P.validate(current or {})
     sections = [
         _MPC_ROLE,
         f"## Human command\n{command}",
-        f"## Robot state history\n{history_table(history, seconds)}",
+        f"## Robot state history\n{history_table(history, seconds, legend=not compact)}",
     ]
     if decision is not None:
         sections.append(f"## Decision module's assessment\n{decision.strip()}")
     sections += [
         f"## Current MPC parameters\n{format_params(current, 'current_mpc_params')}",
-        f"## MPC parameters you may change\n{P.markdown_table()}",
-        f"## MPC formulation\n{formulation_text()}",
+        f"## MPC parameters you may change\n{P.markdown_table(meanings=not compact)}",
+        *([] if compact else [f"## MPC formulation\n{formulation_text()}"]),
         "## Answer format\n"
         "Think about the command and the car's state, then answer in exactly this format:\n"
         + _blocks("your reasoning", f"{PARAMS_NAME} = {{'name': value, ...}}")
@@ -132,13 +136,14 @@ def adherence_rules() -> str:
     )
 
 
-def decision_prompt(command: str, history: np.ndarray, seconds: float) -> str:
-    """The decision module's prompt: command, state history, the adherence rules and the answer format."""
+def decision_prompt(command: str, history: np.ndarray, seconds: float, compact: bool = False) -> str:
+    """The decision module's prompt: command, state history, the adherence rules and the answer format
+    (``compact`` leaves out the history's column legend)."""
     return "\n\n".join(
         [
             _DECISION_ROLE,
             f"## Human command\n{command}",
-            f"## Robot state history\n{history_table(history, seconds)}",
+            f"## Robot state history\n{history_table(history, seconds, legend=not compact)}",
             f"## Rules\n{adherence_rules()}",
             "## Answer format\nThink about which behaviour the command asks for and whether the car meets "
             "its rule, then answer in exactly this format:\n"

@@ -39,12 +39,22 @@ class SharedConfig:
     )
     behaviors: tuple[str, ...] = field(
         default=tuple(behaviors.BEHAVIORS),
-        metadata=_help("Behaviours to sample commands of (uniformly), from centerline/refvel/reverse/smooth."),
+        metadata=_help(
+            "Behaviours to sample commands of (uniformly), from centerline/refvel/reverse/smooth."
+        ),
     )
-    warmup: float = field(default=2.0, metadata=_help("Seconds driven with the start parameters before the first prompt."))
+    warmup: float = field(
+        default=2.0, metadata=_help("Seconds driven with the start parameters before the first prompt.")
+    )
     history_seconds: float = field(default=2.0, metadata=_help("Seconds of state history shown."))
     history_samples: int = field(default=10, metadata=_help("Rows of state history shown (evenly spaced)."))
     solver: str = field(default="rti", metadata=_help("MPC solver: 'rti' (SQP-RTI with HPIPM) or 'ipopt'."))
+    compact_prompt: bool = field(
+        default=False,
+        metadata=_help(
+            "Shorter prompts for small models on CPUs: no MPC formulation, no column legend, no parameter meanings."
+        ),
+    )
 
     def __post_init__(self):
         behaviors.check_split(self.split)
@@ -56,7 +66,9 @@ class SharedConfig:
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
         if not (isinstance(self.history_samples, int) and 1 <= self.history_samples <= 200):
-            raise ValueError(f"config.history_samples must be an integer in [1, 200], got {self.history_samples!r}")
+            raise ValueError(
+                f"config.history_samples must be an integer in [1, 200], got {self.history_samples!r}"
+            )
         check_seconds("history_seconds", self.history_seconds, positive=True)
         check_seconds("warmup", self.warmup)
 
@@ -79,7 +91,9 @@ def check_track(track: object) -> str:
     if not isinstance(track, str) or not (
         track in BUILTIN_TRACKS or (track.endswith(".csv") and Path(track).is_file())
     ):
-        raise ValueError(f"unknown track {track!r}: use one of {', '.join(BUILTIN_TRACKS)} or a TUMFTM .csv file")
+        raise ValueError(
+            f"unknown track {track!r}: use one of {', '.join(BUILTIN_TRACKS)} or a TUMFTM .csv file"
+        )
     return track
 
 
@@ -121,7 +135,9 @@ def check_options(options: Mapping[str, Any] | None, allowed: tuple[str, ...]) -
     return options
 
 
-def choose_command(rng: np.random.Generator, config: SharedConfig, options: Mapping[str, Any]) -> behaviors.Command:
+def choose_command(
+    rng: np.random.Generator, config: SharedConfig, options: Mapping[str, Any]
+) -> behaviors.Command:
     """The episode's command: ``options["command"]`` (a :class:`~racellm_env.behaviors.Command`, or text
     together with ``behavior`` and, for ``refvel``, ``target_speed``), else one sampled from the split."""
     command, behavior, speed = options.get("command"), options.get("behavior"), options.get("target_speed")
@@ -144,7 +160,9 @@ def choose_command(rng: np.random.Generator, config: SharedConfig, options: Mapp
         raise ValueError(f"options['command'] must be a Command or text, got {type(command).__name__}")
     else:
         if behavior is None:
-            behavior = "refvel" if speed is not None else config.behaviors[int(rng.integers(len(config.behaviors)))]
+            behavior = (
+                "refvel" if speed is not None else config.behaviors[int(rng.integers(len(config.behaviors)))]
+            )
         chosen = behaviors.sample_command(rng, config.split, behavior, speed)
     return check_command(chosen)
 
@@ -156,7 +174,9 @@ def check_command(command: behaviors.Command) -> behaviors.Command:
         raise ValueError(f"a command must be 1 to {MAX_COMMAND_CHARS} characters, got {len(text)}")
     bad = sorted(set(text) - CHARSET)
     if bad:
-        raise ValueError(f"command {text!r} has characters outside the prompt charset (printable ASCII): {bad}")
+        raise ValueError(
+            f"command {text!r} has characters outside the prompt charset (printable ASCII): {bad}"
+        )
     return command
 
 

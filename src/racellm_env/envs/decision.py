@@ -43,8 +43,15 @@ class DecisionConfig(common.SharedConfig):
         super().__post_init__()
         common.check_seconds("settle", self.settle)
         weights = np.asarray(self.style_weights, dtype=float)
-        if weights.shape != (len(STYLES),) or not np.all(np.isfinite(weights)) or weights.min() < 0 or weights.sum() <= 0:
-            raise ValueError(f"config.style_weights must be {len(STYLES)} non-negative numbers for {STYLES}, not all zero")
+        if (
+            weights.shape != (len(STYLES),)
+            or not np.all(np.isfinite(weights))
+            or weights.min() < 0
+            or weights.sum() <= 0
+        ):
+            raise ValueError(
+                f"config.style_weights must be {len(STYLES)} non-negative numbers for {STYLES}, not all zero"
+            )
         for name in ("correctness_weight", "format_weight"):
             common.check_weight(name, getattr(self, name))
 
@@ -86,10 +93,14 @@ class RaceLLMDecisionEnv(gym.Env):
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": list(common.RENDER_MODES), "render_fps": 1}
 
-    def __init__(self, config: DecisionConfig | None = None, render_mode: str | None = None, **overrides: Any):
+    def __init__(
+        self, config: DecisionConfig | None = None, render_mode: str | None = None, **overrides: Any
+    ):
         self.config = common.make_config(DecisionConfig, config, overrides)
         if render_mode is not None and render_mode not in common.RENDER_MODES:
-            raise ValueError(f"unknown render_mode {render_mode!r}; choose one of {', '.join(common.RENDER_MODES)}")
+            raise ValueError(
+                f"unknown render_mode {render_mode!r}; choose one of {', '.join(common.RENDER_MODES)}"
+            )
         self.render_mode = render_mode
         self.observation_space = common.observation_space(self.config)
         self.action_space = common.action_space()
@@ -111,7 +122,9 @@ class RaceLLMDecisionEnv(gym.Env):
         drive.drive({}, config.warmup)
         switch = drive.samples
         drive.drive(params, config.settle + config.history_seconds)
-        task = sim.Task(command.behavior, command.target_speed, track, config.settle + config.history_seconds, 0.0)
+        task = sim.Task(
+            command.behavior, command.target_speed, track, config.settle + config.history_seconds, 0.0
+        )
         self._trajectory = drive.trajectory(task, params, switch, drive.samples - switch)
         self._history = state_history(self._trajectory, config.history_seconds, config.history_samples)
         error = history_error(self._history, command.behavior, task.target_speed)
@@ -132,7 +145,9 @@ class RaceLLMDecisionEnv(gym.Env):
         }
         return self._observation(), copy.deepcopy(self._info)
 
-    def _style_params(self, rng: np.random.Generator, command: behaviors.Command) -> tuple[str, dict[str, float]]:
+    def _style_params(
+        self, rng: np.random.Generator, command: behaviors.Command
+    ) -> tuple[str, dict[str, float]]:
         weights = np.asarray(self.config.style_weights, dtype=float)
         style = STYLES[int(rng.choice(len(STYLES), p=weights / weights.sum()))]
         if style == "reference":
@@ -141,7 +156,11 @@ class RaceLLMDecisionEnv(gym.Env):
         if style == "other":
             others = [b for b in behaviors.BEHAVIORS if b != command.behavior]
             other = others[int(rng.integers(len(others)))]
-            speed = behaviors.sample_command(rng, self.config.split, "refvel").target_speed if other == "refvel" else None
+            speed = (
+                behaviors.sample_command(rng, self.config.split, "refvel").target_speed
+                if other == "refvel"
+                else None
+            )
             return f"other:{other}", behaviors.reference_params(other, speed)
         if style == "random":
             names = rng.choice(len(P.NAMES), size=int(rng.integers(1, 4)), replace=False)
@@ -157,7 +176,10 @@ class RaceLLMDecisionEnv(gym.Env):
         verdict, verdict_reason = parsing.parse_verdict(action)
         correct = verdict is not None and verdict == self._info["label"]
         terms = {"correctness": float(correct), "format": float(format_reason is None)}
-        reward = self.config.correctness_weight * terms["correctness"] + self.config.format_weight * terms["format"]
+        reward = (
+            self.config.correctness_weight * terms["correctness"]
+            + self.config.format_weight * terms["format"]
+        )
         self._done = True
         self._info.update(
             verdict=verdict,
@@ -169,7 +191,9 @@ class RaceLLMDecisionEnv(gym.Env):
         return self._observation(), float(reward), True, False, copy.deepcopy(self._info)
 
     def _observation(self) -> dict[str, Any]:
-        prompt = prompts.decision_prompt(self._command.text, self._history, self.config.history_seconds)
+        prompt = prompts.decision_prompt(
+            self._command.text, self._history, self.config.history_seconds, self.config.compact_prompt
+        )
         return {"prompt": prompt, "history": self._history.astype(np.float32)}
 
     def render(self):
@@ -182,4 +206,7 @@ class RaceLLMDecisionEnv(gym.Env):
 
 
 def _clip(params: Mapping[str, float]) -> dict[str, float]:
-    return {name: float(np.clip(value, P.BY_NAME[name].low, P.BY_NAME[name].high)) for name, value in params.items()}
+    return {
+        name: float(np.clip(value, P.BY_NAME[name].low, P.BY_NAME[name].high))
+        for name, value in params.items()
+    }

@@ -26,13 +26,23 @@ class RaceLLMConfig(common.SharedConfig):
 
     duration: float | None = field(
         default=None,
-        metadata=_help("Seconds each turn drives with the new parameters; None = one lap of the racing line."),
+        metadata=_help(
+            "Seconds each turn drives with the new parameters; None = one lap of the racing line."
+        ),
     )
-    max_turns: int = field(default=1, metadata=_help("Answers per episode (1 = one-step episodes, as in GRPO)."))
+    max_turns: int = field(
+        default=1, metadata=_help("Answers per episode (1 = one-step episodes, as in GRPO).")
+    )
     driving_weight: float = field(default=1.0, metadata=_help("Weight of the driving reward."))
-    format_weight: float = field(default=1.0, metadata=_help("Weight of the format reward (one reasoning, one answer block)."))
-    extraction_weight: float = field(default=1.0, metadata=_help("Weight of the extraction reward (a non-empty dict)."))
-    validity_weight: float = field(default=1.0, metadata=_help("Weight of the validity reward (known names, in bounds)."))
+    format_weight: float = field(
+        default=1.0, metadata=_help("Weight of the format reward (one reasoning, one answer block).")
+    )
+    extraction_weight: float = field(
+        default=1.0, metadata=_help("Weight of the extraction reward (a non-empty dict).")
+    )
+    validity_weight: float = field(
+        default=1.0, metadata=_help("Weight of the validity reward (known names, in bounds).")
+    )
 
     def __post_init__(self):
         super().__post_init__()
@@ -101,7 +111,9 @@ class RaceLLMEnv(gym.Env):
     def __init__(self, config: RaceLLMConfig | None = None, render_mode: str | None = None, **overrides: Any):
         self.config = common.make_config(RaceLLMConfig, config, overrides)
         if render_mode is not None and render_mode not in common.RENDER_MODES:
-            raise ValueError(f"unknown render_mode {render_mode!r}; choose one of {', '.join(common.RENDER_MODES)}")
+            raise ValueError(
+                f"unknown render_mode {render_mode!r}; choose one of {', '.join(common.RENDER_MODES)}"
+            )
         self.render_mode = render_mode
         self.observation_space = common.observation_space(self.config)
         self.action_space = common.action_space()
@@ -114,7 +126,9 @@ class RaceLLMEnv(gym.Env):
         config = self.config
         self._command = common.choose_command(self.np_random, config, options)
         track = common.check_track(options.get("track", config.track))
-        self._task = sim.Task(self._command.behavior, self._command.target_speed, track, config.duration, config.warmup)
+        self._task = sim.Task(
+            self._command.behavior, self._command.target_speed, track, config.duration, config.warmup
+        )
         self._start = common.check_params(options.get("params", {}))
         self._sim_seed = int(self.np_random.integers(2**31 - 1))
         self._drive = sim.Drive(track, self._sim_seed, config.solver, self._start)
@@ -142,7 +156,11 @@ class RaceLLMEnv(gym.Env):
         format_reason = parsing.check_format(action)
         parsed = parsing.parse_params(action)
         validity = parsing.check_params(parsed)
-        terms = {"format": float(format_reason is None), "extraction": float(parsed.found), "validity": validity.score}
+        terms = {
+            "format": float(format_reason is None),
+            "extraction": float(parsed.found),
+            "validity": validity.score,
+        }
         error = default_error = None
         if parsed.found:
             seconds = self._task.tested_seconds
@@ -154,7 +172,9 @@ class RaceLLMEnv(gym.Env):
             self._params = applied
             self._trajectory = self._whole_drive(switch, expected)
             error = self._trajectory.error
-            terms["driving"] = float(np.clip(behaviors.improvement(error, default_error), -DRIVING_CLIP, DRIVING_CLIP))
+            terms["driving"] = float(
+                np.clip(behaviors.improvement(error, default_error), -DRIVING_CLIP, DRIVING_CLIP)
+            )
         else:
             terms["driving"] = -DRIVING_CLIP
         self._turn += 1
@@ -202,7 +222,9 @@ class RaceLLMEnv(gym.Env):
     def _observation(self) -> dict[str, Any]:
         config = self.config
         history = state_history(self._trajectory, config.history_seconds, config.history_samples)
-        prompt = prompts.mpc_prompt(self._command.text, history, config.history_seconds, self._params)
+        prompt = prompts.mpc_prompt(
+            self._command.text, history, config.history_seconds, self._params, compact=config.compact_prompt
+        )
         return {"prompt": prompt, "history": history.astype(np.float32)}
 
     def render(self):
@@ -212,5 +234,7 @@ class RaceLLMEnv(gym.Env):
         if self.render_mode == "rgb_array":
             return render.render_rgb(self._trajectory, title)
         header = {"command": self._command.text, "behavior": self._command.behavior, "turn": self._turn}
-        header.update({k: self._last[k] for k in ("error", "default_error", "reward_terms") if k in self._last})
+        header.update(
+            {k: self._last[k] for k in ("error", "default_error", "reward_terms") if k in self._last}
+        )
         return render.ansi_summary(self._trajectory, header)

@@ -20,13 +20,18 @@ def to_params(action: np.ndarray) -> dict[str, float]:
     """A normalised action in [-1, 1]^11 as parameters: -1 is the lower bound, 0 the default, 1 the upper."""
     a = np.clip(np.asarray(action, dtype=float).reshape(len(P.NAMES)), -1.0, 1.0)
     values = np.where(a < 0, DEFAULTS + a * (DEFAULTS - P.LOW), DEFAULTS + a * (P.HIGH - DEFAULTS))
-    return {name: float(np.clip(v, lo, hi)) for name, v, lo, hi in zip(P.NAMES, values, P.LOW, P.HIGH, strict=True)}
+    return {
+        name: float(np.clip(v, lo, hi))
+        for name, v, lo, hi in zip(P.NAMES, values, P.LOW, P.HIGH, strict=True)
+    }
 
 
 def to_action(params: dict[str, float]) -> np.ndarray:
     """Inverse of :func:`to_params` (missing names are the defaults, i.e. 0)."""
     values = np.array([P.validate(params)[name] for name in P.NAMES])
-    scale = np.where(values < DEFAULTS, DEFAULTS - P.LOW, P.HIGH - DEFAULTS)  # every default lies inside its bounds
+    scale = np.where(
+        values < DEFAULTS, DEFAULTS - P.LOW, P.HIGH - DEFAULTS
+    )  # every default lies inside its bounds
     return ((values - DEFAULTS) / scale).astype(np.float32)
 
 
@@ -61,7 +66,13 @@ class NumericParams(gym.Wrapper):
     def step(self, action: np.ndarray):
         params = to_params(action)
         observation, _, terminated, truncated, info = self.env.step(format_answer(params, "numeric action"))
-        return self._numeric(observation, info["applied_params"]), info["reward_terms"]["driving"], terminated, truncated, info
+        return (
+            self._numeric(observation, info["applied_params"]),
+            info["reward_terms"]["driving"],
+            terminated,
+            truncated,
+            info,
+        )
 
     def _numeric(self, observation: dict[str, Any], params: dict[str, float]) -> np.ndarray:
         one_hot = [float(name == self._behavior) for name in behaviors.BEHAVIORS]

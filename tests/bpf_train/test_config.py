@@ -1,0 +1,67 @@
+"""RunConfig: presets, YAML and flags are one thing; bad input names the key and the allowed values."""
+
+import argparse
+
+import pytest
+import yaml
+
+from bpf_train.cli import main
+from bpf_train.config import PRESETS, RunConfig, add_arguments, resolve
+
+
+def test_sources_override_in_order(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump({"sft_steps": 7, "prune_importance": "magnitude", "target": 0.2}))
+    config = resolve("cpu-quick", str(path), {"target": 0.45})
+    assert config.preset == "cpu-quick" and config.rl_steps == PRESETS["cpu-quick"]["rl_steps"]
+    assert config.sft_steps == 7 and config.prune.importance == "magnitude"
+    assert config.target == 0.45
+
+
+def test_yaml_round_trip_and_flag_names(tmp_path):
+    config = resolve("cpu-quick", overrides={"recipe": "ptp+r", "target": 0.1, "prune_mlp_align": 32})
+    config.save(tmp_path / "config.yaml")
+    assert RunConfig.load(tmp_path / "config.yaml") == config
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    flags = vars(parser.parse_args(["--rl-steps", "5", "--prune-layers", "1,2", "--compact-prompt"]))
+    assert flags == {"rl_steps": 5, "prune_layers": [1, 2], "compact_prompt": True}
+    assert set(flags) <= set(config.to_dict())
+
+
+@pytest.mark.parametrize(
+    "values, message",
+    [
+        ({"recipe": "magic"}, "recipe='magic' is not allowed; choose one of dense, ptp"),
+        ({"target": 1.0}, r"target=1.0 must be in \[0, 1\)"),
+        ({"targte": 0.3}, "unknown key 'targte'; did you mean target"),
+        ({"recipe": "bpf-rl", "target": 0.0}, "prunes: give a target"),
+        ({"sft_steps": 0}, "sft_steps=0 must be a positive integer"),
+        ({"num_generations": 1}, "at least 2"),
+        ({"prune_importance": "hessian"}, "importance='hessian'"),
+    ],
+)
+def test_bad_values_name_the_key(values, message):
+    with pytest.raises(ValueError, match=message):
+        resolve(overrides=values)
+
+
+def test_unknown_yaml_key_and_version(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("sft_stepz: 3\n")
+    with pytest.raises(ValueError, match="unknown key 'sft_stepz'; did you mean sft_steps"):
+        resolve(yaml_path=str(path))
+    path.write_text("version: 99\nsft_steps: 3\n")
+    with pytest.raises(ValueError, match="config version 99"):
+        RunConfig.load(path)
+
+
+def test_cli_reports_errors_without_a_traceback(capsys, tmp_path):
+    assert main(["run", "--preset", "cpu-quick", "--target", "1.5"]) == 2
+    assert "target=1.5 must be in [0, 1)" in capsys.readouterr().err
+    assert main(["eval", str(tmp_path)]) == 2
+    assert "config.yaml" in capsys.readouterr().err
+    assert main(["run", "--model", str(tmp_path / "missing"), "--run-dir", str(tmp_path / "r")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["run", "--recipe", "magic"])

@@ -1,0 +1,74 @@
+"""Training data: only training commands, teacher answers that parse back, prompts that rebuild exactly."""
+
+import gymnasium
+import pytest
+
+from bpf_train import data, recipes
+from bpf_train.config import resolve
+from racellm_env import behaviors, parsing
+from racellm_env.behaviors import normalize_command
+
+ENV = {"split": "train", "track": "training_ring", "history_samples": 3}
+
+
+@pytest.fixture(scope="module")
+def mpc_examples():
+    return data.sft_examples("mpc", 12, {**ENV, "compact_prompt": True}, seed=0, teacher_budget=0)
+
+
+def test_evaluation_phrasings_never_reach_training_data(mpc_examples):
+    evaluation = {normalize_command(c.text) for c in behaviors.commands("eval")}
+    decision = data.sft_examples("decision", 8, ENV, seed=0)
+    rows = data.rl_prompts("mpc", 8, {**ENV, "compact_prompt": True})
+    texts = [e["prompt"][0]["content"] for e in mpc_examples + decision] + [
+        r["prompt"][0]["content"] for r in rows
+    ]
+    for text in texts:
+        command = text.split("## Human command\n")[1].split("\n")[0]
+        assert normalize_command(command) not in evaluation
+    with pytest.raises(ValueError, match="training commands only"):
+        data.sft_examples("mpc", 2, {**ENV, "split": "eval"})
+
+
+def test_teacher_answers_parse_back_to_the_teacher_parameters(mpc_examples):
+    for example in mpc_examples:
+        answer = example["completion"][0]["content"]
+        assert parsing.check_format(answer) is None
+        parsed = parsing.parse_params(answer)
+        assert parsed.found and parsing.check_params(parsed).score == 1.0
+        assert "I change" in answer or "defaults already" in answer
+
+
+def test_rl_rows_rebuild_the_same_observation():
+    kwargs = {**ENV, "compact_prompt": True}
+    rows = data.rl_prompts("mpc", 3, kwargs, seed=4)
+    env = gymnasium.make("RaceLLM-v0", **kwargs)
+    for row in rows:
+        observation, _ = env.reset(seed=row["env_seed"], options=data.env_options(row))
+        assert observation["prompt"] == row["prompt"][0]["content"]
+
+
+def test_teacher_search_improves_on_the_default_and_is_cached(tmp_path, monkeypatch):
+    monkeypatch.setenv("BPF_CACHE_DIR", str(tmp_path))
+    teacher = data.search_teacher("refvel", 2.0, "training_ring", budget=2, duration=4.0)
+    assert teacher.error < 0.5 * teacher.default_error
+    assert teacher.params["v_max"] == pytest.approx(2.0, abs=0.3)
+
+
+@pytest.mark.parametrize("recipe", ["dense", "ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl"])
+def test_every_recipe_maps_to_the_papers_schedule(recipe):
+    config = resolve("paper", overrides={"recipe": recipe, "target": 0.3 if recipe != "dense" else 0.0})
+    schedule = recipes.schedule(config)
+    expected = {
+        "dense": None,
+        "ptp": [("post", 0, 0.3)],
+        "ptp+r": [("post", 0, 0.3)],
+        "sft-stage": [("sft", 100, 0.3)],
+        "bpf-rl": [("rl", 400, 0.1), ("rl", 500, 0.2), ("rl", 600, 0.3)],
+        "bpf-sft-rl": [("sft", 100, 0.15), ("rl", 400, 0.2), ("rl", 500, 0.25), ("rl", 600, 0.3)],
+    }[recipe]
+    if expected is None:
+        assert schedule is None
+    else:
+        assert [(e.stage, e.step, pytest.approx(e.ratio)) for e in schedule.events] == expected
+    assert recipes.stages(config) == (("sft", "rl", "recovery") if recipe == "ptp+r" else ("sft", "rl"))

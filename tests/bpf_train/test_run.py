@@ -1,0 +1,103 @@
+"""Whole runs of every recipe on a tiny model: stages, pruning at the scheduled steps, sizes, results, resume."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import pytest
+import torch
+
+from bpf_prune import load_pruned
+from bpf_train.config import resolve
+from bpf_train.run import run
+
+QUICK = dict(
+    sft_steps=2, sft_batch_size=2, sft_examples=4, teacher_budget=0, rl_steps=3, rl_prompts_per_step=1,
+    num_generations=2, max_completion_length=8, micro_batch_size=2, reward_workers=1, reward_duration=1.0,
+    history_samples=2, compact_prompt=True, eval_episodes=1, save_steps=2, calibration_samples=2,
+    prune_layers="all", eval_decision_cases=4, recovery_steps=2, target=0.3,
+)  # fmt: skip
+EXPECTED_EVENTS = {
+    "dense": {},
+    "ptp": {"rl": [3]},
+    "ptp+r": {"rl": [3]},
+    "sft-stage": {"sft": [1]},
+    "bpf-rl": {"rl": [1, 2, 3]},
+    "bpf-sft-rl": {"sft": [1], "rl": [1, 2, 3]},
+}
+
+pytestmark = pytest.mark.slow
+
+
+def config_for(tmp_path, tiny_model_dir, recipe, **extra):
+    values = {
+        **QUICK,
+        "recipe": recipe,
+        "model": str(tiny_model_dir),
+        "run_dir": str(tmp_path / recipe),
+        **extra,
+    }
+    if recipe == "dense":
+        values["target"] = 0.0
+    return resolve(overrides=values)
+
+
+@pytest.mark.parametrize("recipe", list(EXPECTED_EVENTS))
+def test_every_recipe_runs_prunes_on_schedule_and_evaluates(tmp_path, tiny_model_dir, recipe):
+    config = config_for(tmp_path, tiny_model_dir, recipe)
+    results = run(config)
+    folder = config.folder
+    for stage, steps in EXPECTED_EVENTS[recipe].items():
+        log = json.loads((folder / stage / "log.json").read_text())
+        assert [entry["step"] for entry in log if "prune/ratio" in entry] == steps
+    assert (folder / "recovery" / "final").is_dir() == (recipe == "ptp+r")
+    if recipe == "dense":
+        assert results["params"] == results["params_dense"] and not results["pruning"]
+    else:
+        final = results["pruning"][-1]
+        assert final["prune/ratio"] == pytest.approx(0.3, abs=0.02)
+        assert results["params"] == final["prune/params"] < results["params_dense"]
+    evaluation = results["eval"]
+    assert math.isfinite(evaluation["avg_improve"]) and 0 <= evaluation["parse_rate"] <= 1
+    assert len(evaluation["episodes"]) == 20 and evaluation["tokens_per_answer"] > 0
+    assert (folder / "results.json").is_file() and (folder / "reward_curve.png").is_file()
+    with pytest.raises(ValueError, match="finished run"):
+        run(config)
+
+
+def test_decision_module_runs_and_reports_accuracy(tmp_path, tiny_model_dir):
+    results = run(config_for(tmp_path, tiny_model_dir, "bpf-rl", module="decision"))
+    assert 0 <= results["eval"]["accuracy"] <= 1 and len(results["eval"]["cases"]) == 4
+
+
+def test_an_interrupted_run_resumes_with_its_pruned_architecture(tmp_path, tiny_model_dir):
+    whole = config_for(tmp_path, tiny_model_dir, "bpf-sft-rl", rl_steps=4, save_steps=1)
+    run(whole)
+    interrupted = tmp_path / "interrupted"
+    shutil.copytree(whole.folder, interrupted)
+    # Lose everything after RL step 2 (after the first RL pruning event, before the others).
+    for name in ("final", "checkpoint-3", "checkpoint-4", "log.json"):
+        shutil.rmtree(interrupted / "rl" / name, ignore_errors=True)
+        (interrupted / "rl" / name).unlink(missing_ok=True)
+    (interrupted / "results.json").unlink()
+    config = resolve(overrides={**whole.to_dict(), "run_dir": str(interrupted)})
+    resumed = run(config)
+    expected = load_pruned(whole.folder / "rl" / "final").state_dict()
+    actual = load_pruned(interrupted / "rl" / "final").state_dict()
+    assert {k: v.shape for k, v in actual.items()} == {k: v.shape for k, v in expected.items()}
+    for name, tensor in expected.items():
+        torch.testing.assert_close(actual[name], tensor, atol=1e-5, rtol=1e-5, msg=name)
+    log = json.loads((interrupted / "rl" / "log.json").read_text())
+    # Step 2's event comes back with the checkpoint's log and is not applied again.
+    assert [e["step"] for e in log if "prune/ratio" in e] == [2, 3, 4]
+    assert resumed["params"] == json.loads((whole.folder / "results.json").read_text())["params"]
+
+
+def test_another_configuration_in_the_same_folder_is_refused(tmp_path, tiny_model_dir):
+    config = config_for(tmp_path, tiny_model_dir, "dense")
+    run(config, until="sft")
+    other = resolve(overrides={**config.to_dict(), "sft_steps": 3})
+    with pytest.raises(ValueError, match=r"another configuration .* sft_steps"):
+        run(other)
