@@ -41,7 +41,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "rl_steps": 8,
         "rl_prompts_per_step": 1,
         "num_generations": 4,
-        "max_completion_length": 128,
+        "max_completion_length": 160,
         "rl_learning_rate": 1e-5,
         "reward_duration": 6.0,
         "calibration_samples": 4,

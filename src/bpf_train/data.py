@@ -146,20 +146,17 @@ def teacher_params(
 
 
 def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
-    """The teacher's short reasoning: what the command asks for, and what each change does."""
-    behavior = behaviors.BEHAVIORS[command.behavior]
-    goal = f"The driver wants the car to {behavior.description}"
+    """The teacher's short reasoning: what the command asks for, and the changes (kept short: every token
+    of an answer costs the robot decode time)."""
+    goal = f"The driver wants the car to {behaviors.BEHAVIORS[command.behavior].description}"
     if command.behavior == "refvel":
         goal += f" of {command.target_speed:g} m/s"
-    changes = [
-        f"{name} {P.BY_NAME[name].default:g} -> {value:g} ({P.BY_NAME[name].meaning})"
-        for name, value in params.items()
-    ]
-    return (
-        f"{goal}. I change: " + "; ".join(changes) + "."
-        if changes
-        else f"{goal}. The defaults already do it."
+    if not params:
+        return f"{goal}. The defaults already do it."
+    changes = ", ".join(
+        f"{'raise' if value > P.BY_NAME[name].default else 'lower'} {name}" for name, value in params.items()
     )
+    return f"{goal}, so I {changes}."
 
 
 def _rows(

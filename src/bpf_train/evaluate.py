@@ -22,6 +22,7 @@ import torch
 
 import racellm_env  # noqa: F401  (registers the envs)
 from bpf_train.config import RunConfig
+from bpf_train.progress import track
 from racellm_env import behaviors, prompts
 
 EVAL_SEED = 10_000
@@ -37,7 +38,8 @@ def generate(
     tokenizer.padding_side = "left"
     device = next(model.parameters()).device
     out = []
-    for start in range(0, len(prompts_), batch_size):
+    starts = range(0, len(prompts_), batch_size)
+    for start in track(starts, len(starts), f"generating {len(prompts_)} answers"):
         chunk = prompts_[start : start + batch_size]
         texts = [
             tokenizer.apply_chat_template(

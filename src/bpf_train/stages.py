@@ -8,11 +8,14 @@ the checkpoint's config with :func:`bpf_prune.load_pruned` before TRL restores t
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import time
 from pathlib import Path
 
 import torch
 from datasets import Dataset
+from transformers import TrainerCallback
 
 from bpf_prune import BPFCallback, Schedule, load_pruned
 from bpf_train.config import RunConfig
@@ -20,6 +23,32 @@ from bpf_train.rewards import EnvRewards
 
 FINAL = "final"
 """Sub-folder holding a finished stage's model and tokenizer."""
+
+
+class StepTimes(TrainerCallback):
+    """Adds ``time/generation`` and ``time/rewards`` (seconds spent in them since the last log) to the
+    trainer's log, next to TRL's ``step_time``; pruning events log their own ``prune/seconds``."""
+
+    def __init__(self):
+        self.spent = {"generation": 0.0, "rewards": 0.0}
+
+    def timed(self, function, phase: str):
+        """``function`` wrapped so that its wall time counts towards ``phase``."""
+
+        @functools.wraps(function)
+        def wrapper(*args, **kwargs):
+            started = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self.spent[phase] += time.perf_counter() - started
+
+        return wrapper
+
+    def on_log(self, args, state, control, logs=None, **kwargs):
+        if logs and "step_time" in logs and state.log_history:
+            state.log_history[-1].update({f"time/{phase}": seconds for phase, seconds in self.spent.items()})
+            self.spent = dict.fromkeys(self.spent, 0.0)
 
 
 def last_checkpoint(folder: Path) -> Path | None:
@@ -137,6 +166,9 @@ def run_rl(
     if resume is not None:
         model = load_model(resume, config)
     rewards = EnvRewards(config.module, config.reward_workers, **config.env_kwargs("train"))
+    times = StepTimes()
+    model.generate = times.timed(model.generate, "generation")
+    rewards.score = times.timed(rewards.score, "rewards")
     group = config.group_size
     generation = config.rl_prompts_per_step * group
     micro = min(config.micro_batch_size, generation)
@@ -160,7 +192,7 @@ def run_rl(
         args=args,
         train_dataset=Dataset.from_list(rows),
         processing_class=tokenizer,
-        callbacks=[*prune, *extra_callbacks],
+        callbacks=[*prune, times, *extra_callbacks],
         peft_config=_lora(config) if resume is None else None,
     )
     try:

@@ -36,7 +36,7 @@ def test_teacher_answers_parse_back_to_the_teacher_parameters(mpc_examples):
         assert parsing.check_format(answer) is None
         parsed = parsing.parse_params(answer)
         assert parsed.found and parsing.check_params(parsed).score == 1.0
-        assert "I change" in answer or "defaults already" in answer
+        assert ", so I " in answer or "defaults already" in answer
 
 
 def test_rl_rows_rebuild_the_same_observation():

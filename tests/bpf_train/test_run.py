@@ -53,6 +53,8 @@ def test_every_recipe_runs_prunes_on_schedule_and_evaluates(tmp_path, tiny_model
         log = json.loads((folder / stage / "log.json").read_text())
         assert [entry["step"] for entry in log if "prune/ratio" in entry] == steps
     assert (folder / "recovery" / "final").is_dir() == (recipe == "ptp+r")
+    steps = [e for e in json.loads((folder / "rl" / "log.json").read_text()) if "step_time" in e]
+    assert len(steps) == 3 and all(e["time/generation"] > 0 and e["time/rewards"] > 0 for e in steps)
     if recipe == "dense":
         assert results["params"] == results["params_dense"] and not results["pruning"]
     else:
