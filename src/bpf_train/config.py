@@ -52,27 +52,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         "eval_episodes": 1,
         "eval_decision_cases": 16,
     },
-    "cpu-study": {
-        "sft_steps": 12,
-        "sft_batch_size": 4,
-        "sft_learning_rate": 1e-4,
-        "sft_examples": 96,
-        "teacher_budget": 8,
-        "rl_steps": 18,
-        "recovery_steps": 6,
-        "rl_prompts_per_step": 1,
-        "num_generations": 4,
-        "max_completion_length": 160,
-        "rl_learning_rate": 1e-5,
-        "reward_duration": 6.0,
-        "calibration_samples": 4,
-        "history_samples": 3,
-        "compact_prompt": True,
-        "micro_batch_size": 2,
-        "save_steps": 6,
-        "eval_episodes": 1,
-        "eval_decision_cases": 16,
-    },
+}
+PRESETS["cpu-study"] = {
+    **PRESETS["cpu-quick"],
+    "sft_steps": 12,
+    "sft_examples": 96,
+    "rl_steps": 18,
+    "recovery_steps": 6,
+    "save_steps": 6,
 }
 """Named bundles of settings. ``paper`` is the seed paper's setup (SFT 200 steps, RL 900, its pruning
 steps); ``cpu-quick`` runs end to end on a 2-core CPU with the embedded model, with the same event

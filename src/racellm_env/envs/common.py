@@ -185,3 +185,13 @@ def check_params(params: object) -> dict[str, float]:
     if not isinstance(params, Mapping):
         raise ValueError(f"options['params'] must be a dict of MPC parameters, got {type(params).__name__}")
     return P.validate(params)
+
+
+def init_text_env(env, config_class, config, overrides: dict, render_mode: str | None) -> None:
+    """What both envs' ``__init__`` do: the config from a dataclass and/or keywords, the render mode, the spaces."""
+    env.config = make_config(config_class, config, overrides)
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ValueError(f"unknown render_mode {render_mode!r}; choose one of {', '.join(RENDER_MODES)}")
+    env.render_mode = render_mode
+    env.observation_space = observation_space(env.config)
+    env.action_space = action_space()

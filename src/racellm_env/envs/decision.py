@@ -96,14 +96,7 @@ class RaceLLMDecisionEnv(gym.Env):
     def __init__(
         self, config: DecisionConfig | None = None, render_mode: str | None = None, **overrides: Any
     ):
-        self.config = common.make_config(DecisionConfig, config, overrides)
-        if render_mode is not None and render_mode not in common.RENDER_MODES:
-            raise ValueError(
-                f"unknown render_mode {render_mode!r}; choose one of {', '.join(common.RENDER_MODES)}"
-            )
-        self.render_mode = render_mode
-        self.observation_space = common.observation_space(self.config)
-        self.action_space = common.action_space()
+        common.init_text_env(self, DecisionConfig, config, overrides, render_mode)
         self._trajectory: sim.Trajectory | None = None
         self._done = True
 

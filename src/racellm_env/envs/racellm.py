@@ -109,14 +109,7 @@ class RaceLLMEnv(gym.Env):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": list(common.RENDER_MODES), "render_fps": 1}
 
     def __init__(self, config: RaceLLMConfig | None = None, render_mode: str | None = None, **overrides: Any):
-        self.config = common.make_config(RaceLLMConfig, config, overrides)
-        if render_mode is not None and render_mode not in common.RENDER_MODES:
-            raise ValueError(
-                f"unknown render_mode {render_mode!r}; choose one of {', '.join(common.RENDER_MODES)}"
-            )
-        self.render_mode = render_mode
-        self.observation_space = common.observation_space(self.config)
-        self.action_space = common.action_space()
+        common.init_text_env(self, RaceLLMConfig, config, overrides, render_mode)
         self._drive: sim.Drive | None = None
         self._done = True
 
