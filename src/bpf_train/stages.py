@@ -199,6 +199,7 @@ def run_rl(
         return _fit(trainer, prune, resume, tokenizer, folder)
     finally:
         rewards.close()
+        vars(model).pop("generate", None)  # the timing wrapper
 
 
 def _lora(config: RunConfig):
