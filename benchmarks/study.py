@@ -7,7 +7,9 @@
 Arms: ``dense`` and, at each target ratio, ``ptp``, ``ptp+r``, ``sft-stage``, ``bpf-rl`` and ``bpf-sft-rl``
 for the MPC module, with the ``cpu-study`` preset. Arms whose SFT stage does not prune (dense, ptp, ptp+r,
 bpf-rl) share one SFT per seed, copied into their run folders before they start (it is the same
-computation). Run folders live in ``--work`` (checkpoints, not committed); each finished arm's
+computation). Likewise ``ptp`` resumes from the dense arm's last RL checkpoint (one that kept its rollouts,
+which the post-training prune scores with), so its RL stage only prunes, and ``ptp+r`` starts from the
+``ptp`` arm's finished RL stage, so it only adds the recovery (their ``seconds`` show that). Run folders live in ``--work`` (checkpoints, not committed); each finished arm's
 ``results.json`` is summarised into ``benchmarks/results/<arm>-<ratio>-s<seed>.json`` with the command,
 versions and seeds that produced it, and those files are committed.
 
@@ -28,7 +30,9 @@ import numpy as np
 
 from bpf_train.config import resolve
 from bpf_train.plots import pareto
+from bpf_train.rewards import ROLLOUTS
 from bpf_train.run import RESULTS, prepare_folder, run
+from bpf_train.stages import last_checkpoint
 
 RESULTS_DIR = Path(__file__).parent / "results"
 RECIPES = ("ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl")
@@ -42,6 +46,16 @@ def arms(ratios: list[float]) -> list[tuple[str, float]]:
 
 def name(recipe: str, ratio: float, seed: int, model_tag: str) -> str:
     return f"{model_tag}{recipe}-{ratio:g}-s{seed}"
+
+
+def _share_rl(recipe: str, dense: Path, ptp: Path, folder: Path) -> None:
+    """Start ``ptp`` from the dense arm's last RL checkpoint, ``ptp+r`` from the ``ptp`` arm's RL stage."""
+    if recipe == "ptp" and (dense / "rl" / "final").is_dir():
+        checkpoint = last_checkpoint(dense / "rl")
+        if checkpoint is not None and (checkpoint / ROLLOUTS).is_file():
+            shutil.copytree(checkpoint, folder / "rl" / checkpoint.name)
+    if recipe == "ptp+r" and (ptp / "rl" / "final").is_dir():
+        shutil.copytree(ptp / "rl", folder / "rl")
 
 
 def run_arm(recipe: str, ratio: float, seed: int, args) -> Path:
@@ -61,11 +75,13 @@ def run_arm(recipe: str, ratio: float, seed: int, args) -> Path:
             "model": args.model,
         },
     )
-    shared = args.work / name("dense", 0.0, seed, tag) / "sft"
+    dense = args.work / name("dense", 0.0, seed, tag)
     if not (folder / RESULTS).is_file():
         prepare_folder(config)
-        if recipe in SHARED_SFT[1:] and (shared / "final").is_dir() and not (folder / "sft").exists():
-            shutil.copytree(shared, folder / "sft")
+        if recipe in SHARED_SFT[1:] and (dense / "sft" / "final").is_dir() and not (folder / "sft").exists():
+            shutil.copytree(dense / "sft", folder / "sft")
+        if not (folder / "rl").exists():
+            _share_rl(recipe, dense, args.work / name("ptp", ratio, seed, tag), folder)
         run(config)
     results = json.loads((folder / RESULTS).read_text())
     summary = {

@@ -8,16 +8,20 @@ the completion's text. All completions of one prompt go to one worker, so the de
 they are compared with is simulated once.
 
 :meth:`EnvRewards.rollout_loss` turns the last scored batch into the loss that RL-stage pruning events
-score importance with: the reward-weighted negative log-likelihood of those completions.
+score importance with: the reward-weighted negative log-likelihood of those completions. The batch is
+kept with every checkpoint (:meth:`EnvRewards.save_last`), so a run resumed right before an event, or
+right before the post-training prune, scores with the rollouts it would have had.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import multiprocessing
 from collections import defaultdict
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import gymnasium
 import torch
@@ -25,6 +29,8 @@ import torch
 from bpf_train.data import env_options
 
 ENV_IDS = {"mpc": "RaceLLM-v0", "decision": "RaceLLMDecision-v0"}
+ROLLOUTS = "rollouts.json"
+"""File of a checkpoint holding the last scored batch."""
 TERMS = {"mpc": ("driving", "format", "extraction", "validity"), "decision": ("correctness", "format")}
 
 _worker_env = None
@@ -121,6 +127,16 @@ class EnvRewards:
             self.last = {"prompts": list(prompts), "completions": texts, "results": results}
         return self.last["results"]
 
+    def save_last(self, folder: Path) -> None:
+        """Write the last scored batch to ``folder/rollouts.json`` (nothing when none was scored)."""
+        if self.last is not None:
+            (folder / ROLLOUTS).write_text(json.dumps(self.last))
+
+    def load_last(self, folder: Path) -> None:
+        """Restore the batch :meth:`save_last` wrote to ``folder``, if it did."""
+        if (folder / ROLLOUTS).is_file():
+            self.last = json.loads((folder / ROLLOUTS).read_text())
+
     def rollout_loss(self, tokenizer) -> Callable[[torch.nn.Module], torch.Tensor]:
         """Importance loss of RL-stage pruning events: reward-weighted NLL of the last batch's completions.
 
@@ -131,7 +147,8 @@ class EnvRewards:
         def loss_fn(model: torch.nn.Module) -> torch.Tensor:
             if self.last is None:
                 raise RuntimeError(
-                    "no batch has been scored yet: RL pruning events need one generation first"
+                    "no batch has been scored yet: RL pruning events need one generation first (a run "
+                    f"resumed from a checkpoint without {ROLLOUTS} has none until it generates)"
                 )
             rewards = torch.tensor([r["reward"] for r in self.last["results"]], dtype=torch.float32)
             weights = rewards - rewards.min() + 1e-3

@@ -51,6 +51,17 @@ class StepTimes(TrainerCallback):
             self.spent = dict.fromkeys(self.spent, 0.0)
 
 
+class KeepRollouts(TrainerCallback):
+    """Saves the rewards' last scored batch into every checkpoint the trainer writes."""
+
+    def __init__(self, rewards: EnvRewards):
+        self.rewards = rewards
+
+    def on_save(self, args, state, control, **kwargs):
+        if state.is_world_process_zero:
+            self.rewards.save_last(Path(args.output_dir) / f"checkpoint-{state.global_step}")
+
+
 def last_checkpoint(folder: Path) -> Path | None:
     """The newest ``checkpoint-N`` in ``folder``, if any."""
     checkpoints = sorted(folder.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))
@@ -166,6 +177,8 @@ def run_rl(
     if resume is not None:
         model = load_model(resume, config)
     rewards = EnvRewards(config.module, config.reward_workers, **config.env_kwargs("train"))
+    if resume is not None:
+        rewards.load_last(resume)
     times = StepTimes()
     model.generate = times.timed(model.generate, "generation")
     rewards.score = times.timed(rewards.score, "rewards")
@@ -192,7 +205,7 @@ def run_rl(
         args=args,
         train_dataset=Dataset.from_list(rows),
         processing_class=tokenizer,
-        callbacks=[*prune, times, *extra_callbacks],
+        callbacks=[*prune, times, KeepRollouts(rewards), *extra_callbacks],
         peft_config=_lora(config) if resume is None else None,
     )
     try:

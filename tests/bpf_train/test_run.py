@@ -97,6 +97,25 @@ def test_an_interrupted_run_resumes_with_its_pruned_architecture(tmp_path, tiny_
     assert resumed["params"] == json.loads((whole.folder / "results.json").read_text())["params"]
 
 
+def test_a_run_stopped_after_its_last_rl_step_still_prunes_after_training(tmp_path, tiny_model_dir):
+    whole = config_for(tmp_path, tiny_model_dir, "ptp", save_steps=1)
+    run(whole)
+    assert (whole.folder / "rl" / "checkpoint-3" / "rollouts.json").is_file()
+    stopped = tmp_path / "stopped"
+    shutil.copytree(whole.folder, stopped)
+    # Training reached its last step and checkpoint, but the post-training prune never ran.
+    shutil.rmtree(stopped / "rl" / "final")
+    for name in ("rl/log.json", "results.json"):
+        (stopped / name).unlink()
+    resumed = run(resolve(overrides={**whole.to_dict(), "run_dir": str(stopped)}))
+    expected = load_pruned(whole.folder / "rl" / "final").state_dict()
+    actual = load_pruned(stopped / "rl" / "final").state_dict()
+    assert {k: v.shape for k, v in actual.items()} == {k: v.shape for k, v in expected.items()}
+    for name, tensor in expected.items():
+        torch.testing.assert_close(actual[name], tensor, atol=1e-5, rtol=1e-5, msg=name)
+    assert resumed["params"] < resumed["params_dense"]
+
+
 def test_another_configuration_in_the_same_folder_is_refused(tmp_path, tiny_model_dir):
     config = config_for(tmp_path, tiny_model_dir, "dense")
     run(config, until="sft")
