@@ -121,15 +121,16 @@ def report(paths: list[Path], figure: Path) -> str:
         rows.items(), key=lambda item: (item[0][1], order.get(item[0][0], 99))
     ):
         scores = np.array([g["eval"]["avg_improve"] for g in group])
-        errors = [
-            np.mean([g["eval"]["per_behavior"][b]["error"] for g in group])
+        errors = [  # over the runs in which some answer parsed; none is '-'
+            [g["eval"]["per_behavior"][b]["error"] for g in group]
             for b in ("centerline", "refvel", "reverse", "smooth")
         ]
+        errors = [np.mean([e for e in values if not np.isnan(e)] or [np.nan]) for values in errors]
         spread = f"{scores.std(ddof=1):.1f}" if len(scores) > 1 else "-"
         lines.append(
             f"| {recipe} | {target:g} | {len(group)} | {np.mean([g['params'] for g in group]) / 1e6:.1f} | "
             f"{scores.mean():.1f} ± {spread} | "
-            + " | ".join(f"{e:.3f}" for e in errors)
+            + " | ".join("-" if np.isnan(e) else f"{e:.3f}" for e in errors)
             + f" | {100 * np.mean([g['eval']['parse_rate'] for g in group]):.0f} | "
             f"{np.mean([g['eval']['tokens_per_answer'] for g in group]):.0f} |"
         )
