@@ -44,6 +44,22 @@ def arms(ratios: list[float]) -> list[tuple[str, float]]:
     return [("dense", 0.0)] + [(recipe, ratio) for ratio in ratios for recipe in RECIPES]
 
 
+def parse_arm(arm: str, parser: argparse.ArgumentParser) -> tuple[str, float]:
+    """``"bpf-rl@0.2"`` -> ``("bpf-rl", 0.2)``; ``"dense"`` -> ``("dense", 0.0)``."""
+    if arm == "dense":
+        return ("dense", 0.0)
+    recipe, _, ratio = arm.partition("@")
+    try:
+        target = float(ratio)
+    except ValueError:
+        target = None
+    if recipe not in RECIPES or target is None or not 0 < target < 1:
+        parser.error(
+            f"arm {arm!r}: expected recipe@ratio with recipe in {', '.join(RECIPES)} and 0 < ratio < 1"
+        )
+    return (recipe, target)
+
+
 def name(recipe: str, ratio: float, seed: int, model_tag: str) -> str:
     return f"{model_tag}{recipe}-{ratio:g}-s{seed}"
 
@@ -143,7 +159,9 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("action", choices=("run", "report"))
-    parser.add_argument("--arms", nargs="*", help="recipe@ratio (or dense); default: all arms")
+    parser.add_argument(
+        "--arms", nargs="*", help="recipe@ratio (or dense), run in this order; default: all arms"
+    )
     parser.add_argument("--ratios", type=float, nargs="+", default=[0.2, 0.45])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--model", default="embedded:smollm2-135m-instruct")
@@ -155,10 +173,7 @@ def main() -> None:
         return
     chosen = arms(args.ratios)
     if args.arms:
-        wanted = {
-            ("dense", 0.0) if a == "dense" else (a.split("@")[0], float(a.split("@")[1])) for a in args.arms
-        }
-        chosen = [arm for arm in chosen if arm in wanted]
+        chosen = [parse_arm(arm, parser) for arm in args.arms]
     for seed in args.seeds:
         for recipe, ratio in chosen:
             print(run_arm(recipe, ratio, seed, args))
