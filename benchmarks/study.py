@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import sys
 from pathlib import Path
@@ -29,12 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from bpf_train.config import resolve
-from bpf_train.plots import pareto
+from bpf_train.plots import pareto, removed_per_lost_point
 from bpf_train.rewards import ROLLOUTS
 from bpf_train.run import RESULTS, prepare_folder, run
 from bpf_train.stages import last_checkpoint
 
 RESULTS_DIR = Path(__file__).parent / "results"
+BEHAVIORS = ("centerline", "refvel", "reverse", "smooth")
 RECIPES = ("ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl")
 SHARED_SFT = ("dense", "ptp", "ptp+r", "bpf-rl")
 """Recipes whose SFT stage trains without pruning, so one SFT per seed serves them all."""
@@ -123,34 +125,67 @@ def run_arm(recipe: str, ratio: float, seed: int, args) -> Path:
     return out
 
 
-def report(paths: list[Path], figure: Path) -> str:
-    rows: dict[tuple[str, float], list[dict]] = {}
+def _short(model: str) -> str:
+    return model.split(":")[-1].split("/")[-1]
+
+
+def report(paths: list[Path], figure: Path, efficiency_figure: Path) -> str:
+    """The markdown table of every arm (mean over seeds) and the two figures.
+
+    "M removed per lost point" is the paper's efficiency measure: parameters removed (millions) per point
+    of AvgImprove lost against the dense arm of the same model; for a smaller dense model, against the
+    largest dense model in the results (the pick-a-smaller-model baseline).
+    """
+    groups: dict[tuple[str, str, float], list[dict]] = {}
     for path in paths:
         result = json.loads(path.read_text())
-        rows.setdefault((result["recipe"], result["target"]), []).append(result)
+        groups.setdefault((result["model"], result["recipe"], result["target"]), []).append(result)
+    score = {arm: np.array([g["eval"]["avg_improve"] for g in group]) for arm, group in groups.items()}
+    params = {arm: float(np.mean([g["params"] for g in group])) for arm, group in groups.items()}
+    dense = {arm[0]: arm for arm in groups if arm[1] == "dense"}
+    largest = max(dense, key=lambda model: params[dense[model]], default=None)
+
+    def removed_per_point(arm) -> float | None:
+        model, recipe, _ = arm
+        reference = dense.get(largest if recipe == "dense" else model)
+        if reference is None or reference == arm:
+            return None
+        lost = score[reference].mean() - score[arm].mean()
+        return (params[reference] - params[arm]) / 1e6 / lost if lost > 0 else math.inf
+
     lines = [
-        "| arm | target | seeds | parameters (M) | AvgImprove % (mean ± sd) | E_c | E_v | E_r | E_s | parse % | tokens |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| model | arm | target | seeds | parameters (M) | AvgImprove % (mean ± sd) | "
+        "M removed per lost point | E_c | E_v | E_r | E_s | parse % | tokens |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     order = {r: i for i, r in enumerate(("dense", *RECIPES))}
-    for (recipe, target), group in sorted(
-        rows.items(), key=lambda item: (item[0][1], order.get(item[0][0], 99))
-    ):
-        scores = np.array([g["eval"]["avg_improve"] for g in group])
+    bars = []
+    for arm in sorted(groups, key=lambda a: (-params[dense.get(a[0], a)], a[2], order.get(a[1], 99))):
+        model, recipe, target = arm
+        group, scores = groups[arm], score[arm]
         errors = [  # over the runs in which some answer parsed; none is '-'
-            [g["eval"]["per_behavior"][b]["error"] for g in group]
-            for b in ("centerline", "refvel", "reverse", "smooth")
+            np.mean(
+                [e for g in group if not np.isnan(e := g["eval"]["per_behavior"][b]["error"])] or [np.nan]
+            )
+            for b in BEHAVIORS
         ]
-        errors = [np.mean([e for e in values if not np.isnan(e)] or [np.nan]) for values in errors]
         spread = f"{scores.std(ddof=1):.1f}" if len(scores) > 1 else "-"
+        efficiency = removed_per_point(arm)
+        if efficiency is not None and math.isfinite(efficiency):
+            label = f"{_short(model)}\n{recipe} {target:.0%}" if len(dense) > 1 else f"{recipe}\n{target:.0%}"
+            bars.append((label, recipe, efficiency))
         lines.append(
-            f"| {recipe} | {target:g} | {len(group)} | {np.mean([g['params'] for g in group]) / 1e6:.1f} | "
+            f"| {_short(model)} | {recipe} | {target:g} | {len(group)} | {params[arm] / 1e6:.1f} | "
             f"{scores.mean():.1f} ± {spread} | "
+            + ("-" if efficiency is None else "no loss" if math.isinf(efficiency) else f"{efficiency:.2f}")
+            + " | "
             + " | ".join("-" if np.isnan(e) else f"{e:.3f}" for e in errors)
             + f" | {100 * np.mean([g['eval']['parse_rate'] for g in group]):.0f} | "
             f"{np.mean([g['eval']['tokens_per_answer'] for g in group]):.0f} |"
         )
-    pareto(paths, figure, title="Schedule study: SmolLM2-135M, MPC module (cpu-study)")
+    pareto(paths, figure, title="Schedule study: parameters vs AvgImprove (MPC module, cpu-study)")
+    if bars:
+        removed_per_lost_point(bars, efficiency_figure)
     return "\n".join(lines)
 
 
@@ -167,9 +202,10 @@ def main() -> None:
     parser.add_argument("--model", default="embedded:smollm2-135m-instruct")
     parser.add_argument("--work", type=Path, default=Path("runs/study"))
     parser.add_argument("--figure", type=Path, default=Path("docs/study_pareto.png"))
+    parser.add_argument("--efficiency-figure", type=Path, default=Path("docs/study_efficiency.png"))
     args = parser.parse_args()
     if args.action == "report":
-        print(report(sorted(RESULTS_DIR.glob("*.json")), args.figure))
+        print(report(sorted(RESULTS_DIR.glob("*.json")), args.figure, args.efficiency_figure))
         return
     chosen = arms(args.ratios)
     if args.arms:

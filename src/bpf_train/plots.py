@@ -1,4 +1,5 @@
-"""The run's pictures: RL reward curves with the pruning events marked, and the paper's Pareto figure."""
+"""The run's pictures: RL reward curves with the pruning events marked, and the paper's Pareto and
+removed-parameters-per-lost-point figures."""
 
 from __future__ import annotations
 
@@ -81,6 +82,21 @@ def pareto(results_files: Iterable[Path], out: Path, title: str = "Control adapt
     axes.set_title(title)
     axes.legend(fontsize=8)
     axes.grid(alpha=0.3)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return _save(figure, out)
+
+
+def removed_per_lost_point(bars: list[tuple[str, str, float]], out: Path) -> Path:
+    """Bars of parameters removed (millions) per AvgImprove point lost, one (label, recipe, value) per arm."""
+    figure = Figure(figsize=(max(4.0, 0.9 * len(bars) + 1.5), 3.8))
+    axes = figure.add_subplot()
+    labels, recipes, values = zip(*bars, strict=True)
+    axes.bar(range(len(bars)), values, color=[RECIPE_STYLE.get(r, ("grey", "x"))[0] for r in recipes])
+    axes.set_xticks(range(len(bars)), labels, fontsize=7)
+    axes.set_ylabel("M parameters removed per lost point")
+    axes.set_title("Removed per lost point (higher is better)")
+    axes.grid(alpha=0.3, axis="y")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     return _save(figure, out)
