@@ -1,21 +1,31 @@
 """The schedule study: every arm of the paper on the embedded model, same seeds and step budget, and a report.
 
     python benchmarks/study.py run                 # all arms, resumable; each finished arm is kept
-    python benchmarks/study.py run --arms bpf-rl@0.2 dense --seeds 0
-    python benchmarks/study.py report              # table + Pareto figure from benchmarks/results/
+    python benchmarks/study.py run --arms dense bpf-rl@0.2 --seeds 0   # some arms, in this order
+    python benchmarks/study.py report              # table + figures from benchmarks/results/
 
 Arms: ``dense`` and, at each target ratio, ``ptp``, ``ptp+r``, ``sft-stage``, ``bpf-rl`` and ``bpf-sft-rl``
-for the MPC module, with the ``cpu-study`` preset. Arms whose SFT stage does not prune (dense, ptp, ptp+r,
+for the MPC module, with the ``cpu-study`` preset (``--preset`` picks another). Arms whose SFT stage does not prune (dense, ptp, ptp+r,
 bpf-rl) share one SFT per seed, copied into their run folders before they start (it is the same
 computation). Likewise ``ptp`` resumes from the dense arm's last RL checkpoint (one that kept its rollouts,
 which the post-training prune scores with), so its RL stage only prunes, and ``ptp+r`` starts from the
-``ptp`` arm's finished RL stage, so it only adds the recovery (their ``seconds`` show that). Run folders live in ``--work`` (checkpoints, not committed); each finished arm's
-``results.json`` is summarised into ``benchmarks/results/<arm>-<ratio>-s<seed>.json`` with the command,
-versions and seeds that produced it, and those files are committed.
+``ptp`` arm's finished RL stage, so it only adds the recovery (their ``seconds`` show that). Run folders
+live in ``--work`` (checkpoints, not committed); each finished arm's ``results.json`` is summarised into
+``--results`` (default ``benchmarks/results/``) as ``<arm>-<ratio>-s<seed>.json`` with the command,
+versions and seeds that produced it, and those files are committed. Give each preset its own ``--work`` and
+``--results``.
 
-With the Qwen2.5 family on a machine that has it, ``--model Qwen/Qwen2.5-3B-Instruct`` runs the same study,
-and the dense ``--model Qwen/Qwen2.5-1.5B-Instruct`` arm gives the smaller-dense-model baseline of the
-paper's removed-parameters-per-lost-point figure (``report`` draws it when such a result exists).
+With the Qwen2.5 family on a machine that has it (a GPU and the hub or its cache), the paper's study is::
+
+    python benchmarks/study.py run --preset paper --results benchmarks/results-paper \
+        --model Qwen/Qwen2.5-3B-Instruct --ratios 0.2 0.45
+    python benchmarks/study.py run --preset paper --results benchmarks/results-paper \
+        --model Qwen/Qwen2.5-1.5B-Instruct --arms dense
+    python benchmarks/study.py report --results benchmarks/results-paper --figure paper_pareto.png \
+        --efficiency-figure paper_efficiency.png
+
+where the smaller dense model is the pick-a-smaller-model baseline of the removed-parameters-per-lost-point
+figure (``report`` draws it whenever such a result exists).
 """
 
 from __future__ import annotations
@@ -29,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bpf_train.config import resolve
+from bpf_train.config import PRESETS, resolve
 from bpf_train.plots import pareto, removed_per_lost_point
 from bpf_train.rewards import ROLLOUTS
 from bpf_train.run import RESULTS, prepare_folder, run
@@ -78,13 +88,13 @@ def _share_rl(recipe: str, dense: Path, ptp: Path, folder: Path) -> None:
 
 def run_arm(recipe: str, ratio: float, seed: int, args) -> Path:
     tag = "" if args.model == "embedded:smollm2-135m-instruct" else args.model.replace("/", "_") + "-"
-    out = RESULTS_DIR / f"{name(recipe, ratio, seed, tag)}.json"
+    out = args.results / f"{name(recipe, ratio, seed, tag)}.json"
     if out.is_file():
         print(f"{out.name}: done")
         return out
     folder = args.work / name(recipe, ratio, seed, tag)
     config = resolve(
-        "cpu-study",
+        args.preset,
         overrides={
             "recipe": recipe,
             "target": ratio,
@@ -120,7 +130,7 @@ def run_arm(recipe: str, ratio: float, seed: int, args) -> Path:
     }
     summary["eval"] = {k: v for k, v in results["eval"].items() if k != "episodes"}
     summary["command"] = " ".join(sys.argv)
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    args.results.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=1, default=str))
     return out
 
@@ -183,7 +193,7 @@ def report(paths: list[Path], figure: Path, efficiency_figure: Path) -> str:
             + f" | {100 * np.mean([g['eval']['parse_rate'] for g in group]):.0f} | "
             f"{np.mean([g['eval']['tokens_per_answer'] for g in group]):.0f} |"
         )
-    pareto(paths, figure, title="Schedule study: parameters vs AvgImprove (MPC module, cpu-study)")
+    pareto(paths, figure, title="Schedule study: parameters vs AvgImprove (MPC module)")
     if bars:
         removed_per_lost_point(bars, efficiency_figure)
     return "\n".join(lines)
@@ -200,12 +210,14 @@ def main() -> None:
     parser.add_argument("--ratios", type=float, nargs="+", default=[0.2, 0.45])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--model", default="embedded:smollm2-135m-instruct")
-    parser.add_argument("--work", type=Path, default=Path("runs/study"))
+    parser.add_argument("--preset", default="cpu-study", choices=tuple(PRESETS))
+    parser.add_argument("--work", type=Path, default=Path("runs/study"), help="run folders (checkpoints)")
+    parser.add_argument("--results", type=Path, default=RESULTS_DIR, help="finished arms' summaries")
     parser.add_argument("--figure", type=Path, default=Path("docs/study_pareto.png"))
     parser.add_argument("--efficiency-figure", type=Path, default=Path("docs/study_efficiency.png"))
     args = parser.parse_args()
     if args.action == "report":
-        print(report(sorted(RESULTS_DIR.glob("*.json")), args.figure, args.efficiency_figure))
+        print(report(sorted(args.results.glob("*.json")), args.figure, args.efficiency_figure))
         return
     chosen = arms(args.ratios)
     if args.arms:
