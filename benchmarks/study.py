@@ -5,9 +5,9 @@
     python benchmarks/study.py report              # table + figures from benchmarks/results/
 
 Arms: ``dense`` and, at each target ratio, ``ptp``, ``ptp+r``, ``sft-stage``, ``bpf-rl`` and ``bpf-sft-rl``
-for the MPC module, with the ``cpu-study`` preset (``--preset`` picks another). Arms whose SFT stage does not prune (dense, ptp, ptp+r,
-bpf-rl) share one SFT per seed, copied into their run folders before they start (it is the same
-computation). Likewise ``ptp`` resumes from the dense arm's last RL checkpoint (one that kept its rollouts,
+for the MPC module, with the ``cpu-study`` preset (``--preset`` picks another). Arms whose SFT stage does
+not prune (dense, ptp, ptp+r, bpf-rl) share one SFT per seed, copied into their run folders before they
+start (it is the same computation). Likewise ``ptp`` resumes from the dense arm's last RL checkpoint (one that kept its rollouts,
 which the post-training prune scores with), so its RL stage only prunes, and ``ptp+r`` starts from the
 ``ptp`` arm's finished RL stage, so it only adds the recovery (their ``seconds`` show that). Run folders
 live in ``--work`` (checkpoints, not committed); each finished arm's ``results.json`` is summarised into
@@ -17,9 +17,9 @@ versions and seeds that produced it, and those files are committed. Give each pr
 
 With the Qwen2.5 family on a machine that has it (a GPU and the hub or its cache), the paper's study is::
 
-    python benchmarks/study.py run --preset paper --results benchmarks/results-paper \
+    python benchmarks/study.py run --preset paper --work runs/study-paper --results benchmarks/results-paper \
         --model Qwen/Qwen2.5-3B-Instruct --ratios 0.2 0.45
-    python benchmarks/study.py run --preset paper --results benchmarks/results-paper \
+    python benchmarks/study.py run --preset paper --work runs/study-paper --results benchmarks/results-paper \
         --model Qwen/Qwen2.5-1.5B-Instruct --arms dense
     python benchmarks/study.py report --results benchmarks/results-paper --figure paper_pareto.png \
         --efficiency-figure paper_efficiency.png
