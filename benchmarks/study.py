@@ -7,13 +7,13 @@
 Arms: ``dense`` and, at each target ratio, ``ptp``, ``ptp+r``, ``sft-stage``, ``bpf-rl`` and ``bpf-sft-rl``
 for the MPC module, with the ``cpu-study`` preset (``--preset`` picks another). Arms whose SFT stage does
 not prune (dense, ptp, ptp+r, bpf-rl) share one SFT per seed, copied into their run folders before they
-start (it is the same computation). Likewise ``ptp`` resumes from the dense arm's last RL checkpoint (one that kept its rollouts,
-which the post-training prune scores with), so its RL stage only prunes, and ``ptp+r`` starts from the
-``ptp`` arm's finished RL stage, so it only adds the recovery (their ``seconds`` show that). Run folders
-live in ``--work`` (checkpoints, not committed); each finished arm's ``results.json`` is summarised into
-``--results`` (default ``benchmarks/results/``) as ``<arm>-<ratio>-s<seed>.json`` with the command,
-versions and seeds that produced it, and those files are committed. Give each preset its own ``--work`` and
-``--results``.
+start (it is the same computation). Likewise ``ptp`` resumes from the dense arm's last RL checkpoint (one
+that kept its rollouts, which the post-training prune scores with), so its RL stage only prunes, and
+``ptp+r`` starts from the ``ptp`` arm's finished RL stage, so it only adds the recovery (their ``seconds``
+show that). Run folders live in ``--work`` (checkpoints, not committed); each finished arm's
+``results.json`` is summarised into ``--results`` (default ``benchmarks/results/``) as
+``<arm>-<ratio>-s<seed>.json`` with the command, versions and seeds that produced it, and those files are
+committed. Give each preset its own ``--work`` and ``--results``.
 
 With the Qwen2.5 family on a machine that has it (a GPU and the hub or its cache), the paper's study is::
 
