@@ -69,7 +69,13 @@ def pareto(results_files: Iterable[Path], out: Path, title: str = "Control adapt
         score = evaluation["avg_improve"] if "avg_improve" in evaluation else 100 * evaluation["accuracy"]
         label = results["recipe"] if results["recipe"] not in seen else None
         seen.add(results["recipe"])
-        axes.scatter(results["params"] / 1e6, score, color=colour, marker=marker, label=label, s=40)
+        # Open markers, each recipe its own size: recipes that land on the same point stay visible as rings.
+        rank = list(RECIPE_STYLE).index(results["recipe"]) if results["recipe"] in RECIPE_STYLE else 0
+        size = (5 + 3.5 * (len(RECIPE_STYLE) - rank)) ** 2  # marker area in points^2
+        axes.scatter(
+            results["params"] / 1e6, score, facecolors="none", edgecolors=colour, linewidths=1.6,
+            marker=marker, label=label, s=size,
+        )  # fmt: skip
         axes.annotate(
             f"{results['target']:.0%}",
             (results["params"] / 1e6, score),
@@ -77,10 +83,12 @@ def pareto(results_files: Iterable[Path], out: Path, title: str = "Control adapt
             xytext=(3, 3),
             textcoords="offset points",
         )
+    axes.margins(0.1)  # room for the largest rings
     axes.set_xlabel("parameters (M)")
     axes.set_ylabel("AvgImprove (%)")
     axes.set_title(title)
-    axes.legend(fontsize=8)
+    for handle in axes.legend(fontsize=8).legend_handles:
+        handle.set_sizes([40])
     axes.grid(alpha=0.3)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
