@@ -48,6 +48,7 @@ from bpf_train.stages import last_checkpoint
 RESULTS_DIR = Path(__file__).parent / "results"
 BEHAVIORS = ("centerline", "refvel", "reverse", "smooth")
 RECIPES = ("ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl")
+CHECKPOINTS = shutil.ignore_patterns("checkpoint-*")
 SHARED_SFT = ("dense", "ptp", "ptp+r", "bpf-rl")
 """Recipes whose SFT stage trains without pruning, so one SFT per seed serves them all."""
 
@@ -83,7 +84,16 @@ def _share_rl(recipe: str, dense: Path, ptp: Path, folder: Path) -> None:
         if checkpoint is not None and (checkpoint / ROLLOUTS).is_file():
             shutil.copytree(checkpoint, folder / "rl" / checkpoint.name)
     if recipe == "ptp+r" and (ptp / "rl" / "final").is_dir():
-        shutil.copytree(ptp / "rl", folder / "rl")
+        shutil.copytree(ptp / "rl", folder / "rl", ignore=CHECKPOINTS)
+
+
+def _drop_checkpoints(folder: Path, keep_last_rl: bool) -> None:
+    """Free a finished arm's checkpoints (about 1.5 GB each for SmolLM2 with AdamW state); the final models,
+    logs and results stay. The dense arm keeps its last RL checkpoint, which ``ptp`` resumes from."""
+    keep = last_checkpoint(folder / "rl") if keep_last_rl else None
+    for checkpoint in folder.glob("*/checkpoint-*"):
+        if checkpoint != keep:
+            shutil.rmtree(checkpoint)
 
 
 def run_arm(recipe: str, ratio: float, seed: int, args) -> Path:
@@ -107,10 +117,12 @@ def run_arm(recipe: str, ratio: float, seed: int, args) -> Path:
     if not (folder / RESULTS).is_file():
         prepare_folder(config)
         if recipe in SHARED_SFT[1:] and (dense / "sft" / "final").is_dir() and not (folder / "sft").exists():
-            shutil.copytree(dense / "sft", folder / "sft")
+            shutil.copytree(dense / "sft", folder / "sft", ignore=CHECKPOINTS)
         if not (folder / "rl").exists():
             _share_rl(recipe, dense, args.work / name("ptp", ratio, seed, tag), folder)
         run(config)
+    if not args.keep_checkpoints:
+        _drop_checkpoints(folder, keep_last_rl=recipe == "dense")
     results = json.loads((folder / RESULTS).read_text())
     summary = {
         key: results[key]
@@ -213,6 +225,9 @@ def main() -> None:
     parser.add_argument("--preset", default="cpu-study", choices=tuple(PRESETS))
     parser.add_argument("--work", type=Path, default=Path("runs/study"), help="run folders (checkpoints)")
     parser.add_argument("--results", type=Path, default=RESULTS_DIR, help="finished arms' summaries")
+    parser.add_argument(
+        "--keep-checkpoints", action="store_true", help="keep finished arms' checkpoints (default: freed)"
+    )
     parser.add_argument("--figure", type=Path, default=Path("docs/study_pareto.png"))
     parser.add_argument("--efficiency-figure", type=Path, default=Path("docs/study_efficiency.png"))
     args = parser.parse_args()

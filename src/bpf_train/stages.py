@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import math
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -63,9 +64,17 @@ class KeepRollouts(TrainerCallback):
 
 
 def last_checkpoint(folder: Path) -> Path | None:
-    """The newest ``checkpoint-N`` in ``folder``, if any."""
-    checkpoints = sorted(folder.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))
-    return checkpoints[-1] if checkpoints else None
+    """The newest complete ``checkpoint-N`` in ``folder``, if any.
+
+    The trainer writes ``trainer_state.json`` last, so a checkpoint without it was cut off while saving (a
+    full disk, a kill): it is skipped with a warning, and the run resumes from the one before.
+    """
+    checkpoints = sorted(folder.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]), reverse=True)
+    for checkpoint in checkpoints:
+        if (checkpoint / "trainer_state.json").is_file():
+            return checkpoint
+        warnings.warn(f"{checkpoint} is incomplete (no trainer_state.json): skipped", stacklevel=2)
+    return None
 
 
 def load_model(path: Path, config: RunConfig):

@@ -12,6 +12,7 @@ import torch
 from bpf_prune import load_pruned
 from bpf_train.config import resolve
 from bpf_train.run import run
+from bpf_train.stages import last_checkpoint
 
 QUICK = dict(
     sft_steps=2, sft_batch_size=2, sft_examples=4, teacher_budget=0, rl_steps=3, rl_prompts_per_step=1,
@@ -114,6 +115,17 @@ def test_a_run_stopped_after_its_last_rl_step_still_prunes_after_training(tmp_pa
     for name, tensor in expected.items():
         torch.testing.assert_close(actual[name], tensor, atol=1e-5, rtol=1e-5, msg=name)
     assert resumed["params"] < resumed["params_dense"]
+
+
+def test_a_checkpoint_cut_off_while_saving_is_skipped(tmp_path):
+    for step, complete in ((2, True), (10, True), (12, False)):
+        checkpoint = tmp_path / f"checkpoint-{step}"
+        checkpoint.mkdir()
+        if complete:
+            (checkpoint / "trainer_state.json").write_text("{}")
+    with pytest.warns(UserWarning, match="checkpoint-12 is incomplete"):
+        assert last_checkpoint(tmp_path) == tmp_path / "checkpoint-10"
+    assert last_checkpoint(tmp_path / "missing") is None
 
 
 def test_another_configuration_in_the_same_folder_is_refused(tmp_path, tiny_model_dir):
