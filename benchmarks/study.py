@@ -10,10 +10,11 @@ not prune (dense, ptp, ptp+r, bpf-rl) share one SFT per seed, copied into their 
 start (it is the same computation). Likewise ``ptp`` resumes from the dense arm's last RL checkpoint (one
 that kept its rollouts, which the post-training prune scores with), so its RL stage only prunes, and
 ``ptp+r`` starts from the ``ptp`` arm's finished RL stage, so it only adds the recovery (their ``seconds``
-show that). Run folders live in ``--work`` (checkpoints, not committed); each finished arm's
-``results.json`` is summarised into ``--results`` (default ``benchmarks/results/``) as
-``<arm>-<ratio>-s<seed>.json`` with the command, versions and seeds that produced it, and those files are
-committed. Give each preset its own ``--work`` and ``--results``.
+show that). Run folders live in ``--work`` (not committed; a finished arm keeps its final models and logs,
+its checkpoints are freed unless ``--keep-checkpoints``); each finished arm's ``results.json`` is summarised
+into ``--results`` (default ``benchmarks/results/``) as ``<arm>-<ratio>-s<seed>.json`` with the command,
+versions and seeds that produced it, and those files are committed. Give each preset its own ``--work`` and
+``--results``.
 
 With the Qwen2.5 family on a machine that has it (a GPU and the hub or its cache), the paper's study is::
 
