@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from bpf_train.config import PRESETS, resolve
+from bpf_train.models import EMBEDDED
 from bpf_train.plots import pareto, removed_per_lost_point
 from bpf_train.rewards import ROLLOUTS
 from bpf_train.run import RESULTS, prepare_folder, run
@@ -78,8 +79,13 @@ def name(recipe: str, ratio: float, seed: int, model_tag: str) -> str:
     return f"{model_tag}{recipe}-{ratio:g}-s{seed}"
 
 
-def _share_rl(recipe: str, dense: Path, ptp: Path, folder: Path) -> None:
-    """Start ``ptp`` from the dense arm's last RL checkpoint, ``ptp+r`` from the ``ptp`` arm's RL stage."""
+def _share(recipe: str, dense: Path, ptp: Path, folder: Path) -> None:
+    """Copy into a new arm's ``folder`` the stages it shares: the dense arm's SFT, and for ``ptp`` the dense
+    arm's last RL checkpoint, for ``ptp+r`` the ``ptp`` arm's RL stage (only those that are finished)."""
+    if recipe in SHARED_SFT[1:] and (dense / "sft" / "final").is_dir() and not (folder / "sft").exists():
+        shutil.copytree(dense / "sft", folder / "sft", ignore=CHECKPOINTS)
+    if (folder / "rl").exists():
+        return
     if recipe == "ptp" and (dense / "rl" / "final").is_dir():
         checkpoint = last_checkpoint(dense / "rl")
         if checkpoint is not None and (checkpoint / ROLLOUTS).is_file():
@@ -98,7 +104,7 @@ def _drop_checkpoints(folder: Path, keep_last_rl: bool) -> None:
 
 
 def run_arm(recipe: str, ratio: float, seed: int, args) -> Path:
-    tag = "" if args.model == "embedded:smollm2-135m-instruct" else args.model.replace("/", "_") + "-"
+    tag = "" if args.model == EMBEDDED else args.model.replace("/", "_") + "-"
     out = args.results / f"{name(recipe, ratio, seed, tag)}.json"
     if out.is_file():
         print(f"{out.name}: done")
@@ -117,10 +123,7 @@ def run_arm(recipe: str, ratio: float, seed: int, args) -> Path:
     dense = args.work / name("dense", 0.0, seed, tag)
     if not (folder / RESULTS).is_file():
         prepare_folder(config)
-        if recipe in SHARED_SFT[1:] and (dense / "sft" / "final").is_dir() and not (folder / "sft").exists():
-            shutil.copytree(dense / "sft", folder / "sft", ignore=CHECKPOINTS)
-        if not (folder / "rl").exists():
-            _share_rl(recipe, dense, args.work / name("ptp", ratio, seed, tag), folder)
+        _share(recipe, dense, args.work / name("ptp", ratio, seed, tag), folder)
         run(config)
     if not args.keep_checkpoints:
         _drop_checkpoints(folder, keep_last_rl=recipe == "dense")
@@ -222,7 +225,7 @@ def main() -> None:
     )
     parser.add_argument("--ratios", type=float, nargs="+", default=[0.2, 0.45])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--model", default="embedded:smollm2-135m-instruct")
+    parser.add_argument("--model", default=EMBEDDED)
     parser.add_argument("--preset", default="cpu-study", choices=tuple(PRESETS))
     parser.add_argument("--work", type=Path, default=Path("runs/study"), help="run folders (checkpoints)")
     parser.add_argument("--results", type=Path, default=RESULTS_DIR, help="finished arms' summaries")

@@ -162,7 +162,7 @@ def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
 def _rows(
     env_id: str, count: int, seed: int, env_kwargs: dict, progress: Progress
 ) -> list[tuple[int, dict, dict]]:
-    """``(env_seed, options, (observation, info))`` of ``count`` resets with explicit training commands.
+    """``(env_seed, observation, info)`` of ``count`` resets with explicit training commands.
 
     The command is drawn here and passed as a reset option, so resetting with the same seed and options
     rebuilds the very same observation (a reset that samples its own command draws differently).
@@ -180,7 +180,7 @@ def _rows(
         behavior = behaviors_[int(rng.integers(len(behaviors_)))]
         options = {"command": behaviors.sample_command(rng, "train", behavior)}
         env_seed = seed * 1_000_003 + i
-        rows.append((env_seed, options, env.reset(seed=env_seed, options=options)))
+        rows.append((env_seed, *env.reset(seed=env_seed, options=options)))
     env.close()
     return rows
 
@@ -200,13 +200,13 @@ def sft_examples(
     examples = []
     if module == "mpc":
         teachers = teacher_params(env_kwargs["track"], teacher_budget, progress)
-        for _, _, (observation, info) in _rows("RaceLLM-v0", count, seed, env_kwargs, progress):
+        for _, observation, info in _rows("RaceLLM-v0", count, seed, env_kwargs, progress):
             command = behaviors.Command(info["command"], info["behavior"], info["target_speed"])
             params = teachers[(command.behavior, command.target_speed)].params
             answer = prompts.format_answer(params, reasoning(command, params))
             examples.append(_pair(observation["prompt"], answer))
     elif module == "decision":
-        for _, _, (observation, info) in _rows("RaceLLMDecision-v0", count, seed, env_kwargs, progress):
+        for _, observation, info in _rows("RaceLLMDecision-v0", count, seed, env_kwargs, progress):
             why = prompts.explain_decision(info["behavior"], info["history_error"], info["target_speed"])
             examples.append(_pair(observation["prompt"], prompts.format_verdict(info["label"], why)))
     else:
@@ -227,7 +227,7 @@ def rl_prompts(
     """GRPO rows: the conversational prompt plus the env seed and command that rebuild its observation."""
     env_id = "RaceLLM-v0" if module == "mpc" else "RaceLLMDecision-v0"
     rows = []
-    for env_seed, _, (observation, info) in _rows(env_id, count, seed, env_kwargs, progress):
+    for env_seed, observation, info in _rows(env_id, count, seed, env_kwargs, progress):
         speed = info["target_speed"]
         rows.append(
             {

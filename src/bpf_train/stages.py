@@ -183,10 +183,9 @@ def run_rl(
     from trl import GRPOConfig, GRPOTrainer
 
     resume = last_checkpoint(folder)
-    if resume is not None:
-        model = load_model(resume, config)
     rewards = EnvRewards(config.module, config.reward_workers, **config.env_kwargs("train"))
     if resume is not None:
+        model = load_model(resume, config)
         rewards.load_last(resume)
     times = StepTimes()
     model.generate = times.timed(model.generate, "generation")

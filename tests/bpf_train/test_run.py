@@ -45,6 +45,14 @@ def config_for(tmp_path, tiny_model_dir, recipe, **extra):
     return resolve(overrides=values)
 
 
+def assert_same_model(actual_dir, expected_dir):
+    """Same (pruned) shapes and the same weights within 1e-5."""
+    expected, actual = load_pruned(expected_dir).state_dict(), load_pruned(actual_dir).state_dict()
+    assert {k: v.shape for k, v in actual.items()} == {k: v.shape for k, v in expected.items()}
+    for name, tensor in expected.items():
+        torch.testing.assert_close(actual[name], tensor, atol=1e-5, rtol=1e-5, msg=name)
+
+
 @pytest.mark.parametrize("recipe", list(EXPECTED_EVENTS))
 def test_every_recipe_runs_prunes_on_schedule_and_evaluates(tmp_path, tiny_model_dir, recipe):
     config = config_for(tmp_path, tiny_model_dir, recipe)
@@ -87,11 +95,7 @@ def test_an_interrupted_run_resumes_with_its_pruned_architecture(tmp_path, tiny_
     (interrupted / "results.json").unlink()
     config = resolve(overrides={**whole.to_dict(), "run_dir": str(interrupted)})
     resumed = run(config)
-    expected = load_pruned(whole.folder / "rl" / "final").state_dict()
-    actual = load_pruned(interrupted / "rl" / "final").state_dict()
-    assert {k: v.shape for k, v in actual.items()} == {k: v.shape for k, v in expected.items()}
-    for name, tensor in expected.items():
-        torch.testing.assert_close(actual[name], tensor, atol=1e-5, rtol=1e-5, msg=name)
+    assert_same_model(interrupted / "rl" / "final", whole.folder / "rl" / "final")
     log = json.loads((interrupted / "rl" / "log.json").read_text())
     # Step 2's event comes back with the checkpoint's log and is not applied again.
     assert [e["step"] for e in log if "prune/ratio" in e] == [2, 3, 4]
@@ -109,11 +113,7 @@ def test_a_run_stopped_after_its_last_rl_step_still_prunes_after_training(tmp_pa
     for name in ("rl/log.json", "results.json"):
         (stopped / name).unlink()
     resumed = run(resolve(overrides={**whole.to_dict(), "run_dir": str(stopped)}))
-    expected = load_pruned(whole.folder / "rl" / "final").state_dict()
-    actual = load_pruned(stopped / "rl" / "final").state_dict()
-    assert {k: v.shape for k, v in actual.items()} == {k: v.shape for k, v in expected.items()}
-    for name, tensor in expected.items():
-        torch.testing.assert_close(actual[name], tensor, atol=1e-5, rtol=1e-5, msg=name)
+    assert_same_model(stopped / "rl" / "final", whole.folder / "rl" / "final")
     assert resumed["params"] < resumed["params_dense"]
 
 
