@@ -30,7 +30,7 @@ from bpf_train.config import CONFIG_VERSION, RunConfig
 from bpf_train.evaluate import evaluate_decision, evaluate_mpc
 from bpf_train.models import load_model_and_tokenizer
 from bpf_train.progress import RichProgress, console, summary_table, track
-from bpf_train.stages import FINAL, load_model, run_rl, run_sft
+from bpf_train.stages import FINAL, load_model, run_rl, run_sft, stage_seconds
 
 RESULTS = "results.json"
 LOCAL_KEYS = ("overwrite", "run_dir")
@@ -99,7 +99,7 @@ def run(config: RunConfig, until: str = "eval") -> dict | None:
             model, logs[stage] = _train(stage, model, tokenizer, config, schedule, stage_dir, state)
             if state.is_main_process:
                 (stage_dir / "log.json").write_text(json.dumps(logs[stage], indent=1))
-        seconds[stage] = time.perf_counter() - started
+        seconds[stage] = stage_seconds(logs[stage]) or time.perf_counter() - started
         if stage == until:
             return None
     if not state.is_main_process:  # evaluation and results belong to the main process

@@ -52,6 +52,24 @@ class StepTimes(TrainerCallback):
             self.spent = dict.fromkeys(self.spent, 0.0)
 
 
+class StageClock(TrainerCallback):
+    """Adds ``time/stage`` to every log entry: the seconds this stage has trained so far, summed over the
+    invocations that resumed it (the count up to a checkpoint comes back with its restored log)."""
+
+    def on_train_begin(self, args, state, control, **kwargs):
+        self.started, self.before = time.perf_counter(), None
+
+    def on_log(self, args, state, control, logs=None, **kwargs):
+        if self.before is None:  # the first log of this invocation: everything before it was restored
+            self.before = stage_seconds(state.log_history[:-1]) or 0.0
+        state.log_history[-1]["time/stage"] = self.before + time.perf_counter() - self.started
+
+
+def stage_seconds(log: list[dict]) -> float | None:
+    """A stage's training seconds over all its invocations, from its log (None for logs without them)."""
+    return max((entry["time/stage"] for entry in log if "time/stage" in entry), default=None)
+
+
 class KeepRollouts(TrainerCallback):
     """Saves the rewards' last scored batch into every checkpoint the trainer writes."""
 
@@ -163,7 +181,7 @@ def run_sft(
         args=args,
         train_dataset=Dataset.from_list(examples),
         processing_class=tokenizer,
-        callbacks=[*prune, *extra_callbacks],
+        callbacks=[*prune, StageClock(), *extra_callbacks],
         peft_config=_lora(config) if resume is None else None,
     )
     return _fit(trainer, prune, resume, tokenizer, folder)
@@ -213,7 +231,7 @@ def run_rl(
         args=args,
         train_dataset=Dataset.from_list(rows),
         processing_class=tokenizer,
-        callbacks=[*prune, times, KeepRollouts(rewards), *extra_callbacks],
+        callbacks=[*prune, times, StageClock(), KeepRollouts(rewards), *extra_callbacks],
         peft_config=_lora(config) if resume is None else None,
     )
     try:

@@ -8,11 +8,12 @@ import shutil
 
 import pytest
 import torch
+from transformers import TrainerControl, TrainerState, TrainingArguments
 
 from bpf_prune import load_pruned
 from bpf_train.config import resolve
 from bpf_train.run import run
-from bpf_train.stages import last_checkpoint
+from bpf_train.stages import StageClock, last_checkpoint
 
 QUICK = dict(
     sft_steps=2, sft_batch_size=2, sft_examples=4, teacher_budget=0, rl_steps=3, rl_prompts_per_step=1,
@@ -100,6 +101,10 @@ def test_an_interrupted_run_resumes_with_its_pruned_architecture(tmp_path, tiny_
     # Step 2's event comes back with the checkpoint's log and is not applied again.
     assert [e["step"] for e in log if "prune/ratio" in e] == [2, 3, 4]
     assert resumed["params"] == json.loads((whole.folder / "results.json").read_text())["params"]
+    # The stage's seconds go on from the checkpoint's count instead of restarting.
+    clock = {e["step"]: e["time/stage"] for e in log if "time/stage" in e}
+    assert sorted(clock) == [1, 2, 3, 4] and list(clock.values()) == sorted(clock.values())
+    assert resumed["seconds"]["rl"] == clock[4]
 
 
 def test_a_run_stopped_after_its_last_rl_step_still_prunes_after_training(tmp_path, tiny_model_dir):
@@ -115,6 +120,16 @@ def test_a_run_stopped_after_its_last_rl_step_still_prunes_after_training(tmp_pa
     resumed = run(resolve(overrides={**whole.to_dict(), "run_dir": str(stopped)}))
     assert_same_model(stopped / "rl" / "final", whole.folder / "rl" / "final")
     assert resumed["params"] < resumed["params_dense"]
+
+
+def test_the_stage_clock_adds_the_seconds_restored_with_a_checkpoint(tmp_path):
+    state = TrainerState(log_history=[{"step": 2, "time/stage": 1000.0}])
+    args, control, clock = TrainingArguments(str(tmp_path), report_to=[]), TrainerControl(), StageClock()
+    clock.on_train_begin(args, state, control)
+    for step in (3, 4):
+        state.log_history.append({"step": step})
+        clock.on_log(args, state, control, logs=state.log_history[-1])
+    assert 1000.0 < state.log_history[1]["time/stage"] <= state.log_history[2]["time/stage"] < 1010.0
 
 
 def test_a_checkpoint_cut_off_while_saving_is_skipped(tmp_path):
