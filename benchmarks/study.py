@@ -9,8 +9,8 @@ for the MPC module, with the ``cpu-study`` preset (``--preset`` picks another). 
 not prune (dense, ptp, ptp+r, bpf-rl) share one SFT per seed, copied into their run folders before they
 start (it is the same computation). Likewise ``ptp`` resumes from the dense arm's last RL checkpoint (one
 that kept its rollouts, which the post-training prune scores with), so its RL stage only prunes, and
-``ptp+r`` starts from the ``ptp`` arm's finished RL stage, so it only adds the recovery (their ``seconds``
-show that). Run folders live in ``--work`` (not committed; a finished arm keeps its final models and logs,
+``ptp+r`` starts from the ``ptp`` arm's finished RL stage, so it only adds the recovery. A shared stage's
+clock comes with its log, so an arm's ``seconds`` are what it costs on its own. Run folders live in ``--work`` (not committed; a finished arm keeps its final models and logs,
 its checkpoints are freed unless ``--keep-checkpoints``); each finished arm's ``results.json`` is summarised
 into ``--results`` (default ``benchmarks/results/``) as ``<arm>-<ratio>-s<seed>.json`` with the command,
 versions and seeds that produced it, and those files are committed. Give each preset its own ``--work`` and
