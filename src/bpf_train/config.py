@@ -22,6 +22,7 @@ import yaml
 
 from bpf_prune import PruneConfig
 from bpf_train.models import EMBEDDED
+from racellm_env.prompts import PROMPT_STYLES
 
 MODULES = ("mpc", "decision")
 RECIPES = ("dense", "ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl")
@@ -33,23 +34,23 @@ CONFIG_VERSION = 1
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu-quick": {
-        "sft_steps": 8,
-        "sft_batch_size": 4,
+        "sft_steps": 16,
+        "sft_batch_size": 8,
         "sft_learning_rate": 1e-4,
-        "sft_examples": 64,
-        "teacher_budget": 8,
+        "sft_examples": 128,
         "rl_steps": 8,
         "rl_prompts_per_step": 1,
         "num_generations": 4,
-        "max_completion_length": 160,
+        "max_completion_length": 128,
         "rl_learning_rate": 1e-5,
         "reward_duration": 6.0,
         "calibration_samples": 4,
         "history_samples": 3,
-        "compact_prompt": True,
-        "micro_batch_size": 2,
+        "prompt_style": "minimal",
+        "graded_form": True,
+        "micro_batch_size": 4,
         "save_steps": 4,
-        "eval_episodes": 1,
+        "eval_episodes": 2,
         "eval_decision_cases": 16,
     },
 }
@@ -144,10 +145,18 @@ class RunConfig:
         default=None, metadata=_help("Seconds driven per reward simulation; default: the env's.")
     )
     history_samples: int = field(default=10, metadata=_help("Rows of state history in the prompts."))
-    compact_prompt: bool = field(
+    prompt_style: str = field(
+        default="full",
+        metadata=_help(
+            "Prompt variant: 'full' (RobotxR1's), 'compact' or 'minimal' (about a quarter of full's tokens).",
+            PROMPT_STYLES,
+        ),
+    )
+    graded_form: bool = field(
         default=False,
         metadata=_help(
-            "Short prompts (no MPC formulation, column legend or parameter meanings) for small models on CPUs."
+            "Partial credit in the env's form terms, so that a group of broken answers still has a reward "
+            "spread (False: RobotxR1's all-or-nothing terms)."
         ),
     )
     train_track: str = field(
@@ -245,7 +254,8 @@ class RunConfig:
             "split": split,
             "track": track or self.train_track,
             "history_samples": self.history_samples,
-            "compact_prompt": self.compact_prompt,
+            "prompt_style": self.prompt_style,
+            "graded_form": self.graded_form,
         }
         if self.module == "mpc" and self.reward_duration and split == "train":
             kwargs["duration"] = self.reward_duration

@@ -1,8 +1,9 @@
 """Training data from the simulator itself: teacher parameters, SFT pairs and RL prompts.
 
-- :func:`teacher_params`: for each behaviour (and each training target speed) a search over the 11 MPC
-  parameters in the closed-loop simulator, started from :func:`racellm_env.behaviors.reference_params`;
-  results are cached on disk per simulator version.
+- :func:`teacher_params`: for each behaviour a search over the 11 MPC parameters in the closed-loop
+  simulator, started from :func:`racellm_env.behaviors.reference_params` (for ``refvel`` the speed
+  bounds follow the command's target speed and the rest is searched); cached on disk per simulator
+  version.
 - :func:`sft_examples`: prompt/completion pairs. MPC prompts are RaceLLM-v0 observations for training
   commands; completions are :func:`racellm_env.prompts.format_answer` of the teacher's parameters with a
   short reasoning built from the parameter table. Decision prompts are RaceLLMDecision-v0 observations,
@@ -35,19 +36,35 @@ Progress = Callable[[Iterable, int, str], Iterable] | None
 """An optional wrapper that shows progress over an iterable: ``progress(items, total, description)``."""
 
 TEACHER_SEEDS = (0, 1, 2)
-"""Simulator seeds a teacher candidate is scored on (mean error)."""
+"""Simulator seeds a teacher candidate is scored on."""
+TEACHER_SPEEDS = (1.0, 2.0, 3.0, 4.0, 5.0)
+"""Target speeds a ``refvel`` teacher candidate is scored on (its changes hold for every speed)."""
 PARSIMONY = 0.02
 """Each changed parameter costs this fraction of a candidate's error, so teachers change few parameters
 and SFT answers stay short."""
+TEACHER_VERSION = 2
+"""Version of the teacher's design, part of the cache's file name (2: one rule per behaviour)."""
 
 
 @dataclass(frozen=True)
 class Teacher:
-    """The best parameter changes found for one behaviour and target, with their error."""
+    """The parameter changes found for one behaviour: a function of the target speed for ``refvel``.
 
-    params: dict[str, float]
+    ``extra`` holds the changes beyond :func:`racellm_env.behaviors.reference_params`'s speed bounds
+    (``refvel``) or all the changes (other behaviours); ``error`` is the mean ratio of the error to the
+    default parameters' error over the scored seeds (and speeds), NaN for an unsearched reference.
+    """
+
+    behavior: str
+    extra: dict[str, float]
     error: float
-    default_error: float
+
+    def params(self, target_speed: float | None = None) -> dict[str, float]:
+        """The changes the teacher makes for a command (``target_speed`` for ``refvel`` only)."""
+        if self.behavior != "refvel":
+            return dict(self.extra)
+        speed_rule = behaviors.reference_params("refvel", target_speed)
+        return _rounded({**self.extra, **speed_rule}, keep=tuple(speed_rule))
 
 
 def simulator_fingerprint() -> str:
@@ -60,103 +77,100 @@ def simulator_fingerprint() -> str:
     return digest.hexdigest()[:16]
 
 
-def _error(
-    params: dict[str, float], behavior: str, target: float | None, track: str, duration: float
-) -> float:
-    task = sim.Task(behavior, target, track, duration)
-    return float(
-        np.mean([sim.simulate(params, task, seed, with_default=False).error for seed in TEACHER_SEEDS])
-    )
+def _relative_error(teacher: Teacher, track: str, duration: float) -> float:
+    """Mean of error / default error over the seeds (and, for refvel, the speeds) a teacher is scored on."""
+    speeds = TEACHER_SPEEDS if teacher.behavior == "refvel" else (None,)
+    ratios = []
+    for speed in speeds:
+        task = sim.Task(teacher.behavior, speed, track, duration)
+        for seed in TEACHER_SEEDS:
+            run = sim.simulate(teacher.params(speed), task, seed)
+            ratios.append(run.error / max(run.default_error, 1e-9))
+    return float(np.mean(ratios))
 
 
-def _rounded(params: dict[str, float]) -> dict[str, float]:
-    """Values at 2 significant digits inside their bounds, and only those that differ from the default."""
+def _rounded(params: dict[str, float], keep: tuple[str, ...] = ()) -> dict[str, float]:
+    """Values at 2 significant digits (exact for ``keep``) inside their bounds, and only those that differ
+    from the default."""
     out = {}
     for name, value in params.items():
         spec = P.BY_NAME[name]
-        short = float(f"{value:.2g}") if value else 0.0
+        short = value if name in keep else (float(f"{value:.2g}") if value else 0.0)
         short = min(max(short, spec.low), spec.high)
-        if abs(short - spec.default) > 0.01 * (spec.high - spec.low):
+        if name in keep or abs(short - spec.default) > 0.01 * (spec.high - spec.low):
             out[name] = short
     return out
 
 
-def search_teacher(
-    behavior: str, target: float | None, track: str, budget: int, duration: float = 8.0, seed: int = 0
-) -> Teacher:
+def search_teacher(behavior: str, track: str, budget: int, duration: float = 8.0, seed: int = 0) -> Teacher:
     """(1+1) evolution strategy over the parameters in normalised coordinates, from the reference.
 
     ``budget`` is the number of trials; 0 returns the hand-tuned reference unchanged (no simulation).
+    For ``refvel`` the speed bounds follow the command's target (the reference's rule) and the search
+    changes the other parameters, scored over :data:`TEACHER_SPEEDS`: a teacher is one regular rule per
+    behaviour, which a model can learn from a few examples, not a table of unrelated answers per speed.
 
     Each trial perturbs one to three parameters of the best set so far (step size adapted by the 1/5th
-    rule) and keeps the change if the mean error over :data:`TEACHER_SEEDS`, plus :data:`PARSIMONY` per
-    changed parameter, drops.
+    rule) and keeps the change if the mean relative error (:func:`_relative_error`), plus
+    :data:`PARSIMONY` per changed parameter, drops.
     """
+    behaviors.check_behavior(behavior)
+    pinned = ("v_min", "v_max") if behavior == "refvel" else ()
+    start = {} if pinned else behaviors.reference_params(behavior)
+    best = Teacher(behavior, _rounded(start), math.nan)
     if budget == 0:
-        return Teacher(_rounded(behaviors.reference_params(behavior, target)), math.nan, math.nan)
+        return best
     rng = np.random.default_rng(seed)
+    free = [i for i, name in enumerate(P.NAMES) if name not in pinned]
 
-    def cost(params: dict[str, float]) -> tuple[float, float]:
-        error = _error(params, behavior, target, track, duration)
-        return error * (1 + PARSIMONY * len(params)), error
+    def cost(teacher: Teacher) -> tuple[float, float]:
+        error = _relative_error(teacher, track, duration)
+        return error * (1 + PARSIMONY * len(teacher.params(TEACHER_SPEEDS[0]))), error
 
-    best = _rounded({**behaviors.reference_params(behavior, target)})
     best_cost, best_error = cost(best)
     step = 0.15
     for _ in range(budget):
-        candidate = dict(P.validate(best))
-        names = rng.choice(len(P.NAMES), size=int(rng.integers(1, 4)), replace=False)
-        for i in names:
+        candidate = dict(P.validate(best.extra))
+        for i in rng.choice(free, size=int(rng.integers(1, 4)), replace=False):
             spec = P.PARAMETERS[i]
             unit = (candidate[spec.name] - spec.low) / (spec.high - spec.low)
             unit = float(np.clip(unit + step * rng.standard_normal(), 0.0, 1.0))
             candidate[spec.name] = spec.low + unit * (spec.high - spec.low)
-        candidate = _rounded(candidate)
-        candidate_cost, error = cost(candidate)
-        if candidate_cost < best_cost:
-            best, best_cost, best_error, step = candidate, candidate_cost, error, min(step * 1.5, 0.5)
+        trial = Teacher(behavior, _rounded({k: v for k, v in candidate.items() if k not in pinned}), math.nan)
+        trial_cost, error = cost(trial)
+        if trial_cost < best_cost:
+            best, best_cost, best_error, step = trial, trial_cost, error, min(step * 1.5, 0.5)
         else:
             step = max(step * 0.85, 0.02)
-    return Teacher(best, best_error, _error({}, behavior, target, track, duration))
+    return Teacher(behavior, best.extra, best_error)
 
 
-def teacher_params(
-    track: str, budget: int = 40, progress: Progress = None
-) -> dict[tuple[str, float | None], Teacher]:
-    """Teachers for every training command's (behaviour, target speed) on ``track``, cached on disk."""
-    keys = sorted({(c.behavior, c.target_speed) for c in behaviors.commands("train")}, key=str)
-    path = cache_dir() / "teacher" / f"{Path(track).stem}-{simulator_fingerprint()}-b{budget}.json"
+def teacher_params(track: str, budget: int = 40, progress: Progress = None) -> dict[str, Teacher]:
+    """One teacher per behaviour on ``track``, cached on disk per simulator version and budget."""
+    name = f"{Path(track).stem}-{simulator_fingerprint()}-v{TEACHER_VERSION}-b{budget}.json"
+    path = cache_dir() / "teacher" / name
     cached = json.loads(path.read_text()) if path.is_file() else {}
     found = {}
-    todo = keys if progress is None else progress(keys, len(keys), "teacher search")
-    for behavior, target in todo:
-        key = f"{behavior}|{target}"
-        if key not in cached:
-            teacher = search_teacher(behavior, target, track, budget)
-            cached[key] = {
-                "params": teacher.params,
-                "error": teacher.error,
-                "default_error": teacher.default_error,
-            }
+    names = list(behaviors.BEHAVIORS)
+    todo = names if progress is None else progress(names, len(names), "teacher search")
+    for behavior in todo:
+        if behavior not in cached:
+            teacher = search_teacher(behavior, track, budget)
+            cached[behavior] = {"extra": teacher.extra, "error": teacher.error}
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(cached, indent=1))
-        entry = cached[key]
-        found[(behavior, target)] = Teacher(entry["params"], entry["error"], entry["default_error"])
+        found[behavior] = Teacher(behavior, cached[behavior]["extra"], cached[behavior]["error"])
     return found
 
 
 def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
-    """The teacher's short reasoning: what the command asks for, and the changes (kept short: every token
-    of an answer costs the robot decode time)."""
+    """The teacher's reasoning: which behaviour the command asks for (and its target speed), the step
+    the answer's parameters follow from. Kept to one sentence: every token of an answer costs the robot
+    decode time."""
     goal = f"The driver wants the car to {behaviors.BEHAVIORS[command.behavior].description}"
     if command.behavior == "refvel":
         goal += f" of {command.target_speed:g} m/s"
-    if not params:
-        return f"{goal}. The defaults already do it."
-    changes = ", ".join(
-        f"{'raise' if value > P.BY_NAME[name].default else 'lower'} {name}" for name, value in params.items()
-    )
-    return f"{goal}, so I {changes}."
+    return f"{goal}." if params else f"{goal}. The defaults already do it."
 
 
 def _rows(
@@ -202,7 +216,7 @@ def sft_examples(
         teachers = teacher_params(env_kwargs["track"], teacher_budget, progress)
         for _, observation, info in _rows("RaceLLM-v0", count, seed, env_kwargs, progress):
             command = behaviors.Command(info["command"], info["behavior"], info["target_speed"])
-            params = teachers[(command.behavior, command.target_speed)].params
+            params = teachers[command.behavior].params(command.target_speed)
             answer = prompts.format_answer(params, reasoning(command, params))
             examples.append(_pair(observation["prompt"], answer))
     elif module == "decision":

@@ -2,8 +2,10 @@
 
 - MPC module: every evaluation command (five per behaviour, unseen in training) on the evaluation
   track, ``eval_episodes`` seeds each; the model's greedy answer is parsed and driven. Per behaviour the
-  mean error and mean relative improvement over the default parameters; ``avg_improve`` is their mean
-  in percent (the paper's AvgImprove). Also the parse success rate and generated tokens per answer.
+  mean error and mean relative improvement over the default parameters (with its standard error over
+  the episodes) and the number of distinct parameter sets answered (a model that collapsed onto one
+  answer gives 1 for every behaviour); ``avg_improve`` is their mean in percent (the paper's AvgImprove)
+  with its standard error ``avg_improve_se``. Also the parse success rate and generated tokens per answer.
 - Decision module: accuracy of the verdicts on ``eval_decision_cases`` decision-env cases of the
   evaluation commands, format rate, tokens per answer.
 - Cascade: the decision module's answer is put into the MPC module's prompt (the paper's
@@ -15,6 +17,7 @@ from __future__ import annotations
 import math
 import time
 from collections import defaultdict
+from collections.abc import Callable
 
 import gymnasium
 import numpy as np
@@ -91,6 +94,7 @@ def _drive(config: RunConfig, episodes, answers: list[str]) -> list[dict]:
                 "target_speed": command.target_speed,
                 "answer": answer,
                 "parsed": info["driven"],
+                "params": info["parsed_params"],
                 "error": info["error"],
                 "default_error": info["default_error"],
                 "improvement": info["improvement"],
@@ -109,16 +113,22 @@ def _summary(rows: list[dict], tokens: list[int]) -> dict:
     per_behavior = {}
     for name, group in by_behavior.items():
         # An answer that could not be parsed drives nothing: it scores the env's floor improvement (-4).
-        gains = [r["improvement"] if r["parsed"] else -4.0 for r in group]
+        gains = np.array([r["improvement"] if r["parsed"] else -4.0 for r in group])
         errors = [r["error"] for r in group if r["parsed"]]
         per_behavior[name] = {
             "improvement": float(np.mean(gains)),
+            "improvement_se": float(np.std(gains, ddof=1) / np.sqrt(len(gains)))
+            if len(gains) > 1
+            else math.nan,
             "error": float(np.mean(errors)) if errors else math.nan,
             "default_error": float(np.mean([r["default_error"] for r in group if r["parsed"]] or [math.nan])),
             "error_name": behaviors.BEHAVIORS[name].error_name,
+            "distinct_answers": len({tuple(sorted(r["params"].items())) for r in group if r["parsed"]}),
         }
+    spread = [v["improvement_se"] for v in per_behavior.values()]
     return {
         "avg_improve": behaviors.avg_improve({name: v["improvement"] for name, v in per_behavior.items()}),
+        "avg_improve_se": 100 * float(np.sqrt(np.sum(np.square(spread)))) / len(spread),
         "per_behavior": per_behavior,
         "parse_rate": float(np.mean([r["parsed"] for r in rows])),
         "tokens_per_answer": float(np.mean(tokens)),
@@ -141,14 +151,14 @@ def evaluate_mpc(model, tokenizer, config: RunConfig, decision_model=None) -> di
     else:
         seconds = env.unwrapped.config.history_seconds
         decision_prompts = [
-            prompts.decision_prompt(i["command"], o["history"], seconds, config.compact_prompt)
+            prompts.decision_prompt(i["command"], o["history"], seconds, config.prompt_style)
             for o, i in observations
         ]
         decisions = generate(decision_model, tokenizer, decision_prompts, config.completion_tokens)
         stages["decision_tokens"] = float(np.mean([n for _, n in decisions]))
         mpc_prompts = [
             prompts.mpc_prompt(
-                i["command"], o["history"], seconds, i["params"], text, compact=config.compact_prompt
+                i["command"], o["history"], seconds, i["params"], text, style=config.prompt_style
             )
             for (o, i), (text, _) in zip(observations, decisions, strict=True)
         ]
@@ -157,6 +167,16 @@ def evaluate_mpc(model, tokenizer, config: RunConfig, decision_model=None) -> di
     rows = _drive(config, episodes, [text for text, _ in answers])
     summary = _summary(rows, [n for _, n in answers])
     return {**summary, **stages, "generation_seconds": generation_seconds, "episodes": rows}
+
+
+def evaluate_rule(config: RunConfig, rule: Callable[[behaviors.Command], dict[str, float]]) -> dict:
+    """AvgImprove of a fixed rule (command -> parameter changes) on the same episodes as :func:`evaluate_mpc`,
+    its answers written with the env's template: the line a trained model is compared with (e.g.
+    :func:`racellm_env.behaviors.reference_params`, or the SFT teacher)."""
+    episodes = _mpc_episodes(config)
+    answers = [prompts.format_answer(rule(command), "a fixed rule") for _, command in episodes]
+    rows = _drive(config, episodes, answers)
+    return {**_summary(rows, [0] * len(rows)), "episodes": rows}
 
 
 def evaluate_decision(model, tokenizer, config: RunConfig) -> dict:

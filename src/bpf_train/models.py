@@ -92,14 +92,20 @@ def resolve_model(spec: str) -> str:
     return spec
 
 
+def load_tokenizer(spec: str = EMBEDDED):
+    """The tokenizer of a model spec (see :func:`resolve_model`), with a pad token."""
+    from transformers import AutoTokenizer
+
+    tokenizer = AutoTokenizer.from_pretrained(resolve_model(spec))
+    if tokenizer.pad_token is None:
+        tokenizer.pad_token = tokenizer.eos_token
+    return tokenizer
+
+
 def load_model_and_tokenizer(spec: str = EMBEDDED, dtype: str = "float32"):
     """Load a causal LM and its tokenizer from a model spec (see :func:`resolve_model`)."""
     import torch
-    from transformers import AutoModelForCausalLM, AutoTokenizer
+    from transformers import AutoModelForCausalLM
 
-    source = resolve_model(spec)
-    tokenizer = AutoTokenizer.from_pretrained(source)
-    model = AutoModelForCausalLM.from_pretrained(source, dtype=getattr(torch, dtype))
-    if tokenizer.pad_token is None:
-        tokenizer.pad_token = tokenizer.eos_token
-    return model, tokenizer
+    model = AutoModelForCausalLM.from_pretrained(resolve_model(spec), dtype=getattr(torch, dtype))
+    return model, load_tokenizer(spec)

@@ -24,6 +24,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import gymnasium
+import numpy as np
 import torch
 
 from bpf_train.data import env_options
@@ -61,6 +62,13 @@ def _score_group(jobs: list[tuple[int, dict, str]]) -> list[dict]:
     return results
 
 
+def _spread(results: list[dict], terms: tuple[str, ...]) -> dict[str, float]:
+    """Standard deviation of each term and of the reward within one prompt's group of completions."""
+    columns = {term: [r["terms"][term] for r in results] for term in terms}
+    columns["reward"] = [r["reward"] for r in results]
+    return {name: float(np.std(values)) for name, values in columns.items()}
+
+
 def completion_text(completion) -> str:
     """The text of a TRL completion (a string, or a conversational list of messages)."""
     if isinstance(completion, str):
@@ -88,6 +96,7 @@ class EnvRewards:
         )
         self.last: dict | None = None
         self._key = None
+        self._spreads: list[dict[str, float]] = []
         self.functions = [self._term_function(term) for term in self.terms]
 
     def _term_function(self, term: str) -> Callable:
@@ -125,7 +134,18 @@ class EnvRewards:
                     results[i] = result
             self._key = key
             self.last = {"prompts": list(prompts), "completions": texts, "results": results}
+            for members in groups.values():
+                self._spreads.append(_spread([results[i] for i in members], self.terms))
         return self.last["results"]
+
+    def pop_spread(self) -> dict[str, float]:
+        """Mean within-group standard deviation of each reward term and of the reward over the groups
+        scored since the last call (``spread/<term>``, ``spread/reward``); what GRPO's group-relative
+        advantage has to learn from (all zero: the groups teach nothing)."""
+        spreads, self._spreads = self._spreads, []
+        if not spreads:
+            return {}
+        return {f"spread/{name}": float(np.mean([s[name] for s in spreads])) for name in spreads[0]}
 
     def save_last(self, folder: Path) -> None:
         """Write the last scored batch to ``folder/rollouts.json`` (nothing when none was scored)."""

@@ -20,6 +20,7 @@ from transformers import TrainerCallback
 
 from bpf_prune import BPFCallback, Schedule, load_pruned
 from bpf_train.config import RunConfig
+from bpf_train.generation import share_prompt_prefill
 from bpf_train.rewards import EnvRewards
 
 FINAL = "final"
@@ -50,6 +51,18 @@ class StepTimes(TrainerCallback):
         if logs and "step_time" in logs and state.log_history:
             state.log_history[-1].update({f"time/{phase}": seconds for phase, seconds in self.spent.items()})
             self.spent = dict.fromkeys(self.spent, 0.0)
+
+
+class GroupSpread(TrainerCallback):
+    """Adds the rewards' within-group spread of every term (:meth:`EnvRewards.pop_spread`) to each GRPO
+    log entry: where the learning signal comes from, driving or form."""
+
+    def __init__(self, rewards: EnvRewards):
+        self.rewards = rewards
+
+    def on_log(self, args, state, control, logs=None, **kwargs):
+        if logs and "step_time" in logs and state.log_history:
+            state.log_history[-1].update(self.rewards.pop_spread())
 
 
 class StageClock(TrainerCallback):
@@ -206,7 +219,7 @@ def run_rl(
         model = load_model(resume, config)
         rewards.load_last(resume)
     times = StepTimes()
-    model.generate = times.timed(model.generate, "generation")
+    model.generate = times.timed(share_prompt_prefill(model, model.generate), "generation")
     rewards.score = times.timed(rewards.score, "rewards")
     group = config.group_size
     generation = config.rl_prompts_per_step * group
@@ -231,7 +244,14 @@ def run_rl(
         args=args,
         train_dataset=Dataset.from_list(rows),
         processing_class=tokenizer,
-        callbacks=[*prune, times, StageClock(), KeepRollouts(rewards), *extra_callbacks],
+        callbacks=[
+            *prune,
+            times,
+            GroupSpread(rewards),
+            StageClock(),
+            KeepRollouts(rewards),
+            *extra_callbacks,
+        ],
         peft_config=_lora(config) if resume is None else None,
     )
     try:

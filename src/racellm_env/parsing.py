@@ -375,6 +375,34 @@ def check_format(text: str) -> str | None:
     return None
 
 
+def format_credit(text: str) -> float:
+    """Partial credit for the answer format, 1.0 exactly when :func:`check_format` passes: the share of
+    six checks met (each of the four tags appears exactly once; they come in order; no text outside the
+    blocks, both counted only once every tag appears exactly once)."""
+    if not isinstance(text, str):
+        return 0.0
+    tags = [*REASONING, *ANSWER]
+    once = [text.count(tag) == 1 for tag in tags]
+    ordered = all(once) and [text.index(t) for t in tags] == sorted(text.index(t) for t in tags)
+    return (sum(once) + ordered + (ordered and check_format(text) is None)) / (len(tags) + 2)
+
+
+def extraction_credit(text: str, parsed: ParsedParams) -> float:
+    """Partial credit for extraction: 1 for a non-empty dict, 0.5 when a ``new_mpc_params = {`` is written
+    but no non-empty dict can be read from it, else 0."""
+    if parsed.found:
+        return 1.0
+    return 0.5 if isinstance(text, str) and _START.search(text) else 0.0
+
+
+def names_credit(text: str) -> float:
+    """Partial validity credit for an answer without a dict: 0.5 if it quotes an exact parameter name
+    (``'v_max'``), else 0."""
+    if not isinstance(text, str):
+        return 0.0
+    return 0.5 if any(f"'{name}'" in text or f'"{name}"' in text for name in P.NAMES) else 0.0
+
+
 def parse_verdict(text: str) -> tuple[bool | None, str | None]:
     """The last ``Adhering to Human: True|False`` in ``text`` (case-insensitive), or ``None`` and why."""
     if not isinstance(text, str):

@@ -13,6 +13,13 @@ trained model writes exactly what :mod:`racellm_env.parsing` reads. An MPC answe
 
 and a decision answer ends in ``Adhering to Human: True`` or ``Adhering to Human: False`` inside the
 answer block. Every prompt uses only :data:`CHARSET` (printable ASCII and newlines).
+
+Prompts come in three :data:`PROMPT_STYLES`: ``full`` (RobotxR1's content: the state history as a table
+with a legend, the parameter table with meanings, the MPC formulation), ``compact`` (the same without the
+formulation, the legend and the meanings) and ``minimal`` (for small models on CPUs, where every prompt
+token is paid in every SFT and GRPO step: the command, the state columns every behaviour is judged on as
+one line, the parameters' names and those that differ from their defaults, and the answer format).
+``python benchmarks/prompt_tokens.py`` prints their token counts.
 """
 
 from __future__ import annotations
@@ -25,13 +32,15 @@ import numpy as np
 
 from racellm_env import behaviors
 from racellm_env import params as P
-from racellm_env.envs.history import COLUMNS
+from racellm_env.envs.history import COLUMNS, JUDGED, NAMES
 from racellm_env.mpc import formulation
 
 REASONING = ("<reasoning>", "</reasoning>")
 ANSWER = ("<answer>", "</answer>")
 PARAMS_NAME = "new_mpc_params"
 VERDICT = "Adhering to Human"
+PROMPT_STYLES = ("full", "compact", "minimal")
+"""Prompt variants, longest first (see the module docstring)."""
 CHARSET = frozenset(string.printable) - frozenset("\r\x0b\x0c\t")
 """Characters a prompt may contain (and the text spaces' charset)."""
 
@@ -44,6 +53,8 @@ _DECISION_ROLE = (
     "You are the decision module of a 1:10 scale autonomous race car. You read a human's command and "
     "the car's recent state, and decide whether the car currently does what the human asked."
 )
+_MINIMAL_MPC_ROLE = "You tune the MPC of a 1:10 race car so that the car does what the driver asks."
+_MINIMAL_DECISION_ROLE = "You judge whether a 1:10 race car does what the driver asks."
 
 
 def formulation_text() -> str:
@@ -72,12 +83,17 @@ def _blocks(reasoning: str, answer: str) -> str:
     return f"{REASONING[0]}\n{reasoning.strip()}\n{REASONING[1]}\n{ANSWER[0]}\n{answer}\n{ANSWER[1]}"
 
 
+def check_style(style: str) -> str:
+    """``style`` if it is one of :data:`PROMPT_STYLES`, else a ``ValueError`` listing them."""
+    if style not in PROMPT_STYLES:
+        raise ValueError(f"unknown prompt style {style!r}; choose one of {', '.join(PROMPT_STYLES)}")
+    return style
+
+
 def history_table(history: np.ndarray, seconds: float, legend: bool = True) -> str:
     """The state history as a Markdown table with (unless ``legend`` is False) a legend of its columns
     (see :mod:`racellm_env.envs.history`)."""
-    history = np.asarray(history, dtype=float)
-    if history.ndim != 2 or history.shape[1] != len(COLUMNS):
-        raise ValueError(f"a state history has shape (samples, {len(COLUMNS)}), got {history.shape}")
+    history = _checked(history)
     header = "| " + " | ".join(f"{c.name} [{c.unit}]" for c in COLUMNS) + " |"
     rows = [header, "|" + "---|" * len(COLUMNS)]
     for row in history:
@@ -89,19 +105,53 @@ def history_table(history: np.ndarray, seconds: float, legend: bool = True) -> s
     return text
 
 
+def state_series(history: np.ndarray, seconds: float) -> str:
+    """The state history as one line of the columns every behaviour is judged on
+    (:data:`racellm_env.envs.history.JUDGED`), oldest first, for the ``minimal`` prompts."""
+    columns = dict(zip(NAMES, _checked(history).T, strict=True))
+    parts = (
+        f"{c.name} {', '.join(f'{v:.{c.digits}f}' for v in columns[c.name])} {c.unit}"
+        for c in COLUMNS
+        if c.name in JUDGED
+    )
+    return f"Last {seconds:g} s, oldest first: " + "; ".join(parts)
+
+
+def _checked(history: np.ndarray) -> np.ndarray:
+    history = np.asarray(history, dtype=float)
+    if history.ndim != 2 or history.shape[1] != len(COLUMNS):
+        raise ValueError(f"a state history has shape (samples, {len(COLUMNS)}), got {history.shape}")
+    return history
+
+
 def mpc_prompt(
     command: str,
     history: np.ndarray,
     seconds: float,
     current: Mapping[str, float] | None = None,
     decision: str | None = None,
-    compact: bool = False,
+    style: str = "full",
 ) -> str:
-    """The MPC module's prompt: command, state history, current parameters, parameter table,
-    MPC formulation and answer format. ``decision`` is the decision module's answer, when there is one.
-    ``compact`` leaves out the formulation, the history's column legend and the table's meanings (about
-    a third of the full prompt's tokens, for small models on CPUs)."""
+    """The MPC module's prompt in ``style`` (:data:`PROMPT_STYLES`): command, state history, current
+    parameters, parameter table, MPC formulation and answer format, less of them in the shorter styles.
+    ``decision`` is the decision module's answer, when there is one."""
+    check_style(style)
     current = P.validate(current or {})
+    answer_format = _blocks("your reasoning", f"{PARAMS_NAME} = {{'name': value, ...}}")
+    if style == "minimal":
+        changed = ", ".join(f"{k}={v:g}" for k, v in current.items() if v != P.DEFAULTS[k]) or "none"
+        return "\n".join(
+            [
+                _MINIMAL_MPC_ROLE,
+                f"Command: {command}",
+                state_series(history, seconds),
+                *([f"Decision module: {' '.join(decision.split())}"] if decision is not None else []),
+                f"Parameters: {', '.join(P.NAMES)}; changed from their defaults: {changed}",
+                "Answer in this format, listing only the parameters you change:",
+                answer_format,
+            ]
+        )
+    compact = style == "compact"
     sections = [
         _MPC_ROLE,
         f"## Human command\n{command}",
@@ -115,7 +165,7 @@ def mpc_prompt(
         *([] if compact else [f"## MPC formulation\n{formulation_text()}"]),
         "## Answer format\n"
         "Think about the command and the car's state, then answer in exactly this format:\n"
-        + _blocks("your reasoning", f"{PARAMS_NAME} = {{'name': value, ...}}")
+        + answer_format
         + "\nList only the parameters you change, by the names in the table above; the others keep their "
         "current values. Values outside a parameter's range are clipped to it.",
     ]
@@ -136,18 +186,34 @@ def adherence_rules() -> str:
     )
 
 
-def decision_prompt(command: str, history: np.ndarray, seconds: float, compact: bool = False) -> str:
-    """The decision module's prompt: command, state history, the adherence rules and the answer format
-    (``compact`` leaves out the history's column legend)."""
+def decision_prompt(command: str, history: np.ndarray, seconds: float, style: str = "full") -> str:
+    """The decision module's prompt in ``style`` (:data:`PROMPT_STYLES`): command, state history, the
+    adherence rules and the answer format (``compact`` leaves out the history's column legend,
+    ``minimal`` shows the history as the three judged series and the rules in one line)."""
+    check_style(style)
+    answer_format = _blocks("your reasoning", f"{VERDICT}: True or False")
+    if style == "minimal":
+        rules = "; ".join(
+            f"{b.name}: {b.residual} <= {b.tolerance:g} {b.unit}" for b in behaviors.BEHAVIORS.values()
+        )
+        return "\n".join(
+            [
+                _MINIMAL_DECISION_ROLE,
+                f"Command: {command}",
+                state_series(history, seconds),
+                f"Rules (root mean square over the samples; V is the commanded speed): {rules}",
+                "Answer in this format:",
+                answer_format,
+            ]
+        )
     return "\n\n".join(
         [
             _DECISION_ROLE,
             f"## Human command\n{command}",
-            f"## Robot state history\n{history_table(history, seconds, legend=not compact)}",
+            f"## Robot state history\n{history_table(history, seconds, legend=style == 'full')}",
             f"## Rules\n{adherence_rules()}",
             "## Answer format\nThink about which behaviour the command asks for and whether the car meets "
-            "its rule, then answer in exactly this format:\n"
-            + _blocks("your reasoning", f"{VERDICT}: True or False"),
+            "its rule, then answer in exactly this format:\n" + answer_format,
         ]
     )
 

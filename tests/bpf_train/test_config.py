@@ -24,8 +24,8 @@ def test_yaml_round_trip_and_flag_names(tmp_path):
     assert RunConfig.load(tmp_path / "config.yaml") == config
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    flags = vars(parser.parse_args(["--rl-steps", "5", "--prune-layers", "1,2", "--compact-prompt"]))
-    assert flags == {"rl_steps": 5, "prune_layers": [1, 2], "compact_prompt": True}
+    flags = vars(parser.parse_args(["--rl-steps", "5", "--prune-layers", "1,2", "--prompt-style", "minimal"]))
+    assert flags == {"rl_steps": 5, "prune_layers": [1, 2], "prompt_style": "minimal"}
     assert set(flags) <= set(config.to_dict())
 
 

@@ -1,5 +1,7 @@
 """Training data: only training commands, teacher answers that parse back, prompts that rebuild exactly."""
 
+import re
+
 import gymnasium
 import pytest
 
@@ -13,18 +15,18 @@ ENV = {"split": "train", "track": "training_ring", "history_samples": 3}
 
 @pytest.fixture(scope="module")
 def mpc_examples():
-    return data.sft_examples("mpc", 12, {**ENV, "compact_prompt": True}, seed=0, teacher_budget=0)
+    return data.sft_examples("mpc", 12, {**ENV, "prompt_style": "minimal"}, seed=0, teacher_budget=0)
 
 
 def test_evaluation_phrasings_never_reach_training_data(mpc_examples):
     evaluation = {normalize_command(c.text) for c in behaviors.commands("eval")}
     decision = data.sft_examples("decision", 8, ENV, seed=0)
-    rows = data.rl_prompts("mpc", 8, {**ENV, "compact_prompt": True})
+    rows = data.rl_prompts("mpc", 8, {**ENV, "prompt_style": "minimal"})
     texts = [e["prompt"][0]["content"] for e in mpc_examples + decision] + [
         r["prompt"][0]["content"] for r in rows
     ]
     for text in texts:
-        command = text.split("## Human command\n")[1].split("\n")[0]
+        command = re.search(r"(?:## Human command\n|\nCommand: )(.*)", text).group(1)
         assert normalize_command(command) not in evaluation
     with pytest.raises(ValueError, match="training commands only"):
         data.sft_examples("mpc", 2, {**ENV, "split": "eval"})
@@ -36,11 +38,11 @@ def test_teacher_answers_parse_back_to_the_teacher_parameters(mpc_examples):
         assert parsing.check_format(answer) is None
         parsed = parsing.parse_params(answer)
         assert parsed.found and parsing.check_params(parsed).score == 1.0
-        assert ", so I " in answer or "defaults already" in answer
+        assert "The driver wants the car to " in answer
 
 
 def test_rl_rows_rebuild_the_same_observation():
-    kwargs = {**ENV, "compact_prompt": True}
+    kwargs = {**ENV, "prompt_style": "minimal"}
     rows = data.rl_prompts("mpc", 3, kwargs, seed=4)
     env = gymnasium.make("RaceLLM-v0", **kwargs)
     for row in rows:
@@ -48,11 +50,15 @@ def test_rl_rows_rebuild_the_same_observation():
         assert observation["prompt"] == row["prompt"][0]["content"]
 
 
-def test_teacher_search_improves_on_the_default_and_is_cached(tmp_path, monkeypatch):
+def test_a_refvel_teacher_is_one_rule_that_follows_the_commanded_speed(tmp_path, monkeypatch):
     monkeypatch.setenv("BPF_CACHE_DIR", str(tmp_path))
-    teacher = data.search_teacher("refvel", 2.0, "training_ring", budget=2, duration=4.0)
-    assert teacher.error < 0.5 * teacher.default_error
-    assert teacher.params["v_max"] == pytest.approx(2.0, abs=0.3)
+    teacher = data.search_teacher("refvel", "training_ring", budget=2, duration=4.0)
+    assert teacher.error < 0.5  # mean error over the scored speeds at most half the default's
+    for speed in (1.25, 2.0, 3.3):
+        params = teacher.params(speed)
+        assert params["v_min"] == params["v_max"] == speed
+        assert {k: v for k, v in params.items() if k not in ("v_min", "v_max")} == teacher.extra
+    assert teacher.params(4.5)["v_min"] == 4.0  # v_min's upper bound
 
 
 @pytest.mark.parametrize("recipe", ["dense", "ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl"])

@@ -18,7 +18,7 @@ from bpf_train.stages import StageClock, last_checkpoint
 QUICK = dict(
     sft_steps=2, sft_batch_size=2, sft_examples=4, teacher_budget=0, rl_steps=3, rl_prompts_per_step=1,
     num_generations=2, max_completion_length=8, micro_batch_size=2, reward_workers=1, reward_duration=1.0,
-    history_samples=2, compact_prompt=True, eval_episodes=1, save_steps=2, calibration_samples=2,
+    history_samples=2, prompt_style="minimal", eval_episodes=1, save_steps=2, calibration_samples=2,
     prune_layers="all", eval_decision_cases=4, recovery_steps=2, target=0.3,
 )  # fmt: skip
 EXPECTED_EVENTS = {
@@ -65,6 +65,7 @@ def test_every_recipe_runs_prunes_on_schedule_and_evaluates(tmp_path, tiny_model
     assert (folder / "recovery" / "final").is_dir() == (recipe == "ptp+r")
     steps = [e for e in json.loads((folder / "rl" / "log.json").read_text()) if "step_time" in e]
     assert len(steps) == 3 and all(e["time/generation"] > 0 and e["time/rewards"] > 0 for e in steps)
+    assert all({"spread/reward", "spread/driving", "spread/format"} <= set(e) for e in steps)
     if recipe == "dense":
         assert results["params"] == results["params_dense"] and not results["pruning"]
     else:

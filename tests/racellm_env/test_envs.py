@@ -90,6 +90,21 @@ def test_out_of_bounds_values_are_clipped_applied_and_penalised():
     assert info["reward_terms"]["driving"] > 0
 
 
+def test_graded_form_gives_broken_answers_partial_credit_and_good_ones_the_same_reward():
+    broken = "<reasoning>slow down</reasoning>\n<answer>new_mpc_params = {'v_max': </answer>"
+    terms, rewards = {}, {}
+    for graded in (False, True):
+        env = make(graded_form=graded)
+        env.reset(seed=3, options=REVERSE)
+        _, _, _, _, info = env.step(broken)
+        terms[graded] = info["reward_terms"]
+        env.reset(seed=3, options=REVERSE)
+        rewards[graded] = env.step(GOOD)[1]
+    assert terms[False] == {"format": 1.0, "extraction": 0.0, "validity": 0.0, "driving": -4.0}
+    assert terms[True] == {"format": 1.0, "extraction": 0.5, "validity": 0.5, "driving": -4.0}
+    assert rewards[True] == rewards[False]
+
+
 def test_weights_scale_the_terms():
     env = make(driving_weight=2.0, format_weight=0.0, extraction_weight=0.5, validity_weight=0.25)
     env.reset(seed=3, options=REVERSE)

@@ -13,6 +13,9 @@ from racellm_env.parsing import (
     MAX_TOKENS,
     check_format,
     check_params,
+    extraction_credit,
+    format_credit,
+    names_credit,
     parse_params,
     parse_verdict,
 )
@@ -204,3 +207,29 @@ def test_verdicts_last_one_counts_case_insensitive():
     assert parse_verdict("Adhering to Human: maybe")[0] is None
     assert "no 'Adhering to Human: True'" in parse_verdict("yes")[1]
     assert check_format(format_verdict(True, "r")) is None
+
+
+@pytest.mark.parametrize(
+    "text, credit",
+    [
+        (format_answer({"qv": 1.0}, "because"), 1.0),
+        ("Sure! " + format_answer({"qv": 1.0}, "because"), 5 / 6),  # text outside the blocks
+        ("<answer>a</answer><reasoning>r</reasoning>", 4 / 6),  # every tag once, wrong order
+        ("<reasoning>r</reasoning><answer>a", 3 / 6),
+        ("<reasoning>r<reasoning></reasoning>", 1 / 6),
+        ("no tags at all", 0.0),
+    ],
+)
+def test_format_credit_grades_the_tags_and_is_full_exactly_when_the_format_is(text, credit):
+    assert format_credit(text) == pytest.approx(credit)
+    assert (format_credit(text) == 1.0) == (check_format(text) is None)
+
+
+def test_extraction_and_names_credit_grade_answers_without_a_dict():
+    good = "new_mpc_params = {'qv': 1}"
+    assert extraction_credit(good, parse_params(good)) == 1.0
+    for broken in ("new_mpc_params = {'qv': 1", "new_mpc_params = {}"):
+        assert extraction_credit(broken, parse_params(broken)) == 0.5
+    assert extraction_credit("qv should be 1", parse_params("qv should be 1")) == 0.0
+    assert names_credit("set 'v_max' lower") == names_credit('{"qn": 3') == 0.5
+    assert names_credit("set the speed lower") == names_credit(None) == 0.0

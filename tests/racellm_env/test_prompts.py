@@ -5,7 +5,7 @@ import pytest
 
 from racellm_env import params as P
 from racellm_env.behaviors import BEHAVIORS
-from racellm_env.envs.history import COLUMNS
+from racellm_env.envs.history import COLUMNS, JUDGED
 from racellm_env.parsing import check_format, parse_params, parse_verdict
 from racellm_env.prompts import (
     CHARSET,
@@ -17,6 +17,7 @@ from racellm_env.prompts import (
     formulation_text,
     history_table,
     mpc_prompt,
+    state_series,
 )
 
 HISTORY = np.arange(4 * len(COLUMNS), dtype=float).reshape(4, len(COLUMNS)) / 7 - 2
@@ -79,3 +80,37 @@ def test_explanations_agree_with_the_tolerance(error, adheres):
 def test_history_of_the_wrong_shape_is_refused():
     with pytest.raises(ValueError, match=r"shape \(samples, 9\), got \(4, 3\)"):
         history_table(np.zeros((4, 3)), 1.0)
+
+
+def test_minimal_prompts_carry_command_judged_state_names_and_answer_format():
+    prompt = mpc_prompt("Drive smoothly", HISTORY, 2.0, {"v_max": 3.5}, style="minimal")
+    assert "\nCommand: Drive smoothly\n" in prompt and state_series(HISTORY, 2.0) in prompt
+    for name in JUDGED:
+        column = COLUMNS[[c.name for c in COLUMNS].index(name)]
+        values = ", ".join(f"{v:.{column.digits}f}" for v in HISTORY[:, [c.name for c in COLUMNS].index(name)])
+        assert f"{name} {values} {column.unit}" in prompt
+    assert "Parameters: " + ", ".join(P.NAMES) in prompt and "changed from their defaults: v_max=3.5" in prompt
+    assert "new_mpc_params = {'name': value, ...}" in prompt and not parse_params(prompt).found
+    assert "changed from their defaults: none" in mpc_prompt("Go", HISTORY, 2.0, style="minimal")
+    verdict = format_verdict(True, "on\nthe line")
+    assert "Decision module: <reasoning> on the line" in mpc_prompt("Go", HISTORY, 2.0, decision=verdict, style="minimal")
+    assert set(prompt) <= CHARSET
+
+
+def test_minimal_decision_prompt_states_every_rule_on_the_columns_it_shows():
+    prompt = decision_prompt("Reverse the vehicle", HISTORY, 2.0, style="minimal")
+    assert state_series(HISTORY, 2.0) in prompt and "Adhering to Human: True or False" in prompt
+    for b in BEHAVIORS.values():
+        assert f"{b.name}: {b.residual} <= {b.tolerance:g} {b.unit}" in prompt
+
+
+@pytest.mark.parametrize("style", ["full", "compact", "minimal"])
+def test_styles_are_ordered_by_length(style):
+    lengths = [len(mpc_prompt("Drive smoothly", HISTORY, 2.0, style=s)) for s in ("full", "compact", "minimal")]
+    assert lengths == sorted(lengths, reverse=True)
+    assert "Drive smoothly" in decision_prompt("Drive smoothly", HISTORY, 2.0, style=style)
+
+
+def test_unknown_prompt_styles_are_refused():
+    with pytest.raises(ValueError, match="unknown prompt style 'tiny'; choose one of full, compact, minimal"):
+        mpc_prompt("Go", HISTORY, 2.0, style="tiny")

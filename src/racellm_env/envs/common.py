@@ -16,7 +16,7 @@ from racellm_env import behaviors
 from racellm_env import params as P
 from racellm_env.envs.history import COLUMNS
 from racellm_env.mpc import SOLVERS
-from racellm_env.prompts import CHARSET
+from racellm_env.prompts import CHARSET, check_style
 from racellm_env.tracks import BUILTIN_TRACKS
 
 MAX_COMMAND_CHARS = 1000
@@ -49,10 +49,20 @@ class SharedConfig:
     history_seconds: float = field(default=2.0, metadata=_help("Seconds of state history shown."))
     history_samples: int = field(default=10, metadata=_help("Rows of state history shown (evenly spaced)."))
     solver: str = field(default="rti", metadata=_help("MPC solver: 'rti' (SQP-RTI with HPIPM) or 'ipopt'."))
-    compact_prompt: bool = field(
+    graded_form: bool = field(
         default=False,
         metadata=_help(
-            "Shorter prompts for small models on CPUs: no MPC formulation, no column legend, no parameter meanings."
+            "Partial credit in the form terms (tags, a parameter dict, known names; see "
+            "racellm_env.parsing.format_credit), so that answers which all miss the format still differ "
+            "in reward; False = RobotxR1's all-or-nothing terms."
+        ),
+    )
+    prompt_style: str = field(
+        default="full",
+        metadata=_help(
+            "Prompt variant: 'full' (RobotxR1's content), 'compact' (no MPC formulation, column legend or "
+            "parameter meanings) or 'minimal' (command, judged state series, current parameters, answer "
+            "format: for small models on CPUs); see racellm_env.prompts."
         ),
     )
 
@@ -63,6 +73,7 @@ class SharedConfig:
         for name in self.behaviors:
             behaviors.check_behavior(name)
         check_track(self.track)
+        check_style(self.prompt_style)
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
         if not (isinstance(self.history_samples, int) and 1 <= self.history_samples <= 200):

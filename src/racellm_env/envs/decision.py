@@ -168,7 +168,8 @@ class RaceLLMDecisionEnv(gym.Env):
         format_reason = parsing.check_format(action)
         verdict, verdict_reason = parsing.parse_verdict(action)
         correct = verdict is not None and verdict == self._info["label"]
-        terms = {"correctness": float(correct), "format": float(format_reason is None)}
+        form = parsing.format_credit(action) if self.config.graded_form else float(format_reason is None)
+        terms = {"correctness": float(correct), "format": form}
         reward = (
             self.config.correctness_weight * terms["correctness"]
             + self.config.format_weight * terms["format"]
@@ -185,7 +186,7 @@ class RaceLLMDecisionEnv(gym.Env):
 
     def _observation(self) -> dict[str, Any]:
         prompt = prompts.decision_prompt(
-            self._command.text, self._history, self.config.history_seconds, self.config.compact_prompt
+            self._command.text, self._history, self.config.history_seconds, self.config.prompt_style
         )
         return {"prompt": prompt, "history": self._history.astype(np.float32)}
 

@@ -41,6 +41,8 @@ COLUMNS: tuple[Column, ...] = (
     Column("accel_lat", "m/s^2", "lateral acceleration", 2),
 )
 NAMES = tuple(c.name for c in COLUMNS)
+JUDGED = ("v", "centre_offset", "accel_long", "accel_lat")
+"""The columns the behaviours' errors are computed from (see :func:`history_error`)."""
 
 
 def state_history(trajectory: Trajectory, seconds: float, samples: int) -> np.ndarray:

@@ -80,6 +80,11 @@ class RaceLLMEnv(gym.Env):
     - validity = mean over the dict's entries of 1 (exact name, finite number in bounds), 0.5 (alias) or 0;
       out-of-bounds values are clipped and applied, not rejected (:func:`racellm_env.parsing.check_params`).
 
+    With ``graded_form=True`` the three form terms give partial credit instead
+    (:func:`~racellm_env.parsing.format_credit`, :func:`~racellm_env.parsing.extraction_credit`,
+    :func:`~racellm_env.parsing.names_credit`), so a group of answers that all miss the format still has
+    a reward spread for GRPO to learn from; a well-formed answer scores the same either way.
+
     **Start**: ``reset`` picks a command (from the config's split and behaviours, or from ``options``),
     places the car on the racing line at a seeded position and speed, and drives ``warmup`` seconds with
     the start parameters (the defaults, or ``options["params"]``). Options: ``command`` (a
@@ -149,11 +154,18 @@ class RaceLLMEnv(gym.Env):
         format_reason = parsing.check_format(action)
         parsed = parsing.parse_params(action)
         validity = parsing.check_params(parsed)
-        terms = {
-            "format": float(format_reason is None),
-            "extraction": float(parsed.found),
-            "validity": validity.score,
-        }
+        if config.graded_form:
+            terms = {
+                "format": parsing.format_credit(action),
+                "extraction": parsing.extraction_credit(action, parsed),
+                "validity": validity.score if parsed.found else parsing.names_credit(action),
+            }
+        else:
+            terms = {
+                "format": float(format_reason is None),
+                "extraction": float(parsed.found),
+                "validity": validity.score,
+            }
         error = default_error = None
         if parsed.found:
             seconds = self._task.tested_seconds
@@ -216,7 +228,7 @@ class RaceLLMEnv(gym.Env):
         config = self.config
         history = state_history(self._trajectory, config.history_seconds, config.history_samples)
         prompt = prompts.mpc_prompt(
-            self._command.text, history, config.history_seconds, self._params, compact=config.compact_prompt
+            self._command.text, history, config.history_seconds, self._params, style=config.prompt_style
         )
         return {"prompt": prompt, "history": history.astype(np.float32)}
 

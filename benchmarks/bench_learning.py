@@ -1,0 +1,225 @@
+"""How much the dense model learns from SFT, and whether GRPO keeps it: AvgImprove against SFT examples seen.
+
+    python benchmarks/bench_learning.py run --examples 0 64 128 256 512 --seeds 0    # the SFT sweep
+    python benchmarks/bench_learning.py run --examples 256 --seeds 0 1 2 --rl         # + the preset's GRPO
+    python benchmarks/bench_learning.py report                                        # table + docs/learning.png
+
+Each point is a dense SFT run of the preset (``cpu-study`` by default) on ``N`` distinct training examples,
+one epoch (``sft_steps = N / sft_batch_size``; N = 0 is the untrained model), evaluated on the 20
+evaluation commands with ``eval_episodes`` (at least 2) each: AvgImprove with its standard error over the
+episodes, the parse rate and the distinct answers per behaviour (1 everywhere: collapsed onto one answer).
+``--rl`` goes on with the preset's GRPO from that SFT and evaluates again, and keeps the within-group
+reward spread of every term over the GRPO steps (``spread/<term>``: where the learning signal came from).
+The reference-parameters rule (:func:`racellm_env.behaviors.reference_params`) and the SFT teacher's
+own answers are evaluated on the same episodes, as the lines a trained model is compared with.
+
+Results go to ``--results`` (default ``benchmarks/results-learning/``), one JSON per point, with the
+command, config and versions; run folders to ``--work`` (not committed). Finished points are skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from bpf_train import data
+from bpf_train.config import PRESETS, resolve
+from bpf_train.evaluate import evaluate_mpc, evaluate_rule
+from bpf_train.models import load_model_and_tokenizer, load_tokenizer
+from bpf_train.run import RESULTS, _versions, run
+from bpf_train.stages import FINAL, load_model, stage_seconds
+from racellm_env import behaviors
+
+RESULTS_DIR = Path(__file__).parent / "results-learning"
+SUMMARY = ("avg_improve", "avg_improve_se", "parse_rate", "tokens_per_answer", "per_behavior")
+
+
+def _summary(evaluation: dict) -> dict:
+    return {key: evaluation[key] for key in SUMMARY}
+
+
+def point_config(preset: str, examples: int, seed: int, work: Path, eval_episodes: int):
+    base = PRESETS[preset]
+    steps = max(1, examples // base["sft_batch_size"])
+    overrides = {
+        "recipe": "dense",
+        "seed": seed,
+        "sft_examples": max(examples, 1),
+        "sft_steps": steps,
+        "eval_episodes": eval_episodes,
+        "run_dir": str(work / f"sft-{examples}-s{seed}"),
+    }
+    return resolve(preset, overrides=overrides)
+
+
+def run_point(args, examples: int, seed: int) -> None:
+    out = args.results / f"sft-{examples}-s{seed}.json"
+    result = json.loads(out.read_text()) if out.is_file() else None
+    if result is not None and (not args.rl or "rl" in result):
+        print(f"{out.name}: done")
+        return
+    config = point_config(args.preset, examples, seed, args.work, args.eval_episodes)
+    if result is None:
+        if examples == 0:
+            model, tokenizer = load_model_and_tokenizer(config.model, config.dtype)
+            seconds = 0.0
+        else:
+            run(config, until="sft")
+            sft = config.folder / "sft"
+            model, tokenizer = load_model(sft / FINAL, config), load_tokenizer(str(sft / FINAL))
+            seconds = stage_seconds(json.loads((sft / "log.json").read_text())) or math.nan
+        result = {
+            "examples": examples,
+            "seed": seed,
+            "preset": args.preset,
+            "sft": {**_summary(evaluate_mpc(model, tokenizer, config)), "seconds": seconds},
+            "config": config.to_dict(),
+            "command": " ".join(sys.argv),
+            "versions": _versions(),
+        }
+        _write(out, result)
+    if args.rl and examples > 0:
+        outcome = run(config)
+        if outcome is None:  # a finished run folder: read its results
+            outcome = json.loads((config.folder / RESULTS).read_text())
+        log = json.loads((config.folder / "rl" / "log.json").read_text())
+        steps = [entry for entry in log if "step_time" in entry]
+        spread = {
+            key: float(np.mean([entry[key] for entry in steps if key in entry]))
+            for key in sorted({k for entry in steps for k in entry if k.startswith("spread/")})
+        }
+        result["rl"] = {**_summary(outcome["eval"]), "seconds": outcome["seconds"]["rl"], "spread": spread}
+        _write(out, result)
+
+
+def run_lines(args) -> None:
+    """The reference-parameters rule and the SFT teacher on the same evaluation episodes."""
+    out = args.results / "lines.json"
+    if out.is_file():
+        return
+    config = point_config(args.preset, 0, 0, args.work, args.eval_episodes)
+    teachers = data.teacher_params(config.train_track, config.teacher_budget)
+    lines = {
+        "reference": _summary(
+            evaluate_rule(config, lambda c: behaviors.reference_params(c.behavior, c.target_speed))
+        ),
+        "teacher": _summary(evaluate_rule(config, lambda c: teachers[c.behavior].params(c.target_speed))),
+        "config": config.to_dict(),
+    }
+    _write(out, lines)
+
+
+def _write(path: Path, value: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(value, indent=1, default=str))
+
+
+def report(args) -> None:
+    points = [json.loads(p.read_text()) for p in sorted(args.results.glob("sft-*.json"))]
+    lines = json.loads((args.results / "lines.json").read_text())
+    by_examples: dict[int, list[dict]] = {}
+    for point in points:
+        by_examples.setdefault(point["examples"], []).append(point)
+    print("| SFT examples | seeds | after SFT % (mean ± sd) | SE of one eval | parse % | distinct answers c/v/r/s "
+          "| SFT min | after GRPO % (mean ± sd) | GRPO - SFT per seed |")  # fmt: skip
+    print("|---:|---:|---|---:|---:|---|---:|---|---|")
+    for examples in sorted(by_examples):
+        group = sorted(by_examples[examples], key=lambda p: p["seed"])
+        sft = [p["sft"]["avg_improve"] for p in group]
+        distinct = "/".join(
+            str(round(np.mean([p["sft"]["per_behavior"][b]["distinct_answers"] for p in group]), 1))
+            for b in behaviors.BEHAVIORS
+        )
+        rl = [p["rl"]["avg_improve"] for p in group if "rl" in p]
+        deltas = ", ".join(
+            f"{p['rl']['avg_improve'] - p['sft']['avg_improve']:+.1f}" for p in group if "rl" in p
+        )
+        print(
+            f"| {examples} | {len(group)} | {_mean_sd(sft)} | {np.mean([p['sft']['avg_improve_se'] for p in group]):.1f} "
+            f"| {100 * np.mean([p['sft']['parse_rate'] for p in group]):.0f} | {distinct} "
+            f"| {np.mean([p['sft']['seconds'] for p in group]) / 60:.1f} | {_mean_sd(rl) if rl else '-'} | {deltas or '-'} |"
+        )
+    for name in ("reference", "teacher"):
+        print(
+            f"\n{name}: AvgImprove {lines[name]['avg_improve']:.1f} ± {lines[name]['avg_improve_se']:.1f} (SE)"
+        )
+    _figure(by_examples, lines, args.figure)
+    print(f"\nfigure: {args.figure}")
+
+
+def _mean_sd(values: list[float]) -> str:
+    sd = f"{np.std(values, ddof=1):.1f}" if len(values) > 1 else "-"
+    return f"{np.mean(values):.1f} ± {sd}"
+
+
+def _figure(by_examples: dict[int, list[dict]], lines: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    xs = sorted(by_examples)
+    for stage, marker, colour in (("sft", "o", "tab:blue"), ("rl", "s", "tab:red")):
+        for x in xs:
+            for point in by_examples[x]:
+                if stage in point:
+                    ax.errorbar(x, point[stage]["avg_improve"], yerr=point[stage]["avg_improve_se"], fmt=marker,
+                                color=colour, alpha=0.6, capsize=3)  # fmt: skip
+        means = [(x, np.mean([p[stage]["avg_improve"] for p in by_examples[x]])) for x in xs
+                 if all(stage in p for p in by_examples[x])]  # fmt: skip
+        if means:
+            label = "after SFT" if stage == "sft" else "after SFT + GRPO"
+            ax.plot(*zip(*means, strict=True), marker, linestyle="-", color=colour, label=label)
+    for name, style in (("reference", ":"), ("teacher", "--")):
+        ax.axhline(lines[name]["avg_improve"], color="0.3", linestyle=style, label=f"{name} rule")
+    ax.axhline(0, color="0.7", linewidth=0.8)
+    ax.set_xscale("symlog", linthresh=64)
+    ax.set_xticks(xs, [str(x) for x in xs])
+    ax.set_ylim(bottom=max(-110, ax.get_ylim()[0]))
+    ax.set_xlabel("SFT examples seen (one epoch)")
+    ax.set_ylabel("AvgImprove % (eval commands, ± SE)")
+    ax.set_title("Dense SmolLM2-135M: what SFT teaches, and what GRPO keeps")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+    run_parser = commands.add_parser("run", help="SFT (and GRPO) points; resumable")
+    run_parser.add_argument("--examples", type=int, nargs="+", default=[0, 64, 128, 256, 512])
+    run_parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    run_parser.add_argument("--preset", default="cpu-study", choices=tuple(PRESETS))
+    run_parser.add_argument(
+        "--rl", action="store_true", help="go on with the preset's GRPO and evaluate again"
+    )
+    run_parser.add_argument("--eval-episodes", type=int, default=2)
+    run_parser.add_argument("--work", type=Path, default=Path("runs/learning"))
+    report_parser = commands.add_parser("report", help="table and figure")
+    report_parser.add_argument("--figure", type=Path, default=Path("docs/learning.png"))
+    for sub in (run_parser, report_parser):
+        sub.add_argument("--results", type=Path, default=RESULTS_DIR)
+    args = parser.parse_args()
+    if args.command == "report":
+        report(args)
+        return
+    if args.eval_episodes < 2:
+        parser.error("--eval-episodes must be at least 2 (a standard error needs two)")
+    run_lines(args)
+    for seed in args.seeds:
+        for examples in args.examples:
+            run_point(args, examples, seed)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,43 @@
+"""Evaluation summaries: AvgImprove with its standard error, the collapse detector, the group spread."""
+
+import math
+
+import numpy as np
+import pytest
+
+from bpf_train.evaluate import _summary
+from bpf_train.rewards import _spread
+
+
+def rows(behavior, gains, answers):
+    return [
+        {"behavior": behavior, "parsed": params is not None, "improvement": gain, "error": 1 - gain,
+         "default_error": 1.0, "params": params or {}}
+        for gain, params in zip(gains, answers, strict=True)
+    ]  # fmt: skip
+
+
+def test_avg_improve_has_a_standard_error_and_counts_distinct_answers():
+    same = {"track_safety_margin": 0.7}
+    episodes = (
+        rows("centerline", [0.5, 0.5], [same, same])
+        + rows("refvel", [0.8, 0.6], [{"v_max": 3.5}, {"v_max": 2.2}])
+        + rows("reverse", [0.8, 0.0], [{"v_max": -1.0}, None])  # unparsed: the floor
+        + rows("smooth", [0.6, 0.7], [same, same])
+    )
+    summary = _summary(episodes, [10] * len(episodes))
+    gains = {"centerline": [0.5, 0.5], "refvel": [0.8, 0.6], "reverse": [0.8, -4.0], "smooth": [0.6, 0.7]}
+    assert summary["avg_improve"] == pytest.approx(100 * np.mean([np.mean(g) for g in gains.values()]))
+    se = [np.std(g, ddof=1) / math.sqrt(2) for g in gains.values()]
+    assert summary["avg_improve_se"] == pytest.approx(100 * math.sqrt(sum(s**2 for s in se)) / 4)
+    distinct = {b: v["distinct_answers"] for b, v in summary["per_behavior"].items()}
+    assert distinct == {"centerline": 1, "refvel": 2, "reverse": 1, "smooth": 1}
+    assert summary["parse_rate"] == 7 / 8
+
+
+def test_group_spread_is_the_within_group_deviation_of_each_term():
+    group = [
+        {"reward": 3.5, "terms": {"driving": 0.5, "format": 1.0}},
+        {"reward": 2.5, "terms": {"driving": 0.5, "format": 0.0}},
+    ]
+    assert _spread(group, ("driving", "format")) == {"driving": 0.0, "format": 0.5, "reward": 0.5}
