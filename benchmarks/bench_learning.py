@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from bpf_train import data
 from bpf_train.config import PRESETS, resolve
@@ -40,30 +41,39 @@ SUMMARY = ("avg_improve", "avg_improve_se", "parse_rate", "tokens_per_answer", "
 
 
 def _summary(evaluation: dict) -> dict:
-    return {key: evaluation[key] for key in SUMMARY}
+    answers = [
+        {"command": e["command"], "answer": e["answer"], "improvement": e["improvement"]}
+        for e in evaluation["episodes"]
+    ]
+    return {**{key: evaluation[key] for key in SUMMARY}, "answers": answers}
 
 
-def point_config(preset: str, examples: int, seed: int, work: Path, eval_episodes: int):
-    base = PRESETS[preset]
-    steps = max(1, examples // base["sft_batch_size"])
+def point_name(examples: int, seed: int, tag: str) -> str:
+    return f"sft-{examples}-s{seed}{'-' + tag if tag else ''}"
+
+
+def point_config(args, examples: int, seed: int):
+    """The preset with ``--set`` overrides, one epoch over ``examples`` SFT examples."""
+    base = resolve(args.preset, overrides=args.set)
     overrides = {
+        **args.set,
         "recipe": "dense",
         "seed": seed,
         "sft_examples": max(examples, 1),
-        "sft_steps": steps,
-        "eval_episodes": eval_episodes,
-        "run_dir": str(work / f"sft-{examples}-s{seed}"),
+        "sft_steps": max(1, examples // base.sft_batch_size),
+        "eval_episodes": args.eval_episodes,
+        "run_dir": str(args.work / point_name(examples, seed, args.tag)),
     }
-    return resolve(preset, overrides=overrides)
+    return resolve(args.preset, overrides=overrides)
 
 
 def run_point(args, examples: int, seed: int) -> None:
-    out = args.results / f"sft-{examples}-s{seed}.json"
+    out = args.results / f"{point_name(examples, seed, args.tag)}.json"
     result = json.loads(out.read_text()) if out.is_file() else None
     if result is not None and (not args.rl or "rl" in result):
         print(f"{out.name}: done")
         return
-    config = point_config(args.preset, examples, seed, args.work, args.eval_episodes)
+    config = point_config(args, examples, seed)
     if result is None:
         if examples == 0:
             model, tokenizer = load_model_and_tokenizer(config.model, config.dtype)
@@ -77,6 +87,7 @@ def run_point(args, examples: int, seed: int) -> None:
             "examples": examples,
             "seed": seed,
             "preset": args.preset,
+            "tag": args.tag,
             "sft": {**_summary(evaluate_mpc(model, tokenizer, config)), "seconds": seconds},
             "config": config.to_dict(),
             "command": " ".join(sys.argv),
@@ -102,7 +113,7 @@ def run_lines(args) -> None:
     out = args.results / "lines.json"
     if out.is_file():
         return
-    config = point_config(args.preset, 0, 0, args.work, args.eval_episodes)
+    config = point_config(args, 0, 0)
     teachers = data.teacher_params(config.train_track, config.teacher_budget)
     lines = {
         "reference": _summary(
@@ -114,6 +125,19 @@ def run_lines(args) -> None:
     _write(out, lines)
 
 
+def _setting(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    parsed = yaml.safe_load(value)
+    if isinstance(parsed, str):  # YAML 1.1 reads 2e-4 as text
+        try:
+            parsed = float(parsed)
+        except ValueError:
+            pass
+    return key.strip(), parsed
+
+
 def _write(path: Path, value: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(value, indent=1, default=str))
@@ -122,17 +146,17 @@ def _write(path: Path, value: dict) -> None:
 def report(args) -> None:
     points = [json.loads(p.read_text()) for p in sorted(args.results.glob("sft-*.json"))]
     lines = json.loads((args.results / "lines.json").read_text())
-    by_examples: dict[int, list[dict]] = {}
+    groups: dict[tuple[str, int], list[dict]] = {}
     for point in points:
-        by_examples.setdefault(point["examples"], []).append(point)
-    print("| SFT examples | seeds | after SFT % (mean ± sd) | SE of one eval | parse % | distinct answers c/v/r/s "
-          "| SFT min | after GRPO % (mean ± sd) | GRPO - SFT per seed |")  # fmt: skip
-    print("|---:|---:|---|---:|---:|---|---:|---|---|")
-    for examples in sorted(by_examples):
-        group = sorted(by_examples[examples], key=lambda p: p["seed"])
+        groups.setdefault((point.get("tag", ""), point["examples"]), []).append(point)
+    print("| variant | SFT examples | seeds | after SFT % (mean ± sd) | SE of one eval | parse % "
+          "| distinct answers c/v/r/s | SFT min | after GRPO % (mean ± sd) | GRPO - SFT per seed |")  # fmt: skip
+    print("|---|---:|---:|---|---:|---:|---|---:|---|---|")
+    for (tag, examples), group in sorted(groups.items()):
+        group.sort(key=lambda p: p["seed"])
         sft = [p["sft"]["avg_improve"] for p in group]
         distinct = "/".join(
-            str(round(np.mean([p["sft"]["per_behavior"][b]["distinct_answers"] for p in group]), 1))
+            f"{np.mean([p['sft']['per_behavior'][b]['distinct_answers'] for p in group]):.0f}"
             for b in behaviors.BEHAVIORS
         )
         rl = [p["rl"]["avg_improve"] for p in group if "rl" in p]
@@ -140,15 +164,16 @@ def report(args) -> None:
             f"{p['rl']['avg_improve'] - p['sft']['avg_improve']:+.1f}" for p in group if "rl" in p
         )
         print(
-            f"| {examples} | {len(group)} | {_mean_sd(sft)} | {np.mean([p['sft']['avg_improve_se'] for p in group]):.1f} "
+            f"| {tag or group[0].get('preset', '')} | {examples} | {len(group)} | {_mean_sd(sft)} "
+            f"| {np.mean([p['sft']['avg_improve_se'] for p in group]):.1f} "
             f"| {100 * np.mean([p['sft']['parse_rate'] for p in group]):.0f} | {distinct} "
-            f"| {np.mean([p['sft']['seconds'] for p in group]) / 60:.1f} | {_mean_sd(rl) if rl else '-'} | {deltas or '-'} |"
+            f"| {np.mean([p['sft']['seconds'] for p in group]) / 60:.1f} | {_mean_sd(rl) if rl else '-'} "
+            f"| {deltas or '-'} |"
         )
     for name in ("reference", "teacher"):
-        print(
-            f"\n{name}: AvgImprove {lines[name]['avg_improve']:.1f} ± {lines[name]['avg_improve_se']:.1f} (SE)"
-        )
-    _figure(by_examples, lines, args.figure)
+        line = lines[name]
+        print(f"\n{name} rule: AvgImprove {line['avg_improve']:.1f} ± {line['avg_improve_se']:.1f} (SE)")
+    _figure(groups, lines, args.figure)
     print(f"\nfigure: {args.figure}")
 
 
@@ -157,31 +182,37 @@ def _mean_sd(values: list[float]) -> str:
     return f"{np.mean(values):.1f} ± {sd}"
 
 
-def _figure(by_examples: dict[int, list[dict]], lines: dict, path: Path) -> None:
+def _figure(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    xs = sorted(by_examples)
-    for stage, marker, colour in (("sft", "o", "tab:blue"), ("rl", "s", "tab:red")):
-        for x in xs:
-            for point in by_examples[x]:
-                if stage in point:
-                    ax.errorbar(x, point[stage]["avg_improve"], yerr=point[stage]["avg_improve_se"], fmt=marker,
-                                color=colour, alpha=0.6, capsize=3)  # fmt: skip
-        means = [(x, np.mean([p[stage]["avg_improve"] for p in by_examples[x]])) for x in xs
-                 if all(stage in p for p in by_examples[x])]  # fmt: skip
-        if means:
-            label = "after SFT" if stage == "sft" else "after SFT + GRPO"
-            ax.plot(*zip(*means, strict=True), marker, linestyle="-", color=colour, label=label)
+    tags = sorted({tag for tag, _ in groups})
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for number, tag in enumerate(tags):
+        xs = sorted(x for t, x in groups if t == tag)
+        for stage, marker, style in (("sft", "o", "-"), ("rl", "s", "--")):
+            colour = colours[(2 * number + (stage == "rl")) % len(colours)]
+            done = [x for x in xs if all(stage in p for p in groups[(tag, x)])]
+            for x in done:
+                for point in groups[(tag, x)]:
+                    ax.errorbar(x, point[stage]["avg_improve"], yerr=point[stage]["avg_improve_se"],
+                                fmt=marker, color=colour, alpha=0.5, capsize=3)  # fmt: skip
+            if done:
+                means = [np.mean([p[stage]["avg_improve"] for p in groups[(tag, x)]]) for x in done]
+                label = f"{tag + ': ' if tag else ''}after SFT{' + GRPO' if stage == 'rl' else ''}"
+                ax.plot(done, means, marker, linestyle=style, color=colour, label=label)
     for name, style in (("reference", ":"), ("teacher", "--")):
-        ax.axhline(lines[name]["avg_improve"], color="0.3", linestyle=style, label=f"{name} rule")
+        ax.axhline(
+            lines[name]["avg_improve"], color="0.3", linestyle=style, linewidth=1, label=f"{name} rule"
+        )
     ax.axhline(0, color="0.7", linewidth=0.8)
-    ax.set_xscale("symlog", linthresh=64)
+    xs = sorted({x for _, x in groups})
+    ax.set_xscale("symlog", linthresh=max(1, min(x for x in xs if x > 0) if any(xs) else 1))
     ax.set_xticks(xs, [str(x) for x in xs])
-    ax.set_ylim(bottom=max(-110, ax.get_ylim()[0]))
+    ax.set_ylim(max(-110, ax.get_ylim()[0]), 100)
     ax.set_xlabel("SFT examples seen (one epoch)")
     ax.set_ylabel("AvgImprove % (eval commands, ± SE)")
     ax.set_title("Dense SmolLM2-135M: what SFT teaches, and what GRPO keeps")
@@ -204,6 +235,11 @@ def main() -> None:
         "--rl", action="store_true", help="go on with the preset's GRPO and evaluate again"
     )
     run_parser.add_argument("--eval-episodes", type=int, default=2)
+    run_parser.add_argument(
+        "--set", type=_setting, action="append", default=[], metavar="KEY=VALUE",
+        help="override a RunConfig field of the preset (YAML value), e.g. --set sft_learning_rate=2e-4",
+    )  # fmt: skip
+    run_parser.add_argument("--tag", default="", help="name of the variant (results file suffix)")
     run_parser.add_argument("--work", type=Path, default=Path("runs/learning"))
     report_parser = commands.add_parser("report", help="table and figure")
     report_parser.add_argument("--figure", type=Path, default=Path("docs/learning.png"))
@@ -213,6 +249,7 @@ def main() -> None:
     if args.command == "report":
         report(args)
         return
+    args.set = dict(args.set)
     if args.eval_episodes < 2:
         parser.error("--eval-episodes must be at least 2 (a standard error needs two)")
     run_lines(args)

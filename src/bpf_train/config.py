@@ -134,6 +134,14 @@ class RunConfig:
         default=5e-6, metadata=_help("GRPO peak learning rate (cosine schedule).")
     )
     beta: float = field(default=0.0, metadata=_help("KL coefficient of GRPO (0: no reference model)."))
+    scale_rewards: str = field(
+        default="group",
+        metadata=_help(
+            "GRPO advantage scaling: divide by the group's reward std ('group', the paper's), the batch's, or "
+            "not at all ('none': a group of near-equal rewards then moves the policy little).",
+            ("group", "batch", "none"),
+        ),
+    )
     max_grad_norm: float = field(default=0.1, metadata=_help("Gradient clipping of both stages."))
     recovery_steps: int | None = field(
         default=None, metadata=_help("ptp+r: RL steps after pruning; default a third of rl_steps.")

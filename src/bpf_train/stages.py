@@ -235,6 +235,7 @@ def run_rl(
         max_completion_length=config.completion_tokens,
         temperature=config.temperature,
         beta=config.beta,
+        scale_rewards=config.scale_rewards,
         **_common(config, folder, steps, config.rl_learning_rate),
     )
     prune = _prune_callbacks(config, schedule, "rl", rewards.rollout_loss(tokenizer))
