@@ -1,4 +1,5 @@
-"""The Box wrapper for classic agents: exact parameter mapping, driving reward, SB3's checker, a PPO update."""
+"""The Box wrapper for classic agents: exact parameter mapping, driving reward, Gymnasium's and SB3's
+checkers, re-creation from its spec, a PPO update."""
 
 import gymnasium as gym
 import numpy as np
@@ -40,6 +41,21 @@ def test_observation_and_reward_are_the_wrapped_envs_numbers():
 def test_wrapping_another_env_is_refused():
     with pytest.raises(ValueError, match="wraps a RaceLLMEnv, got CartPoleEnv"):
         NumericParams(gym.make("CartPole-v1"))
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_gymnasium_checker_passes_and_the_spec_rebuilds_the_same_wrapped_env():
+    from gymnasium.utils.env_checker import check_env
+
+    env = make()
+    check_env(env)
+    rebuilt = gym.make(env.spec)
+    assert isinstance(rebuilt, NumericParams) and rebuilt.spec == env.spec
+    first, _ = env.reset(seed=4)
+    again, _ = rebuilt.reset(seed=4)
+    assert np.array_equal(first, again)
+    action = to_action({"v_max": 3.0})
+    assert env.step(action)[1] == rebuilt.step(action)[1]
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")

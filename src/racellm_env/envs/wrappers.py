@@ -35,7 +35,7 @@ def to_action(params: dict[str, float]) -> np.ndarray:
     return ((values - DEFAULTS) / scale).astype(np.float32)
 
 
-class NumericParams(gym.Wrapper):
+class NumericParams(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Wrap a :class:`RaceLLMEnv` so that classic agents (e.g. stable-baselines3 PPO/SAC) can tune the MPC.
 
     **Action**: ``Box(-1, 1, (11,))``, one entry per parameter in :data:`racellm_env.params.NAMES` order,
@@ -50,7 +50,8 @@ class NumericParams(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self)  # so that gym.make(env.spec) rebuilds the stack
+        gym.Wrapper.__init__(self, env)
         if not isinstance(env.unwrapped, RaceLLMEnv):
             raise ValueError(f"NumericParams wraps a RaceLLMEnv, got {type(env.unwrapped).__name__}")
         history = env.observation_space["history"].shape
