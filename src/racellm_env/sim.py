@@ -168,11 +168,16 @@ class Drive:
     The building block of :func:`simulate` and of multi-turn episodes. ``log`` holds one column per
     sample (rows :data:`racellm_env.closed_loop.LOG`), the start included. Once the car has left the
     track or crashed (``ended``), further segments drive nothing.
+
+    A drive pickles (to ship an env to another process mid-episode): its compiled closed loop is left out
+    and rebuilt on load from the track and solver it was made with (:func:`closed_loop`, cached per
+    process), so the copy drives on exactly as the original would.
     """
 
     def __init__(self, track: str, seed: int, solver: str = "rti", params: Mapping[str, float] | None = None):
         if not isinstance(seed, int | np.integer) or isinstance(seed, bool):
             raise ValueError(f"seed must be an integer, got {seed!r}")
+        self.loop_args = (track, solver)
         self.loop = closed_loop(track, solver)
         plant = start_state(track, int(seed))
         self.carry = self.loop.initial_carry(plant, P.as_vector(P.validate(params or {})))
@@ -186,13 +191,15 @@ class Drive:
     def copy(self) -> Drive:
         """An independent copy (the closed-loop functions are shared)."""
         twin = object.__new__(Drive)
-        twin.loop, twin.carry, twin.log, twin.ended = (
-            self.loop,
-            self.carry.copy(),
-            self.log.copy(),
-            self.ended,
-        )
+        vars(twin).update(vars(self), carry=self.carry.copy(), log=self.log.copy())
         return twin
+
+    def __getstate__(self) -> dict:
+        return {name: value for name, value in vars(self).items() if name != "loop"}
+
+    def __setstate__(self, state: dict) -> None:
+        vars(self).update(state)
+        self.loop = closed_loop(*self.loop_args)
 
     def drive(self, params: Mapping[str, float], seconds: float) -> int:
         """Drive ``seconds`` with ``params`` (validated; missing names keep defaults); returns the steps driven."""

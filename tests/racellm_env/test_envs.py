@@ -1,5 +1,6 @@
 """RaceLLM-v0: registration, Gymnasium's checker, rewards against the simulator, bad actions, seeding, vectors."""
 
+import pickle
 import subprocess
 import sys
 
@@ -190,6 +191,23 @@ def test_an_answer_without_parameters_ends_a_multi_turn_episode():
     env = RaceLLMEnv(**FAST, max_turns=3)
     env.reset(seed=0)
     assert env.step("I am not sure.")[2]
+
+
+def test_a_reset_env_pickled_to_another_process_steps_there_exactly_as_here():
+    env = make(max_turns=2)
+    env.reset(seed=4, options=REVERSE)
+    answers = (format_answer({"v_min": -1.0}, "start reversing"), GOOD)
+    # A fresh interpreter, as a worker would be: the closed loop is rebuilt there, not unpickled.
+    code = "import pickle, sys; env, answers = pickle.load(sys.stdin.buffer); "
+    code += "sys.stdout.buffer.write(pickle.dumps([env.step(a) for a in answers]))"
+    shipped = pickle.dumps((env, answers))
+    there = subprocess.run([sys.executable, "-c", code], input=shipped, capture_output=True)
+    assert there.returncode == 0, there.stderr.decode()[-2000:]
+    here = [env.step(answer) for answer in answers]
+    for (obs, *rest), (obs_there, *rest_there) in zip(here, pickle.loads(there.stdout), strict=True):
+        assert obs["prompt"] == obs_there["prompt"] and np.array_equal(obs["history"], obs_there["history"])
+        assert rest == rest_there  # reward, terminated, truncated, info: bit for bit
+    assert here[0][4]["driven"] and here[1][2]
 
 
 @pytest.mark.parametrize("mode", ["sync", "async"])
