@@ -211,11 +211,10 @@ def test_a_reset_env_pickled_to_another_process_steps_there_exactly_as_here():
 
 
 @pytest.mark.parametrize("mode", ["sync", "async"])
-def test_vector_envs_match_single_envs(mode):
+def test_vector_envs_with_default_arguments_match_single_envs(mode):
+    # async: Gymnasium 1.4's shared memory decodes a Text batch once (its issue #1164), PromptText every time
     answers = (GOOD, "nonsense")
-    # Gymnasium 1.4's shared memory reads Text observations only once (its issue #1164): async needs it off.
-    kwargs = {"vector_kwargs": {"shared_memory": False}} if mode == "async" else {}
-    envs = gym.make_vec("RaceLLM-v0", num_envs=2, vectorization_mode=mode, **kwargs, **FAST)
+    envs = gym.make_vec("RaceLLM-v0", num_envs=2, vectorization_mode=mode, **FAST)
     try:
         obs, _ = envs.reset(seed=[5, 6], options=REVERSE)
         _, rewards, terminated, _, info = envs.step(answers)
@@ -227,3 +226,25 @@ def test_vector_envs_match_single_envs(mode):
         assert obs["prompt"][i] == single["prompt"]
         assert rewards[i] == env.step(answers[i])[1]
     assert list(terminated) == [True, True] and list(info["driven"]) == [True, False]
+
+
+def test_make_vec_without_a_mode_scores_answers_at_every_step_as_same_step_autoreset_does():
+    seeds, answers = [5, 6], (GOOD, GOOD)
+    default = gym.make_vec("RaceLLM-v0", num_envs=2, **FAST)
+    same_step = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+    sync = gym.make_vec("RaceLLM-v0", 2, vectorization_mode="sync", vector_kwargs=same_step, **FAST)
+    try:
+        assert default.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+        results = []
+        for envs in (default, sync):
+            envs.reset(seed=seeds, options=REVERSE)
+            steps = [envs.step(answers) for _ in range(3)]
+            results.append([(list(rewards), list(info["sim_seed"])) for _, rewards, _, _, info in steps])
+            for obs, _, terminated, _, info in steps:  # every step drove both answers, then reset
+                assert all(terminated) and all(info["final_info"]["driven"])
+                assert [final["prompt"] for final in info["final_obs"]] != list(obs["prompt"])
+    finally:
+        default.close()
+        sync.close()
+    assert results[0] == results[1]
+    assert len({seed for _, step_seeds in results[0] for seed in step_seeds}) == 6

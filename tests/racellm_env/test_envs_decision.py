@@ -81,13 +81,19 @@ def test_bad_configuration_is_named():
         RaceLLMDecisionEnv(duration=3.0)
 
 
-def test_async_vector_env_matches_a_single_env():
-    envs = gym.make_vec("RaceLLMDecision-v0", 2, "async", vector_kwargs={"shared_memory": False}, **FAST)
+@pytest.mark.parametrize("copy", [True, False])
+def test_async_vector_env_with_default_arguments_matches_single_envs(copy):
+    # Gymnasium 1.4's shared memory decodes a Text batch once (its issue #1164), PromptText every time.
+    envs = gym.make_vec("RaceLLMDecision-v0", 2, "async", vector_kwargs={"copy": copy}, **FAST)
     try:
-        obs, info = envs.reset(seed=[1, 2])
+        prompts = []
+        for seeds in ([1, 2], [3, 4]):
+            obs, info = envs.reset(seed=seeds)
+            prompts.append(tuple(obs["prompt"]))
         answers = tuple(format_verdict(bool(label), "r") for label in info["label"])
         _, rewards, _, _, _ = envs.step(answers)
     finally:
         envs.close()
-    single, _ = make().reset(seed=2)
-    assert obs["prompt"][1] == single["prompt"] and list(rewards) == [2.0, 2.0]
+    singles = [tuple(make().reset(seed=seed)[0]["prompt"] for seed in seeds) for seeds in ([1, 2], [3, 4])]
+    assert prompts == singles
+    assert list(rewards) == [2.0, 2.0]

@@ -15,6 +15,7 @@ from gymnasium import spaces
 from racellm_env import behaviors
 from racellm_env import params as P
 from racellm_env.envs.history import COLUMNS
+from racellm_env.envs.text_space import PromptText
 from racellm_env.mpc import SOLVERS
 from racellm_env.prompts import CHARSET
 from racellm_env.tracks import BUILTIN_TRACKS
@@ -113,11 +114,12 @@ def make_config(cls: type, config: Any, overrides: Mapping[str, Any]):
 
 
 def observation_space(config: SharedConfig) -> spaces.Dict:
-    """``{"prompt": Text, "history": Box(history_samples, len(COLUMNS))}``."""
+    """``{"prompt": Text, "history": Box(history_samples, len(COLUMNS))}`` (the Text is a
+    :class:`~racellm_env.envs.text_space.PromptText`, so that async vector envs read it right)."""
     prompt_chars = 16384 + 160 * config.history_samples + MAX_COMMAND_CHARS
     return spaces.Dict(
         {
-            "prompt": spaces.Text(prompt_chars, min_length=1, charset=CHARSET),
+            "prompt": PromptText(prompt_chars, min_length=1, charset=CHARSET),
             "history": spaces.Box(-np.inf, np.inf, (config.history_samples, len(COLUMNS)), np.float32),
         }
     )

@@ -88,7 +88,7 @@ class RaceLLMDecisionEnv(gym.Env):
     ``correct``, ``reward_terms``, ``format_reason`` and ``verdict_reason``.
 
     **Arguments**: a :class:`DecisionConfig` or its fields as keywords, and ``render_mode``
-    (``"rgb_array"`` or ``"ansi"``). Async vector envs need ``shared_memory=False``, as for RaceLLM-v0.
+    (``"rgb_array"`` or ``"ansi"``). Vector envs as for RaceLLM-v0.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": list(common.RENDER_MODES), "render_fps": 1}

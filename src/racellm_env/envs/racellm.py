@@ -101,9 +101,10 @@ class RaceLLMEnv(gym.Env):
     config field as a keyword, e.g. ``gymnasium.make("RaceLLM-v0", track="training_ring", duration=5.0)``.
     ``render_mode``: ``"rgb_array"`` (track, racing line and the drive coloured by speed) or ``"ansi"``.
 
-    **Vector envs**: ``gymnasium.make_vec(..., vectorization_mode="sync")`` works as is; for ``"async"``
-    pass ``vector_kwargs={"shared_memory": False}``: Gymnasium 1.4's shared memory decodes ``Text``
-    observations only once, at construction, so every later prompt would read as blank.
+    **Vector envs**: ``gymnasium.make_vec("RaceLLM-v0", num_envs=n)`` runs ``n`` envs in processes with
+    same-step autoreset, so every step scores ``n`` answers (:mod:`racellm_env.envs.vector`); with
+    ``vectorization_mode="sync"`` or ``"async"`` pass
+    ``vector_kwargs={"autoreset_mode": gymnasium.vector.AutoresetMode.SAME_STEP}`` for the same.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": list(common.RENDER_MODES), "render_fps": 1}
