@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from bpf_train.config import RunConfig, add_arguments, add_dataclass_arguments, resolve
+from bpf_train.deploy.llama import MissingExtraError
 
 
 def _training_parser(sub, name: str, help_text: str) -> None:
@@ -133,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
             from bpf_train.deploy.config import BenchConfig
 
             print(format_bench_table(bench(BenchConfig(**args))))
-    except (ValueError, FileNotFoundError, TypeError) as error:
+    except (ValueError, FileNotFoundError, TypeError, MissingExtraError) as error:
         print(f"bpf-train {command}: error: {error}", file=sys.stderr)
         return 2
     return 0

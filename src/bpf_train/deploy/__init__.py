@@ -1,6 +1,8 @@
 """Deployment on llama.cpp: GGUF export and quantization, a runner, benchmarks and cascade latency.
 
-The export itself (tensor mapping, alignment pass, tokenizer) lives in :mod:`bpf_prune.export`.
+The export itself (tensor mapping, alignment pass, tokenizer) lives in :mod:`bpf_prune.export` and needs
+no llama.cpp; quantization, the runner, benchmarks and the cascade need the ``deploy`` extra
+(llama-cpp-python) and say so when it is missing (:mod:`bpf_train.deploy.llama`).
 """
 
 from bpf_train.deploy.bench import BenchResult, bench_models, format_bench_table

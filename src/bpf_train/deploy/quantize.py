@@ -11,6 +11,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from bpf_train.deploy.llama import require_llama_cpp
+
 COMMON_TYPES = (
     "Q4_0",
     "Q4_1",
@@ -60,7 +62,7 @@ class QuantizeResult:
 
 def file_type(qtype: str) -> int:
     """llama.cpp's ``LLAMA_FTYPE_*`` value for a quant type name such as ``Q5_K_M``."""
-    import llama_cpp
+    llama_cpp = require_llama_cpp()
 
     value = getattr(llama_cpp, f"LLAMA_FTYPE_MOSTLY_{qtype.upper()}", None)
     if value is None:
@@ -72,7 +74,7 @@ def quantize(
     source: str | Path, target: str | Path, qtype: str = "Q5_K_M", *, threads: int = 2
 ) -> QuantizeResult:
     """Quantize the GGUF file ``source`` (F32/F16/BF16) into ``target`` as ``qtype`` with llama.cpp's quantizer."""
-    import llama_cpp
+    llama_cpp = require_llama_cpp()
 
     source, target = Path(source), Path(target)
     if not source.is_file():

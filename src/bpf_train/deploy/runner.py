@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bpf_train.deploy.llama import require_llama_cpp
 from bpf_train.deploy.prompts import Prompt, as_messages
 
 
@@ -43,8 +44,7 @@ class LlamaCppRunner:
         exact_kv: bool = False,
         extra_buffers: bool = False,
     ):
-        import llama_cpp
-
+        llama_cpp = require_llama_cpp()
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"GGUF file {path} does not exist")
