@@ -3,7 +3,8 @@
 The callback prunes in ``on_step_end`` once ``state.global_step`` reaches an event of its stage (after the
 optimizer step and ``zero_grad``), carries the optimizer state to the kept entries (the optimizer and LR
 scheduler objects stay the same, so the scheduler keeps its position), and logs a report (``logging`` logger
-``bpf_prune`` and ``state.log_history``). Under GRPO (``args`` has ``steps_per_generation``) an event waits for
+``bpf_prune``, ``state.log_history`` and, once attached to its trainer (:meth:`BPFCallback.attach`), the
+trainer's loggers: ``report_to``'s TensorBoard, W&B, trackio...). Under GRPO (``args`` has ``steps_per_generation``) an event waits for
 the next generation boundary, so buffered rollouts and their old log-probs never straddle a pruning event.
 An ``rl`` callback also applies the schedule's ``post`` events when training ends. In unstructured mode the
 masks are re-applied after every optimizer step.
@@ -72,7 +73,8 @@ class BPFCallback(TrainerCallback):
         self.trainer = None
 
     def attach(self, trainer) -> BPFCallback:
-        """Let the callback reach ``trainer.model_wrapped`` (required with more than one process).
+        """Let the callback reach ``trainer.model_wrapped`` (required with more than one process) and send its
+        reports to the trainer's loggers (``report_to``), which callbacks cannot reach on their own.
 
         Adds the callback to the trainer's callbacks if it is not there yet; returns the callback.
         """
@@ -115,7 +117,7 @@ class BPFCallback(TrainerCallback):
         due = [event for event in self.pending if event.step <= state.global_step]
         if due and at_generation_boundary(args, state.global_step):
             self.pending = self.pending[len(due) :]
-            self._prune(due[-1], state, optimizer)
+            self._prune(due[-1], args, state, control, optimizer)
 
     def on_train_end(self, args, state, control, optimizer=None, **kwargs):
         if self.pending:
@@ -126,12 +128,17 @@ class BPFCallback(TrainerCallback):
             )
         events, self.pending, self.post = self.pending + self.post, [], []
         if events:
-            self._prune(events[-1], state, optimizer)
+            self._prune(events[-1], args, state, control, optimizer)
 
-    def _prune(self, event: PruneEvent, state, optimizer) -> None:
+    def _prune(self, event: PruneEvent, args, state, control, optimizer) -> None:
         report = self.pruner.prune_to(event.ratio, optimizer=optimizer)
         self.reports.append(report)
         logger.info(
             "%s %s at global step %d: %s", self.schedule.name, event, state.global_step, report.summary()
         )
-        state.log_history.append({**report.as_log(), "step": state.global_step})
+        logs = report.as_log()
+        state.log_history.append({**logs, "step": state.global_step})
+        if self.trainer is not None:  # the handler's on_log clears should_log: keep the step's own log due
+            should_log = control.should_log
+            self.trainer.callback_handler.on_log(args, state, control, logs)
+            control.should_log = should_log

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from transformers.integrations import INTEGRATION_TO_CALLBACK
 
 from bpf_prune import PruneConfig
 from bpf_train.models import EMBEDDED
@@ -95,6 +96,14 @@ class RunConfig:
     )
     overwrite: bool = field(
         default=False, metadata=_help("Replace a finished run in run_dir instead of refusing.")
+    )
+    report_to: str = field(
+        default="none",
+        metadata=_help(
+            "Experiment tracker of losses, reward terms, pruning events and evaluation scores, as transformers "
+            "names them (TensorBoard: the tensorboard extra, logs under the stage folders' runs/).",
+            ("none", "all", *INTEGRATION_TO_CALLBACK),
+        ),
     )
     dtype: str = field(
         default="float32", metadata=_help("Weights' dtype.", ("float32", "bfloat16", "float16"))

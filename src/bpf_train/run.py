@@ -31,9 +31,10 @@ from bpf_train.evaluate import evaluate_decision, evaluate_mpc
 from bpf_train.models import load_model_and_tokenizer
 from bpf_train.progress import RichProgress, console, summary_table, track
 from bpf_train.stages import FINAL, load_model, run_rl, run_sft, stage_seconds
+from bpf_train.tracking import report_evaluation
 
 RESULTS = "results.json"
-LOCAL_KEYS = ("overwrite", "run_dir")
+LOCAL_KEYS = ("overwrite", "run_dir", "report_to")
 """Settings that do not change what a run trains (a run folder may be moved, or re-run with --overwrite)."""
 STAGE_ORDER = ("sft", "rl", "recovery", "eval")
 
@@ -112,6 +113,8 @@ def run(config: RunConfig, until: str = "eval") -> dict | None:
         else evaluate_decision(model, tokenizer, config)
     )
     seconds["eval"] = time.perf_counter() - started
+    last_step = max((entry.get("step", 0) for log in logs.values() for entry in log), default=0)
+    report_evaluation(config, folder, evaluation, last_step)
     results = {
         "module": config.module,
         "recipe": config.recipe,

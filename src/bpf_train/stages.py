@@ -112,7 +112,7 @@ def _common(config: RunConfig, folder: Path, steps: int, learning_rate: float) -
         "logging_steps": 1,
         "save_steps": config.save_steps,
         "save_total_limit": 2,
-        "report_to": "none",
+        "report_to": config.report_to,
         "seed": config.seed,
         "use_cpu": not cuda,
         "bf16": cuda and config.dtype == "bfloat16",

@@ -95,6 +95,27 @@ def test_hf_trainer_prunes_on_schedule_and_keeps_training(tmp_path, tokenizer, s
     assert trainer.lr_scheduler.last_epoch == 6  # the scheduler kept its position
 
 
+def test_an_attached_callback_logs_its_events_to_the_trainers_tensorboard(tmp_path, tokenizer, small_model):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from transformers import DataCollatorForLanguageModeling, Trainer, TrainingArguments
+
+    schedule = schedules.custom([("rl", 2, 0.2), ("post", 0, 0.4)], rl_steps=3)
+    bpf = BPFCallback(schedule, stage="rl", importance="magnitude", layers="all")
+    options = {**COMMON, "report_to": "tensorboard"}
+    args = TrainingArguments(tmp_path, max_steps=3, per_device_train_batch_size=4, **options)
+    collator = DataCollatorForLanguageModeling(tokenizer, mlm=False)
+    trainer = Trainer(small_model, args, train_dataset=lm_dataset(tokenizer), data_collator=collator)
+    bpf.attach(trainer).trainer.train()
+    events = EventAccumulator(str(next(tmp_path.glob("runs/*"))))
+    events.Reload()
+    for name in ("ratio", "params", "seconds"):  # the event at step 2 and the one after training (step 3)
+        scalars = events.Scalars(f"train/prune/{name}")
+        assert [s.step for s in scalars] == [2, 3]
+        logged = [report.as_log()[f"prune/{name}"] for report in bpf.reports]
+        assert [s.value for s in scalars] == pytest.approx(logged, rel=1e-6)
+    assert [s.step for s in events.Scalars("train/loss")] == [1, 2, 3]
+
+
 def test_sft_trainer_prunes_the_bpf_sft_share(tmp_path, tokenizer, small_model, calibration_loss):
     from datasets import Dataset
     from trl import SFTConfig, SFTTrainer

@@ -46,6 +46,18 @@ def test_bad_values_name_the_key(values, message):
         resolve(overrides=values)
 
 
+def test_report_to_takes_the_trackers_transformers_knows_and_reaches_the_trainers(tmp_path):
+    from bpf_train.stages import _common
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert vars(parser.parse_args(["--report-to", "tensorboard"])) == {"report_to": "tensorboard"}
+    assert resolve().report_to == "none"
+    assert _common(resolve(overrides={"report_to": "wandb"}), tmp_path, 10, 1e-5)["report_to"] == "wandb"
+    with pytest.raises(ValueError, match="report_to='tensorbored' is not allowed; choose one of none, all, "):
+        resolve(overrides={"report_to": "tensorbored"})
+
+
 def test_unknown_yaml_key_and_version(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text("sft_stepz: 3\n")
