@@ -3,9 +3,10 @@
 The callback prunes in ``on_step_end`` once ``state.global_step`` reaches an event of its stage (after the
 optimizer step and ``zero_grad``), carries the optimizer state to the kept entries (the optimizer and LR
 scheduler objects stay the same, so the scheduler keeps its position), and logs a report (``logging`` logger
-``bpf_prune``, ``state.log_history`` and, once attached to its trainer (:meth:`BPFCallback.attach`), the
-trainer's loggers: ``report_to``'s TensorBoard, W&B, trackio...). Under GRPO (``args`` has ``steps_per_generation``) an event waits for
-the next generation boundary, so buffered rollouts and their old log-probs never straddle a pruning event.
+``bpf_prune``, ``state.log_history`` and, once attached to its trainer with :meth:`BPFCallback.attach`, the
+trainer's ``report_to`` trackers: TensorBoard, W&B, trackio...). Under GRPO (``args`` has
+``steps_per_generation``) an event waits for the next generation boundary, so buffered rollouts and their old
+log-probs never straddle a pruning event.
 An ``rl`` callback also applies the schedule's ``post`` events when training ends. In unstructured mode the
 masks are re-applied after every optimizer step.
 
@@ -138,7 +139,7 @@ class BPFCallback(TrainerCallback):
         )
         logs = report.as_log()
         state.log_history.append({**logs, "step": state.global_step})
-        if self.trainer is not None:  # the handler's on_log clears should_log: keep the step's own log due
-            should_log = control.should_log
+        if self.trainer is not None:
+            should_log = control.should_log  # the handler's on_log clears it; the step's own log is still due
             self.trainer.callback_handler.on_log(args, state, control, logs)
             control.should_log = should_log
