@@ -1,5 +1,6 @@
 """RaceLLM-v0: registration, Gymnasium's checker, rewards against the simulator, bad actions, seeding, vectors."""
 
+import pickle
 import subprocess
 import sys
 
@@ -207,12 +208,28 @@ def test_an_answer_without_parameters_ends_a_multi_turn_episode():
     assert env.step("I am not sure.")[2]
 
 
+def test_a_reset_env_pickled_to_another_process_steps_there_exactly_as_here():
+    env = make(max_turns=2)
+    env.reset(seed=4, options=REVERSE)
+    answers = (format_answer({"v_min": -1.0}, "start reversing"), GOOD)
+    # A fresh interpreter, as a worker would be: the closed loop is rebuilt there, not unpickled.
+    code = "import pickle, sys; env, answers = pickle.load(sys.stdin.buffer); "
+    code += "sys.stdout.buffer.write(pickle.dumps([env.step(a) for a in answers]))"
+    shipped = pickle.dumps((env, answers))
+    there = subprocess.run([sys.executable, "-c", code], input=shipped, capture_output=True)
+    assert there.returncode == 0, there.stderr.decode()[-2000:]
+    here = [env.step(answer) for answer in answers]
+    for (obs, *rest), (obs_there, *rest_there) in zip(here, pickle.loads(there.stdout), strict=True):
+        assert obs["prompt"] == obs_there["prompt"] and np.array_equal(obs["history"], obs_there["history"])
+        assert rest == rest_there  # reward, terminated, truncated, info: bit for bit
+    assert here[0][4]["driven"] and here[1][2]
+
+
 @pytest.mark.parametrize("mode", ["sync", "async"])
-def test_vector_envs_match_single_envs(mode):
+def test_vector_envs_with_default_arguments_match_single_envs(mode):
+    # async: Gymnasium 1.4's shared memory decodes a Text batch once (its issue #1164), PromptText every time
     answers = (GOOD, "nonsense")
-    # Gymnasium 1.4's shared memory reads Text observations only once (its issue #1164): async needs it off.
-    kwargs = {"vector_kwargs": {"shared_memory": False}} if mode == "async" else {}
-    envs = gym.make_vec("RaceLLM-v0", num_envs=2, vectorization_mode=mode, **kwargs, **FAST)
+    envs = gym.make_vec("RaceLLM-v0", num_envs=2, vectorization_mode=mode, **FAST)
     try:
         obs, _ = envs.reset(seed=[5, 6], options=REVERSE)
         _, rewards, terminated, _, info = envs.step(answers)
@@ -224,3 +241,25 @@ def test_vector_envs_match_single_envs(mode):
         assert obs["prompt"][i] == single["prompt"]
         assert rewards[i] == env.step(answers[i])[1]
     assert list(terminated) == [True, True] and list(info["driven"]) == [True, False]
+
+
+def test_make_vec_without_a_mode_scores_answers_at_every_step_as_same_step_autoreset_does():
+    seeds, answers = [5, 6], (GOOD, GOOD)
+    default = gym.make_vec("RaceLLM-v0", num_envs=2, **FAST)
+    same_step = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+    sync = gym.make_vec("RaceLLM-v0", 2, vectorization_mode="sync", vector_kwargs=same_step, **FAST)
+    try:
+        assert default.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+        results = []
+        for envs in (default, sync):
+            envs.reset(seed=seeds, options=REVERSE)
+            steps = [envs.step(answers) for _ in range(3)]
+            results.append([(list(rewards), list(info["sim_seed"])) for _, rewards, _, _, info in steps])
+            for obs, _, terminated, _, info in steps:  # every step drove both answers, then reset
+                assert all(terminated) and all(info["final_info"]["driven"])
+                assert [final["prompt"] for final in info["final_obs"]] != list(obs["prompt"])
+    finally:
+        default.close()
+        sync.close()
+    assert results[0] == results[1]
+    assert len({seed for _, step_seeds in results[0] for seed in step_seeds}) == 6
