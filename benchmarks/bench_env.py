@@ -54,7 +54,12 @@ def single_process(track: str, repeats: int) -> dict:
                 warm_cpu.append(time.process_time() - start_cpu)
                 task = sim.Task(command.behavior, command.target_speed, track)
                 start = time.perf_counter()
-                run = sim.simulate(reference_params(command.behavior, command.target_speed), task, env.unwrapped._sim_seed, with_default=False)
+                run = sim.simulate(
+                    reference_params(command.behavior, command.target_speed),
+                    task,
+                    env.unwrapped._sim_seed,
+                    with_default=False,
+                )
                 bare.append(time.perf_counter() - start)
                 assert run.error == info["error"]
             results[command] = tuple(statistics.median(x) for x in (resets, cold, warm, warm_cpu, bare))
@@ -63,8 +68,12 @@ def single_process(track: str, repeats: int) -> dict:
 
 def async_vector(track: str, repeats: int, chosen: list) -> dict:
     envs = gym.make_vec(
-        "RaceLLM-v0", num_envs=2, vectorization_mode="async", vector_kwargs={"shared_memory": False},
-        track=track, split="eval",
+        "RaceLLM-v0",
+        num_envs=2,
+        vectorization_mode="async",
+        vector_kwargs={"shared_memory": False},
+        track=track,
+        split="eval",
     )
     results = {}
     try:
@@ -114,7 +123,9 @@ def main() -> None:
     for label, values in (("wall", warm_all), ("CPU", cpu_all)):
         median = statistics.median(values)
         verdict = "meets" if median <= TARGET_SECONDS else "misses"
-        print(f"median warm step ({label} time) over all behaviours and speeds: {median:.3f} s ({verdict} the {TARGET_SECONDS} s target)")
+        print(
+            f"median warm step ({label} time) over all behaviours and speeds: {median:.3f} s ({verdict} the {TARGET_SECONDS} s target)"
+        )
 
     text = "x" * 10_000_000 + answer(commands("eval")[0])
     start = time.perf_counter()

@@ -20,6 +20,7 @@ command, config and versions; run folders to ``--work`` (not committed). Finishe
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -131,10 +132,8 @@ def _setting(text: str) -> tuple[str, object]:
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
     parsed = yaml.safe_load(value)
     if isinstance(parsed, str):  # YAML 1.1 reads 2e-4 as text
-        try:
+        with contextlib.suppress(ValueError):
             parsed = float(parsed)
-        except ValueError:
-            pass
     return key.strip(), parsed
 
 

@@ -45,7 +45,9 @@ def main() -> None:
 
     env = NumericParams(gym.make("RaceLLM-v0", **CONFIG))
     if args.algo == "ppo":
-        model = PPO("MlpPolicy", env, n_steps=128, batch_size=64, learning_rate=1e-3, seed=args.seed, device="cpu")
+        model = PPO(
+            "MlpPolicy", env, n_steps=128, batch_size=64, learning_rate=1e-3, seed=args.seed, device="cpu"
+        )
     else:
         model = SAC("MlpPolicy", env, learning_starts=64, batch_size=64, seed=args.seed, device="cpu")
     model.learn(total_timesteps=args.timesteps)

@@ -37,10 +37,22 @@ def figure(trajectory: Trajectory, title: str | None = None, size: tuple[int, in
         closed = np.vstack([boundary, boundary[:1]])
         ax.plot(closed[:, 0], closed[:, 1], color="black", linewidth=1.2)
     centre, line = track.centreline, track.racing_line.path
-    ax.plot(np.append(centre.x, centre.x[0]), np.append(centre.y, centre.y[0]), ":", color="0.6", linewidth=0.8,
-            label="centreline")
-    ax.plot(np.append(line.x, line.x[0]), np.append(line.y, line.y[0]), "--", color="tab:blue", linewidth=0.8,
-            label="racing line")
+    ax.plot(
+        np.append(centre.x, centre.x[0]),
+        np.append(centre.y, centre.y[0]),
+        ":",
+        color="0.6",
+        linewidth=0.8,
+        label="centreline",
+    )
+    ax.plot(
+        np.append(line.x, line.x[0]),
+        np.append(line.y, line.y[0]),
+        "--",
+        color="tab:blue",
+        linewidth=0.8,
+        label="racing line",
+    )
     points = np.column_stack([trajectory.x, trajectory.y])
     if len(points) > 1:
         segments = np.stack([points[:-1], points[1:]], axis=1)
@@ -54,7 +66,9 @@ def figure(trajectory: Trajectory, title: str | None = None, size: tuple[int, in
     if 0 < trajectory.switch < len(points):
         ax.plot(*points[trajectory.switch], "D", color="black", markersize=6, label="new parameters")
     if trajectory.events.ended_early:
-        ax.plot(*points[-1], "x", color="red", markersize=10, markeredgewidth=2.5, label="left track / crashed")
+        ax.plot(
+            *points[-1], "x", color="red", markersize=10, markeredgewidth=2.5, label="left track / crashed"
+        )
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")

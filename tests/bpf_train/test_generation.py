@@ -14,7 +14,9 @@ def model_and_batch(tiny_model_dir):
     tokenizer.padding_side = "left"
     prompts = ["Drive at 3.5 m/s", "Reverse the car, please, slowly"]  # different lengths: left padding
     texts = [
-        tokenizer.apply_chat_template([{"role": "user", "content": p}], tokenize=False, add_generation_prompt=True)
+        tokenizer.apply_chat_template(
+            [{"role": "user", "content": p}], tokenize=False, add_generation_prompt=True
+        )
         for p in prompts
         for _ in range(3)  # GRPO's groups: each prompt repeated
     ]

@@ -42,9 +42,13 @@ def test_evaluation_split_has_five_commands_per_behaviour_with_the_paper_prompts
 
 def test_training_and_evaluation_phrasings_never_overlap_not_even_as_a_part():
     train = {normalize_command(c.text) for c in commands("train")}
-    train |= {normalize_command(p.format(speed=f"{v:g}")) for p in TRAIN_PHRASINGS["refvel"] for v in EVAL_SPEEDS}
+    train |= {
+        normalize_command(p.format(speed=f"{v:g}")) for p in TRAIN_PHRASINGS["refvel"] for v in EVAL_SPEEDS
+    }
     evaluation = {normalize_command(c.text) for c in commands("eval")}
-    evaluation |= {normalize_command(p.format(speed=f"{v:g}")) for p in EVAL_PHRASINGS["refvel"] for v in TRAIN_SPEEDS}
+    evaluation |= {
+        normalize_command(p.format(speed=f"{v:g}")) for p in EVAL_PHRASINGS["refvel"] for v in TRAIN_SPEEDS
+    }
     assert not train & evaluation
     for a, b in itertools.product(train, evaluation):
         assert a not in b and b not in a, (a, b)
@@ -97,7 +101,9 @@ def test_reference_params_are_valid_for_every_evaluation_command(command):
     assert P.validate(reference_params(command.behavior, command.target_speed))
 
 
-@pytest.mark.parametrize("behavior, speed", [("centerline", None), ("refvel", 2.2), ("reverse", None), ("smooth", None)])
+@pytest.mark.parametrize(
+    "behavior, speed", [("centerline", None), ("refvel", 2.2), ("reverse", None), ("smooth", None)]
+)
 def test_reference_params_realise_their_behaviour(behavior, speed):
     task = Task(behavior, speed, track="training_ring", duration=5.0)
     run = simulate(reference_params(behavior, speed), task, seed=3)

@@ -34,7 +34,9 @@ def test_gymnasium_env_checker_passes():
 def test_labels_are_the_behaviour_error_over_the_shown_history_against_its_tolerance(behavior, params, label):
     env = make()
     obs, info = env.reset(seed=2, options={"behavior": behavior, "params": params})
-    error = history_error(obs["history"].astype(float), behavior, info["target_speed"] or behaviors.REVERSE_TARGET)
+    error = history_error(
+        obs["history"].astype(float), behavior, info["target_speed"] or behaviors.REVERSE_TARGET
+    )
     assert error == pytest.approx(info["history_error"], abs=1e-5)
     assert info["label"] is label is (info["history_error"] <= behaviors.BEHAVIORS[behavior].tolerance)
     assert info["style"] == "given"

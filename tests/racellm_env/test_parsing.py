@@ -46,7 +46,14 @@ junk = st.text(alphabet=st.sampled_from(list("{}[]()'\":,=#\\ \n-+.eE0123456789q
 
 
 @settings(max_examples=300)
-@given(st.one_of(st.text(max_size=500), junk, literal.map(lambda v: f"new_mpc_params = {v!r}"), junk.map("new_mpc_params = {".__add__)))
+@given(
+    st.one_of(
+        st.text(max_size=500),
+        junk,
+        literal.map(lambda v: f"new_mpc_params = {v!r}"),
+        junk.map("new_mpc_params = {".__add__),
+    )
+)
 def test_any_text_is_parsed_without_raising_and_explains_a_failure(text):
     parsed = parse_params(text)
     validity = check_params(parsed)
@@ -137,7 +144,9 @@ def test_first_non_empty_dict_wins_after_empty_and_malformed_ones():
 
 def test_python_code_is_never_executed(tmp_path):
     marker = tmp_path / "pwned"
-    text = f"new_mpc_params = {{'qv': __import__('os').system('touch {marker}'), 'qn': open('{marker}', 'w')}}"
+    text = (
+        f"new_mpc_params = {{'qv': __import__('os').system('touch {marker}'), 'qn': open('{marker}', 'w')}}"
+    )
     parsed = parse_params(text)
     assert not marker.exists()
     assert parsed.found and parsed.values == {}

@@ -47,13 +47,17 @@ def test_the_format_example_in_the_prompt_is_not_mistaken_for_an_answer():
 
 def test_decision_module_output_is_passed_on():
     verdict = format_verdict(False, "too fast")
-    assert f"## Decision module's assessment\n{verdict}" in mpc_prompt("Go slower", HISTORY, 1.0, decision=verdict)
+    assert f"## Decision module's assessment\n{verdict}" in mpc_prompt(
+        "Go slower", HISTORY, 1.0, decision=verdict
+    )
 
 
 def test_decision_prompt_states_every_behaviour_rule_with_its_tolerance():
     prompt = decision_prompt("Reverse the vehicle", HISTORY, 2.0)
     for b in BEHAVIORS.values():
-        assert f"root mean square of {b.residual} over the samples is at most {b.tolerance:g} {b.unit}" in prompt
+        assert (
+            f"root mean square of {b.residual} over the samples is at most {b.tolerance:g} {b.unit}" in prompt
+        )
     assert "Adhering to Human: True or False" in prompt
     assert set(prompt) <= CHARSET
 
@@ -74,7 +78,11 @@ def test_answers_written_by_the_templates_are_read_back():
 def test_explanations_agree_with_the_tolerance(error, adheres):
     text = explain_decision("refvel", error, 3.5)
     assert "v - 3.5" in text and f"{error:.3f} m/s" in text
-    assert text.endswith("adheres to the command.") if adheres else text.endswith("does not adhere to the command.")
+    assert (
+        text.endswith("adheres to the command.")
+        if adheres
+        else text.endswith("does not adhere to the command.")
+    )
 
 
 def test_history_of_the_wrong_shape_is_refused():
@@ -87,13 +95,19 @@ def test_minimal_prompts_carry_command_judged_state_names_and_answer_format():
     assert "\nCommand: Drive smoothly\n" in prompt and state_series(HISTORY, 2.0) in prompt
     for name in JUDGED:
         column = COLUMNS[[c.name for c in COLUMNS].index(name)]
-        values = ", ".join(f"{v:.{column.digits}f}" for v in HISTORY[:, [c.name for c in COLUMNS].index(name)])
+        values = ", ".join(
+            f"{v:.{column.digits}f}" for v in HISTORY[:, [c.name for c in COLUMNS].index(name)]
+        )
         assert f"{name} {values} {column.unit}" in prompt
-    assert "Parameters: " + ", ".join(P.NAMES) in prompt and "changed from their defaults: v_max=3.5" in prompt
+    assert (
+        "Parameters: " + ", ".join(P.NAMES) in prompt and "changed from their defaults: v_max=3.5" in prompt
+    )
     assert "new_mpc_params = {'name': value, ...}" in prompt and not parse_params(prompt).found
     assert "changed from their defaults: none" in mpc_prompt("Go", HISTORY, 2.0, style="minimal")
     verdict = format_verdict(True, "on\nthe line")
-    assert "Decision module: <reasoning> on the line" in mpc_prompt("Go", HISTORY, 2.0, decision=verdict, style="minimal")
+    assert "Decision module: <reasoning> on the line" in mpc_prompt(
+        "Go", HISTORY, 2.0, decision=verdict, style="minimal"
+    )
     assert set(prompt) <= CHARSET
 
 
@@ -106,7 +120,9 @@ def test_minimal_decision_prompt_states_every_rule_on_the_columns_it_shows():
 
 @pytest.mark.parametrize("style", ["full", "compact", "minimal"])
 def test_styles_are_ordered_by_length(style):
-    lengths = [len(mpc_prompt("Drive smoothly", HISTORY, 2.0, style=s)) for s in ("full", "compact", "minimal")]
+    lengths = [
+        len(mpc_prompt("Drive smoothly", HISTORY, 2.0, style=s)) for s in ("full", "compact", "minimal")
+    ]
     assert lengths == sorted(lengths, reverse=True)
     assert "Drive smoothly" in decision_prompt("Drive smoothly", HISTORY, 2.0, style=style)
 

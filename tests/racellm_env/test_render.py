@@ -41,7 +41,14 @@ def test_png_files_are_written(run, tmp_path):
 
 def test_an_early_end_is_marked():
     task = Task("refvel", 30.0, track="training_ring", duration=3.0, warmup=0.0)
-    reckless = {"v_min": 4.0, "v_max": 30.0, "a_max": 20.0, "alat_max": 20.0, "track_safety_margin": 0.0, "qn": 0.0}
+    reckless = {
+        "v_min": 4.0,
+        "v_max": 30.0,
+        "a_max": 20.0,
+        "alat_max": 20.0,
+        "track_safety_margin": 0.0,
+        "qn": 0.0,
+    }
     crash = simulate(reckless, task, seed=0, with_default=False)
     assert crash.events.left_track_at is not None
     assert "left track / crashed" in [line.get_label() for line in figure(crash).axes[0].lines]
@@ -54,7 +61,9 @@ def test_envs_render_both_modes():
     env.step(format_answer({"v_max": 2.0}, "slow down"))
     text = env.render()
     assert text.startswith("command: ") and "error: " in text and "driving: " in text
-    env = gym.make("RaceLLMDecision-v0", track="training_ring", warmup=1.0, settle=1.0, render_mode="rgb_array")
+    env = gym.make(
+        "RaceLLMDecision-v0", track="training_ring", warmup=1.0, settle=1.0, render_mode="rgb_array"
+    )
     env.reset(seed=0)
     assert env.render().shape == (480, 640, 3)
     assert RaceLLMEnv(render_mode="rgb_array").render() is None  # nothing to draw before a reset
