@@ -54,13 +54,26 @@ def load_pruned(
             f"{path}: config.bpf_layer_sizes lists {len(sizes)} layers but num_hidden_layers is "
             f"{config.num_hidden_layers}"
         )
-    with no_init_weights():  # every weight is loaded below
+    # Build layers large enough for every layer's sizes (layers may differ in KV heads and in query heads per
+    # KV head), then cut each down: only the shapes matter, every weight is loaded below. sync_config writes
+    # the config's sizes back from the weights.
+    config.num_key_value_heads = max(layer["num_key_value_heads"] for layer in sizes)
+    config.num_attention_heads = config.num_key_value_heads * max(
+        layer["num_attention_heads"] // layer["num_key_value_heads"] for layer in sizes
+    )
+    with no_init_weights():
         model = AutoModelForCausalLM.from_config(config, dtype=dtype or getattr(config, "dtype", None))
     for index, layer in enumerate(sizes):
-        attention, mlp = layer_families(model, index)
-        for family, count in ((attention, layer["num_key_value_heads"]), (mlp, layer["intermediate_size"])):
-            if count < family.count:
-                slice_family(family, torch.arange(count))
+        families = layer_families(model, index)
+        if layer["num_key_value_heads"] < families.attention.count:
+            slice_family(families.attention, torch.arange(layer["num_key_value_heads"]))
+        query = layer_families(model, index).query
+        if layer["num_attention_heads"] < query.count:
+            per_kv = layer["num_attention_heads"] // layer["num_key_value_heads"]
+            kept = torch.arange(query.count).view(query.blocks, -1)[:, :per_kv]
+            slice_family(query, kept.reshape(-1))
+        if layer["intermediate_size"] < families.mlp.count:
+            slice_family(families.mlp, torch.arange(layer["intermediate_size"]))
     state = _state_dict(path)
     if dtype is not None:
         state = {key: value.to(dtype) if value.is_floating_point() else value for key, value in state.items()}

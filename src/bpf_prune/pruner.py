@@ -7,14 +7,25 @@ then ``prune_to(0.2)`` removes 20% in total, re-scoring the model before the sec
 are recorded in ``config.bpf_dense`` (see :mod:`bpf_prune.surgery`), so a model saved mid-way and pruned
 again by a new ``Pruner`` (SFT stage, then RL stage) keeps counting from the dense model.
 
-Allocation of the structured ratio:
+What attention loses (``attention``): ``none`` (MLP channels only), ``query_heads`` (the same number of
+query heads from every KV group, KV heads kept) or ``kv_groups`` (whole KV groups with their query heads); see
+:mod:`bpf_prune.groups`. Attention parameters count as prunable in every case, so a ratio means the same
+model size whatever is removed.
 
-- ``uniform`` (default): every prunable layer loses the same fraction of its prunable parameters. Attention
-  is removed in whole KV groups (the nearest count to the ratio, at least one group kept, and never more than
-  the MLP left by earlier events can make up for), the MLP makes up the rest, so all prunable layers keep
-  equal shapes.
+Allocation of the structured ratio over the prunable layers:
+
+- ``uniform``: every prunable layer loses the same fraction of its prunable parameters. Attention loses
+  whole units (one KV group, or one query head from every KV group), the count nearest to the ratio, at least
+  one kept and never more than the MLP left by earlier events can make up for; the MLP makes up the rest. So
+  the ratio is never overshot (by less than one MLP channel, or ``mlp_align`` channels, per layer), and all
+  prunable layers keep equal shapes.
+- ``sensitivity``: layer ``l`` loses a fraction ``r_l`` proportional to ``1 / c_l``, where ``c_l`` is the
+  Taylor cost (the summed scores) of the groups a uniform cut of ``ratio`` would remove from it now; the
+  ``r_l`` are scaled so that the layers together lose ``ratio`` (each within what it has already lost and what
+  it can lose), and each layer is then cut like a uniform layer at its own ``r_l``. If a layer's cost grows
+  with the square of its cut, these fractions minimise the summed cost; the rounding of each layer's counts
+  may leave the total a little above or below the target.
 - ``global``: groups of all prunable layers are ranked together by score per parameter.
-
 ``mlp_align`` rounds every kept intermediate size to the nearest multiple (e.g. 256 for llama.cpp k-quants,
 64 or 32 for small models), so a deployment needs no padding.
 
@@ -41,7 +52,8 @@ from .optim import carry_state
 from .surgery import slice_family, sync_config
 
 MODES = ("structured", "unstructured")
-ALLOCATIONS = ("uniform", "global")
+DENSE_KEYS = ("num_attention_heads", "num_key_value_heads", "intermediate_size")
+ALLOCATIONS = ("uniform", "sensitivity", "global")
 
 
 @dataclass
@@ -63,9 +75,19 @@ class PruneConfig:
             "help": "'structured' removes heads/channels physically; 'unstructured' masks single weights."
         },
     )
+    attention: str = field(
+        default="none",
+        metadata={
+            "help": "What attention loses: 'none' (MLP channels only), 'query_heads' (the same number of query "
+            "heads from every KV group, KV heads kept), 'kv_groups' (whole KV groups: LLM-Pruner, the paper)."
+        },
+    )
     allocation: str = field(
         default="uniform",
-        metadata={"help": "'uniform': same fraction in every prunable layer; 'global': rank across layers."},
+        metadata={
+            "help": "'uniform': same fraction in every prunable layer; 'sensitivity': per-layer fractions from "
+            "the Taylor cost of a uniform cut; 'global': rank groups across layers."
+        },
     )
     layers: str | list[int] = field(
         default="auto",
@@ -85,6 +107,7 @@ class PruneConfig:
             "importance": IMPORTANCE,
             "taylor": TAYLOR_VARIANTS,
             "mode": MODES,
+            "attention": G.ATTENTION_UNITS,
             "allocation": ALLOCATIONS,
         }
         for name, allowed in choices.items():
@@ -107,8 +130,9 @@ class PruneConfig:
 class PruneReport:
     """What one ``prune_to`` call did.
 
-    ``removed`` maps layer -> ``"attention"`` / ``"mlp"`` -> removed group indices in the numbering before the
-    event (structured mode; empty in unstructured mode, where the masks tell). Parameter counts exclude masked
+    ``removed`` maps layer -> ``"attention"`` (KV groups) / ``"query"`` (query heads) / ``"mlp"`` -> removed
+    group indices in the numbering before the event (structured mode; empty in unstructured mode, where the
+    masks tell). Parameter counts exclude masked
     weights and LoRA factors.
     """
 
@@ -159,6 +183,24 @@ def _round_half_up(value: float) -> int:
     return math.floor(value + 0.5)
 
 
+def _attention(pruned: tuple[G.Family, ...]) -> G.Family | None:
+    """The attention-side family among a layer's pruned families, if any."""
+    return pruned[0] if len(pruned) == 2 else None
+
+
+def _keep(family: G.Family, score: torch.Tensor, count: int) -> torch.Tensor:
+    """Sorted indices of the ``count`` best-scoring groups, the same number from every block of ``family``."""
+    per_block = count // family.blocks
+    blocks = score.view(family.blocks, -1)
+    best = blocks.argsort(dim=1, descending=True, stable=True)[:, :per_block]
+    return (best + torch.arange(family.blocks).view(-1, 1) * blocks.shape[1]).view(-1).sort().values
+
+
+def _unit_scores(family: G.Family, score: torch.Tensor) -> torch.Tensor:
+    """Scores of the family's removal units, cheapest first: the ``j``-th cheapest group of every block."""
+    return score.view(family.blocks, -1).sort(dim=1).values.sum(dim=0)
+
+
 class Pruner:
     """Score and remove groups of a causal LM; works in any training loop.
 
@@ -195,17 +237,15 @@ class Pruner:
                     "pass layers='auto' to continue counting from its dense sizes"
                 )
             self.layers = list(recorded)
-            self.dense = {key: record[key] for key in ("num_key_value_heads", "intermediate_size")}
+            self.dense = {key: record[key] for key in DENSE_KEYS}
         else:
             self.layers = G.resolve_layers(self.config.layers, num_layers)
-            self.dense = {
-                "num_key_value_heads": self.model_config.num_key_value_heads,
-                "intermediate_size": self.model_config.intermediate_size,
-            }
-        self.heads_per_kv = self.model_config.num_attention_heads // self.model_config.num_key_value_heads
+            self.dense = {key: getattr(self.model_config, key) for key in DENSE_KEYS}
         self.masks: dict[nn.Module, torch.Tensor] = {}
         if self.config.mode == "unstructured":
-            self.modules = [slot.module for family in G.families(model, self.layers) for slot in family.slots]
+            self.modules = [
+                slot.module for family in G.families(model, self.layers, "kv_groups") for slot in family.slots
+            ]
             if any(G.lora_adapters(module) for module in self.modules):
                 raise ValueError(
                     "unstructured mode needs full fine-tuning: LoRA deltas would refill the masked weights "
@@ -215,21 +255,34 @@ class Pruner:
             self.masks = {m: G.base_linear(m).weight.detach() != 0 for m in self.modules}
 
     # ----------------------------------------------------------------- accounting
-    def _families(self) -> list[G.Family]:
-        return G.families(self.model, self.layers)
+    def _layer_families(self) -> list[G.LayerFamilies]:
+        return [G.layer_families(self.model, index) for index in self.layers]
 
-    def _dense_count(self, family: G.Family) -> int:
-        key = "num_key_value_heads" if family.kind == "attention" else "intermediate_size"
-        return self.dense[key]
+    def _dense_params(self, layer: G.LayerFamilies) -> tuple[int, int]:
+        """``(attention, mlp)`` prunable parameters of ``layer`` at the dense sizes."""
+        dim = G.head_dim(self.model_config)
+        rows = {
+            "q_proj": self.dense["num_attention_heads"] * dim,
+            "o_proj": self.dense["num_attention_heads"] * dim,
+            "k_proj": self.dense["num_key_value_heads"] * dim,
+            "v_proj": self.dense["num_key_value_heads"] * dim,
+        }
+        attention = sum(slot.params_per_element() * rows[slot.name] for slot in layer.attention.slots)
+        mlp = sum(slot.params_per_element() * self.dense["intermediate_size"] for slot in layer.mlp.slots)
+        return attention, mlp
+
+    @staticmethod
+    def _params(family: G.Family) -> int:
+        return family.count * family.params_per_group()
 
     def prunable_counts(self) -> tuple[int, int]:
         """``(dense, current)`` number of prunable parameters."""
         if self.config.mode == "unstructured":
             dense = sum(mask.numel() for mask in self.masks.values())
             return dense, sum(int(mask.sum()) for mask in self.masks.values())
-        families = self._families()
-        dense = sum(self._dense_count(f) * f.params_per_group() for f in families)
-        return dense, sum(f.count * f.params_per_group() for f in families)
+        layers = self._layer_families()
+        dense = sum(sum(self._dense_params(layer)) for layer in layers)
+        return dense, sum(self._params(layer.attention) + self._params(layer.mlp) for layer in layers)
 
     @property
     def ratio(self) -> float:
@@ -279,76 +332,140 @@ class Pruner:
             seconds=time.perf_counter() - start,
         )
 
-    def _uniform_counts(self, families: list[G.Family], ratio: float) -> list[int]:
+    def _layer_counts(self, layer: G.LayerFamilies, attention: G.Family | None, ratio: float) -> list[int]:
+        """Kept groups of ``[attention (if pruned), mlp]`` for ``layer`` to lose ``ratio`` of its dense params.
+
+        Attention keeps whole units (one group per block), the count nearest to the ratio, at least one, and
+        never so few that the MLP, which cannot grow back after an earlier event, would have to exceed its
+        current size: that would overshoot the ratio. The MLP makes up the rest.
+        """
+        dense_attention, dense_mlp = self._dense_params(layer)
+        budget = (1 - ratio) * (dense_attention + dense_mlp)
+        mlp, mlp_pp = layer.mlp, layer.mlp.params_per_group()
+        kept = self._params(layer.attention)
         counts = []
-        for attention, mlp in zip(families[::2], families[1::2], strict=True):
-            att_pp, mlp_pp = attention.params_per_group(), mlp.params_per_group()
-            dense_att, dense_mlp = self._dense_count(attention), self._dense_count(mlp)
-            budget = (1 - ratio) * (dense_att * att_pp + dense_mlp * mlp_pp)
-            # The nearest count of KV groups, but never so few that the MLP, which cannot grow back after an
-            # earlier event, would have to exceed its current size: that would overshoot the ratio.
-            least = math.ceil((budget - mlp.count * mlp_pp) / att_pp - 1e-9)
-            keep_att = min(max(_round_half_up((1 - ratio) * dense_att), least, 1), attention.count)
-            keep_mlp = self._align(max(budget - keep_att * att_pp, 0) / mlp_pp, mlp.count)
-            counts += [keep_att, keep_mlp]
-        return counts
+        if attention is not None:
+            unit = attention.blocks * attention.params_per_group()
+            fixed = kept - self._params(attention)  # k/v rows when query heads go
+            nearest = _round_half_up(((1 - ratio) * dense_attention - fixed) / unit)
+            least = math.ceil((budget - self._params(mlp) - fixed) / unit - 1e-9)
+            units = min(max(nearest, least, 1), attention.count // attention.blocks)
+            kept = fixed + units * unit
+            counts.append(units * attention.blocks)
+        return [*counts, self._align(max(budget - kept, 0) / mlp_pp, mlp.count)]
 
     def _align(self, keep: float, current: int) -> int:
         """Round a kept MLP size to the nearest multiple of ``mlp_align``, within ``[align, current]``."""
         align = self.config.mlp_align
         return min(max(_round_half_up(keep / align) * align, min(align, current)), current)
 
+    def _least_params(self, layer: G.LayerFamilies, pruned: tuple[G.Family, ...]) -> int:
+        """Prunable parameters ``layer`` keeps with every pruned family at its minimum."""
+        kept = self._params(layer.attention) + self._params(layer.mlp)
+        for family in pruned:
+            least = family.blocks if family.kind != "mlp" else min(self.config.mlp_align, family.count)
+            kept -= (family.count - least) * family.params_per_group()
+        return kept
+
+    def _sensitivity_ratios(self, layers, chosen, scores, ratio: float) -> list[float]:
+        """Per-layer ratios ``r_l ~ 1 / (Taylor cost of a uniform cut)``, scaled to lose ``ratio`` in total."""
+        weights, floors, ceilings, sizes = [], [], [], []
+        for layer, pruned, layer_scores in zip(layers, chosen, scores, strict=True):
+            dense = sum(self._dense_params(layer))
+            current = self._params(layer.attention) + self._params(layer.mlp)
+            # price the cut of `ratio` of what the layer has now
+            counts = self._layer_counts(layer, _attention(pruned), 1 - (1 - ratio) * current / dense)
+            cost = sum(
+                float(score.sum() - score[_keep(family, score, count)].sum())
+                for family, score, count in zip(pruned, layer_scores, counts, strict=True)
+            )
+            weights.append(1 / max(cost, 1e-30))
+            floors.append(1 - current / dense)
+            ceilings.append(1 - self._least_params(layer, pruned) / dense)
+            sizes.append(dense)
+        weights, floors, ceilings, sizes = (
+            torch.tensor(v, dtype=torch.float64) for v in (weights, floors, ceilings, sizes)
+        )
+
+        def ratios(scale: float) -> torch.Tensor:
+            return torch.minimum(torch.maximum(scale * weights, floors), ceilings)
+
+        low, high = 0.0, float((ceilings / weights).max())
+        for _ in range(100):  # bisection: the total removed grows with the scale
+            middle = (low + high) / 2
+            low, high = (
+                (middle, high) if (ratios(middle) * sizes).sum() < ratio * sizes.sum() else (low, middle)
+            )
+        return ratios(high).tolist()
+
     def _global_counts(self, families: list[G.Family], scores: list[torch.Tensor], ratio: float) -> list[int]:
-        dense = sum(self._dense_count(f) * f.params_per_group() for f in families)
-        excess = sum(f.count * f.params_per_group() for f in families) - (1 - ratio) * dense
-        counts = [f.count for f in families]
-        minimum = [1 if f.kind == "attention" else min(self.config.mlp_align, f.count) for f in families]
-        sizes = [f.params_per_group() for f in families]
-        density = torch.cat([score / size for score, size in zip(scores, sizes, strict=True)])
-        owner = torch.cat([torch.full((f.count,), i) for i, f in enumerate(families)])
+        dense = sum(sum(self._dense_params(layer)) for layer in self._layer_families())
+        excess = self.prunable_counts()[1] - (1 - ratio) * dense
+        units = [f.count // f.blocks for f in families]
+        minimum = [1 if f.kind != "mlp" else min(self.config.mlp_align, f.count) for f in families]
+        sizes = [f.blocks * f.params_per_group() for f in families]
+        density = torch.cat(
+            [_unit_scores(f, s) / size for f, s, size in zip(families, scores, sizes, strict=True)]
+        )
+        owner = torch.cat([torch.full((n,), i) for i, n in enumerate(units)])
         for index in density.argsort(stable=True).tolist():
             if excess <= 0:
                 break
             family = int(owner[index])
-            # skip a group at its family's minimum, or one that would overshoot more than it closes
-            if counts[family] > minimum[family] and sizes[family] - excess <= excess:
-                counts[family] -= 1
+            # skip a unit at its family's minimum, or one that would overshoot more than it closes
+            if units[family] > minimum[family] and sizes[family] - excess <= excess:
+                units[family] -= 1
                 excess -= sizes[family]
         return [
-            self._align(count, family.count) if family.kind == "mlp" else count
-            for count, family in zip(counts, families, strict=True)
+            self._align(count, family.count) if family.kind == "mlp" else count * family.blocks
+            for count, family in zip(units, families, strict=True)
         ]
 
     def _remove_to(self, ratio: float, optimizer) -> dict[int, dict[str, list[int]]]:
-        families = self._families()
+        layers = self._layer_families()
+        chosen = [G.pruned_families(layer, self.config.attention) for layer in layers]
+        families = [family for group in chosen for family in group]
         if self.config.allocation == "uniform":
-            counts = self._uniform_counts(families, ratio)
+            counts = [
+                count
+                for layer, group in zip(layers, chosen, strict=True)
+                for count in self._layer_counts(layer, _attention(group), ratio)
+            ]
             if counts == [f.count for f in families]:
                 return {}
             scores = self._family_scores(families)
         else:
-            dense = sum(self._dense_count(f) * f.params_per_group() for f in families)
-            if sum(f.count * f.params_per_group() for f in families) <= (1 - ratio) * dense:
+            dense, current = self.prunable_counts()
+            if current <= (1 - ratio) * dense:
                 return {}
             scores = self._family_scores(families)
-            counts = self._global_counts(families, scores, ratio)
+            if self.config.allocation == "global":
+                counts = self._global_counts(families, scores, ratio)
+            else:
+                grouped, start = [], 0
+                for group in chosen:
+                    grouped.append(scores[start : start + len(group)])
+                    start += len(group)
+                ratios = self._sensitivity_ratios(layers, chosen, grouped, ratio)
+                counts = [
+                    count
+                    for layer, group, layer_ratio in zip(layers, chosen, ratios, strict=True)
+                    for count in self._layer_counts(layer, _attention(group), layer_ratio)
+                ]
         removed: dict[int, dict[str, list[int]]] = {}
         cuts = []
         for family, score, count in zip(families, scores, counts, strict=True):
             if count == family.count:
                 continue
-            order = score.argsort(descending=True, stable=True)
-            keep, drop = order[:count].sort().values, order[count:].sort().values
-            removed.setdefault(family.layer, {})[family.kind] = drop.tolist()
+            keep = _keep(family, score, count)
+            drop = torch.ones(family.count, dtype=torch.bool)
+            drop[keep] = False
+            removed.setdefault(family.layer, {})[family.kind] = drop.nonzero().view(-1).tolist()
             cuts += slice_family(family, keep)
         if optimizer is not None:
             carry_state(optimizer, cuts)
         if not hasattr(self.model_config, "bpf_dense"):
-            self.model_config.bpf_dense = {
-                "num_attention_heads": self.dense["num_key_value_heads"] * self.heads_per_kv,
-                **self.dense,
-                "prunable_layers": self.layers,
-            }
+            self.model_config.bpf_dense = {**self.dense, "prunable_layers": self.layers}
         sync_config(self.model)
         return removed
 

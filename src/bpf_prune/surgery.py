@@ -12,6 +12,8 @@ tensors):
 - ``head_dim`` is always written (stock models otherwise derive it from ``hidden_size / num_attention_heads``).
 - ``num_attention_heads``, ``num_key_value_heads``, ``intermediate_size``: the largest value over the decoder
   layers. When every layer has the same sizes this is a stock config and stock ``from_pretrained`` reloads it.
+- Each attention module's ``num_key_value_groups`` (query heads per KV head) is set from its weights, since
+  removing query heads changes it per layer.
 - ``bpf_layer_sizes``: written only when layers differ (deleted when they agree again): a list with one dict
   per decoder layer, in layer order, ``{"num_attention_heads": int, "num_key_value_heads": int,
   "intermediate_size": int}``.
@@ -86,6 +88,12 @@ def slice_family(family: Family, keep: torch.Tensor) -> list[Cut]:
         raise ValueError(
             f"layer {family.layer}: kept {family.kind} groups must be distinct in [0, {family.count})"
         )
+    per_block = torch.bincount(keep // (family.count // family.blocks), minlength=family.blocks)
+    if family.blocks > 1 and (per_block != per_block[0]).any():
+        raise ValueError(
+            f"layer {family.layer}: every KV group must keep the same number of query heads, got "
+            f"{per_block.tolist()}"
+        )
     cuts = []
     for slot in family.slots:
         index = element_index(keep, slot.width)
@@ -129,3 +137,5 @@ def sync_config(model: nn.Module) -> None:
     for block, layer in zip(decoder_layers(model), sizes, strict=True):
         if hasattr(block.mlp, "intermediate_size"):
             block.mlp.intermediate_size = layer["intermediate_size"]
+        # attention repeats every KV head for this many query heads (eager and SDPA read it per module)
+        block.self_attn.num_key_value_groups = layer["num_attention_heads"] // layer["num_key_value_heads"]

@@ -63,6 +63,12 @@ def zero_removed(model, removed: dict) -> None:
                     if proj.bias is not None:
                         proj.bias[rows] = 0
                 attn.o_proj.weight[:, q_rows] = 0
+            for head in kinds.get("query", []):
+                rows = slice(head * dim, (head + 1) * dim)
+                attn.q_proj.weight[rows] = 0
+                if attn.q_proj.bias is not None:
+                    attn.q_proj.bias[rows] = 0
+                attn.o_proj.weight[:, rows] = 0
             for channel in kinds.get("mlp", []):
                 mlp.gate_proj.weight[channel] = 0
                 mlp.up_proj.weight[channel] = 0

@@ -69,7 +69,7 @@ def scenario_agreement(rank):
     errors["weights"] = _error(lambda: check_ranks_agree(drifted, 0.2, "after"))
     cut = tiny_model("qwen2", layers=2)
     if rank == 1:
-        slice_family(layer_families(cut, 0)[1], torch.arange(63))
+        slice_family(layer_families(cut, 0).mlp, torch.arange(63))
     errors["sizes"] = _error(lambda: check_ranks_agree(cut, 0.2, "after"))
     return errors
 

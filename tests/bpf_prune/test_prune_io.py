@@ -10,6 +10,8 @@ from prune_helpers import tiny_model
 from transformers import AutoModelForCausalLM
 
 from bpf_prune import Pruner, load_pruned
+from bpf_prune.groups import layer_families
+from bpf_prune.surgery import slice_family, sync_config
 
 
 def logits(model, tokens):
@@ -17,22 +19,26 @@ def logits(model, tokens):
         return model(tokens).logits
 
 
-def test_uniform_model_reloads_with_stock_from_pretrained(tmp_path, tokens, batch_loss):
+@pytest.mark.parametrize(
+    ("attention", "heads"), [("kv_groups", (1, 2)), ("query_heads", (2, 2)), ("none", (2, 4))]
+)
+def test_uniform_model_reloads_with_stock_from_pretrained(tmp_path, tokens, batch_loss, attention, heads):
     model = tiny_model("qwen3")
-    Pruner(model, batch_loss, layers="all").prune_to(0.35)
+    Pruner(model, batch_loss, layers="all", attention=attention).prune_to(0.35)
     model.save_pretrained(tmp_path)
     config = json.loads((tmp_path / "config.json").read_text())
     assert "bpf_layer_sizes" not in config and config["head_dim"] == 8
-    assert config["num_key_value_heads"] == 1 and config["num_attention_heads"] == 2
+    assert (config["num_key_value_heads"], config["num_attention_heads"]) == heads
     reloaded = AutoModelForCausalLM.from_pretrained(tmp_path)
     assert torch.equal(logits(reloaded, tokens), logits(model, tokens))
     assert torch.equal(logits(load_pruned(tmp_path), tokens), logits(model, tokens))
 
 
+@pytest.mark.parametrize("attention", ["query_heads", "kv_groups"])
 @pytest.mark.parametrize("tied", [False, True], ids=["untied", "tied"])
-def test_per_layer_model_reloads_with_load_pruned(tmp_path, tokens, batch_loss, tied):
+def test_per_layer_model_reloads_with_load_pruned(tmp_path, tokens, batch_loss, tied, attention):
     model = tiny_model("llama", layers=8, tie_word_embeddings=tied)
-    Pruner(model, batch_loss, allocation="global").prune_to(0.3)
+    Pruner(model, batch_loss, allocation="global", attention=attention).prune_to(0.3)
     model.save_pretrained(tmp_path)
     config = json.loads((tmp_path / "config.json").read_text())
     assert len(config["bpf_layer_sizes"]) == 8
@@ -46,6 +52,22 @@ def test_per_layer_model_reloads_with_load_pruned(tmp_path, tokens, batch_loss, 
     assert Pruner(reloaded, batch_loss).ratio == pytest.approx(0.3, abs=0.03)
     with pytest.raises(RuntimeError, match="ignore_mismatched_sizes"):  # stock loading refuses, loudly
         AutoModelForCausalLM.from_pretrained(tmp_path)
+
+
+def test_layers_that_differ_in_kv_heads_and_in_query_heads_per_kv_head_reload(tmp_path, tokens):
+    model = tiny_model("qwen2", layers=3, num_attention_heads=8, num_key_value_heads=4, hidden_size=64)
+    layers = [layer_families(model, index) for index in range(3)]
+    slice_family(layers[0].attention, torch.tensor([0, 2, 3]))  # 3 KV heads with 2 query heads each
+    slice_family(layers[1].query, torch.tensor([1, 2, 4, 7]))  # 4 KV heads with 1 query head each
+    sync_config(model)
+    heads = [(s["num_key_value_heads"], s["num_attention_heads"]) for s in model.config.bpf_layer_sizes]
+    assert heads == [(3, 6), (4, 4), (4, 8)]
+    model.save_pretrained(tmp_path)
+    reloaded = load_pruned(tmp_path)
+    assert torch.equal(logits(reloaded, tokens), logits(model, tokens))
+    assert [layer.self_attn.num_key_value_groups for layer in reloaded.model.layers] == [
+        h // kv for kv, h in heads
+    ]
 
 
 def test_load_pruned_names_what_is_wrong(tmp_path, batch_loss):

@@ -25,11 +25,11 @@ def kept_view(reference, report):
     for index, kinds in report.removed.items():
         for family in layer_families(reference, index):
             drop = set(kinds.get(family.kind, []))
+            if not drop:
+                continue
             keep = torch.tensor([g for g in range(family.count) if g not in drop])
             for slot in family.slots:
-                prefix = (
-                    f"model.layers.{index}.{'self_attn' if family.kind == 'attention' else 'mlp'}.{slot.name}"
-                )
+                prefix = f"model.layers.{index}.{'mlp' if family.kind == 'mlp' else 'self_attn'}.{slot.name}"
                 rows = element_index(keep, slot.width)
                 views[f"{prefix}.weight"] = slot.linear.weight.index_select(slot.axis, rows)
                 if slot.axis == 0 and slot.linear.bias is not None:
@@ -37,6 +37,7 @@ def kept_view(reference, report):
     return views
 
 
+@pytest.mark.parametrize("attention", ["query_heads", "kv_groups"])
 @pytest.mark.parametrize(
     "make",
     [
@@ -46,7 +47,7 @@ def kept_view(reference, report):
     ],
     ids=["adamw", "adam-amsgrad", "sgd-momentum"],
 )
-def test_carried_step_equals_original_step_on_kept_entries(make, batch_loss):
+def test_carried_step_equals_original_step_on_kept_entries(make, attention, batch_loss):
     model = tiny_model("qwen2", layers=3)
     optimizer = make(model.parameters())
     for _ in range(2):  # build up real optimizer state
@@ -55,7 +56,11 @@ def test_carried_step_equals_original_step_on_kept_entries(make, batch_loss):
     ref_optimizer = make(reference.parameters())
     ref_optimizer.load_state_dict(copy.deepcopy(optimizer.state_dict()))  # step tensors are shared otherwise
 
-    report = Pruner(model, batch_loss, layers="all").prune_to(0.4, optimizer=optimizer)
+    report = Pruner(model, batch_loss, layers="all", attention=attention).prune_to(0.4, optimizer=optimizer)
+    assert {kind for kinds in report.removed.values() for kind in kinds} == {
+        "query" if attention == "query_heads" else "attention",
+        "mlp",
+    }
     zero_removed(reference, report.removed)  # same function as the pruned model: same grads on kept entries
     train_step(model, optimizer, batch_loss)
     train_step(reference, ref_optimizer, batch_loss)

@@ -72,7 +72,7 @@ def prune_mlp_to(model, widths):
     from bpf_prune.surgery import slice_family, sync_config
 
     for index, width in enumerate(widths):
-        _, mlp = layer_families(model, index)
+        mlp = layer_families(model, index).mlp
         if width < mlp.count:
             slice_family(mlp, torch.arange(width))
     sync_config(model)
