@@ -1,9 +1,10 @@
 """Run configuration: one dataclass whose fields are the CLI flags, the YAML keys and the Python arguments.
 
-A run's settings come, each later one overriding, from the field defaults (the paper's setup), a preset
-(:data:`PRESETS`), a YAML file and command-line flags. The pruning settings are
-:class:`bpf_prune.PruneConfig`'s own fields, nested as ``RunConfig.prune`` in Python and prefixed with
-``prune_`` as flags and YAML keys (``--prune-importance magnitude``, ``prune_importance: magnitude``).
+A run's settings come, each later one overriding, from the field defaults (the paper's setup, but for what
+attention loses: see the ``paper`` preset), a preset (:data:`PRESETS`), a YAML file and command-line flags.
+The pruning settings are :class:`bpf_prune.PruneConfig`'s own fields, nested as ``RunConfig.prune`` in
+Python and prefixed with ``prune_`` as flags and YAML keys (``--prune-importance magnitude``,
+``prune_importance: magnitude``).
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ CONFIG_VERSION = 1
 """Version of the run-folder layout; a folder written by another version is refused."""
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
+    # the paper prunes like LLM-Pruner: whole KV groups and MLP channels, the same fraction in every layer
+    "paper": {"prune_attention": "kv_groups", "prune_allocation": "uniform"},
     "cpu-quick": {
         "sft_steps": 8,
         "sft_batch_size": 4,
@@ -62,9 +64,11 @@ PRESETS["cpu-study"] = {
     "save_steps": 6,
 }
 """Named bundles of settings. ``paper`` is the seed paper's setup (SFT 200 steps, RL 900, its pruning
-steps); ``cpu-quick`` runs end to end on a 2-core CPU with the embedded model, with the same event
-structure scaled down; ``cpu-study`` is the schedule study's (benchmarks/study.py): a little longer, so
-that the RL events are two steps apart, and each arm fits in 30 minutes."""
+steps, LLM-Pruner's whole KV groups + MLP channels spread uniformly); ``cpu-quick`` runs end to end on a
+2-core CPU with the embedded model, with the same event structure scaled down; ``cpu-study`` is the
+schedule study's (benchmarks/study.py): a little longer, so that the RL events are two steps apart, and each
+arm fits in 30 minutes. The CPU presets prune with :class:`bpf_prune.PruneConfig`'s defaults (see the
+README's bpf_prune section for the measurements behind them)."""
 
 
 def _help(text: str, choices: tuple | None = None) -> dict:
