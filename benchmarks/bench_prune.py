@@ -44,7 +44,15 @@ import psutil
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer, Trainer, TrainerCallback, TrainingArguments
 
-from bpf_prune import BPFCallback, PruneConfig, Pruner, count_parameters, load_pruned, next_token_loss, schedules
+from bpf_prune import (
+    BPFCallback,
+    PruneConfig,
+    Pruner,
+    count_parameters,
+    load_pruned,
+    next_token_loss,
+    schedules,
+)
 from bpf_prune.groups import ATTENTION_UNITS, decoder_layers, default_prunable_layers, head_dim
 from bpf_prune.pruner import ALLOCATIONS
 from bpf_train.models import embedded_model_dir
@@ -143,10 +151,12 @@ def torch_pruning_prune(model, loss_fn, batch, setting: str, ratio: float) -> di
             num_heads.update({attention.q_proj: heads, attention.k_proj: kv, attention.v_proj: kv})
         else:
             ignored += [attention.q_proj, attention.k_proj, attention.v_proj]
+    norms = {p: 0 for name, p in model.named_parameters() if "norm" in name}  # hidden size: never pruned
     start = time.perf_counter()
     pruner = tp.pruner.MetaPruner(
         model,
         example_inputs=batch["input_ids"][:1],
+        output_transform=lambda output: output.logits,
         importance=tp.importance.GroupTaylorImportance(),
         global_pruning=setting == "mlp-global",
         pruning_ratio=(channels + 0.5) / width,  # Torch-Pruning keeps int(width * (1 - ratio)) channels
@@ -155,6 +165,7 @@ def torch_pruning_prune(model, loss_fn, batch, setting: str, ratio: float) -> di
         prune_num_heads=setting == "uniform",
         prune_head_dims=False,
         head_pruning_ratio=query_removed / heads if setting == "uniform" else 0.0,
+        unwrapped_parameters=norms,
     )
     loss_fn(model).mean().backward()
     pruner.step()
@@ -168,14 +179,27 @@ def torch_pruning_prune(model, loss_fn, batch, setting: str, ratio: float) -> di
 
 
 def torch_pruning_version() -> str | None:
+    """The installed Torch-Pruning distribution's version, or None."""
+    from importlib.metadata import PackageNotFoundError, version
+
     try:
-        import torch_pruning
-    except ImportError:
+        return version("torch-pruning")
+    except PackageNotFoundError:
         return None
-    return getattr(torch_pruning, "__version__", "installed")
 
 
 # ------------------------------------------------------------------------------------------ subcommands
+def settings(args) -> list[tuple[str, str]]:
+    """The (attention, allocation) pairs of ``--settings``, else every pair."""
+    if not args.settings:
+        return SETTINGS
+    chosen = [tuple(setting.split(",")) for setting in args.settings]
+    unknown = [setting for setting in chosen if setting not in SETTINGS]
+    if unknown:
+        raise SystemExit(f"--settings {unknown}: give attention,allocation pairs among {SETTINGS}")
+    return chosen
+
+
 def bench_quality(args, path, tokenizer):
     batch, held_out = calibration_and_held_out(tokenizer, args.samples, args.seq_len, args.held_out)
     loss_fn = next_token_loss(batch)
@@ -183,10 +207,10 @@ def bench_quality(args, path, tokenizer):
     dense_ppl = perplexity(dense, held_out)
     default = PruneConfig()
     print(f"\ndense: {count_parameters(dense):,} params, held-out perplexity {dense_ppl:.2f}")
-    print(f"\n| pruner | attention | allocation | ratio | params | score+surgery s | perplexity | x dense |")
+    print("\n| pruner | attention | allocation | ratio | params | score+surgery s | perplexity | x dense |")
     print("|---|---|---|---|---|---|---|---|")
     results = {}
-    for attention, allocation in SETTINGS:
+    for attention, allocation in settings(args):
         model = copy.deepcopy(dense)
         report = Pruner(model, loss_fn, attention=attention, allocation=allocation).prune_to(args.ratio)
         ppl = perplexity(model, held_out)
@@ -201,7 +225,7 @@ def bench_quality(args, path, tokenizer):
     version = torch_pruning_version()
     tp_results = {}
     if version is not None:
-        for setting in TP_SETTINGS:
+        for setting in args.tp_settings:
             model = copy.deepcopy(dense)
             done = torch_pruning_prune(model, loss_fn, batch, setting, args.ratio)
             params = count_parameters(model)
@@ -215,7 +239,9 @@ def bench_quality(args, path, tokenizer):
             )
             del model
     ppl, seconds = results[default.attention, default.allocation]
-    print(f"\ndefault ({default.attention}, {default.allocation}): perplexity {ppl / dense_ppl:.3f}x dense (target <= 1.3)")
+    print(
+        f"\ndefault ({default.attention}, {default.allocation}): perplexity {ppl / dense_ppl:.3f}x dense (target <= 1.3)"
+    )
     if tp_results:
         best = min(tp_results, key=lambda s: tp_results[s][0])
         print(
@@ -291,7 +317,9 @@ def bench_sizes(args, path, tokenizer):
     for ratio in args.ratios:
         model = copy.deepcopy(dense)
         report = Pruner(model, loss_fn).prune_to(ratio)
-        tps, dense_tps = forward_throughput([model, dense], batch["input_ids"][: args.throughput_batch], args.repeats)
+        tps, dense_tps = forward_throughput(
+            [model, dense], batch["input_ids"][: args.throughput_batch], args.repeats
+        )
         print(
             f"| {report.ratio:.3f} | {report.ratio_of_all:.3f} | {report.params_after:,} | {report.seconds:.1f} "
             f"| {tps:,.0f} / {dense_tps:,.0f} | {tps / dense_tps:.2f}x | {answer(model, tokenizer)!r} |",
@@ -371,15 +399,16 @@ def bench_controller(args, path, tokenizer):
         "mpc", config.sft_examples, config.env_kwargs("train"), config.seed, config.teacher_budget
     )
     loss_fn = completion_loss(tokenizer, examples[: config.calibration_samples], config.max_length)
-    settings = [tuple(s.split(",")) for s in args.settings] if args.settings else SETTINGS
     print(f"controller {folder} ({source}, eval_episodes {config.eval_episodes}), ratio {args.ratio}")
     print("\n| attention | allocation | ratio | params | AvgImprove % | parse % | tokens |")
     print("|---|---|---|---|---|---|---|")
-    for setting in [None, *settings]:
+    for setting in [None, *settings(args)]:
         model = load_pruned(folder, dtype=getattr(torch, config.dtype))
         ratio = 0.0
         if setting is not None:
-            ratio = Pruner(model, loss_fn, attention=setting[0], allocation=setting[1]).prune_to(args.ratio).ratio
+            ratio = (
+                Pruner(model, loss_fn, attention=setting[0], allocation=setting[1]).prune_to(args.ratio).ratio
+            )
         result = evaluate_mpc(model, tokenizer, config)
         name = setting or ("dense", "-")
         print(
@@ -402,12 +431,21 @@ def main():
     parser.add_argument("--held-out", type=int, default=30, help="held-out windows of seq-len tokens")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--repeats", type=int, default=8, help="timed forward passes per model (best counts)")
-    parser.add_argument("--throughput-batch", type=int, default=2, help="sequences of seq-len per forward pass")
+    parser.add_argument(
+        "--throughput-batch", type=int, default=2, help="sequences of seq-len per forward pass"
+    )
     parser.add_argument("--train-steps", type=int, default=4)
     parser.add_argument("--output-dir", default="/tmp/bench_prune")
     parser.add_argument("--controller", help="controller: a trained model folder, e.g. runs/<run>/sft/final")
-    parser.add_argument("--eval-episodes", type=int, default=2, help="controller: seeds per evaluation command")
-    parser.add_argument("--settings", nargs="+", help="controller: attention,allocation pairs (default: all)")
+    parser.add_argument(
+        "--eval-episodes", type=int, default=2, help="controller: seeds per evaluation command"
+    )
+    parser.add_argument(
+        "--settings", nargs="+", help="quality, controller: attention,allocation pairs (default: all)"
+    )
+    parser.add_argument(
+        "--tp-settings", nargs="*", default=list(TP_SETTINGS), help="quality: Torch-Pruning's"
+    )
     parser.add_argument("--pruner", default="bpf_prune", choices=["bpf_prune", "torch_pruning"])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

@@ -9,9 +9,11 @@ Criteria (LLM-Pruner's names):
 - ``magnitude``: ``sum |w|``; ``random``: uniform noise from a seeded generator.
 
 The loss is a closure ``loss_fn(model) -> tensor``: a scalar, or a 1-D tensor of per-sample losses whose mean
-is the loss (second-order variants then take one backward pass per sample). Gradients come from
-``torch.autograd.grad``: ``.grad`` fields and any optimizer are never touched. Scoring runs in eval mode
-(no dropout) and restores every module's mode and ``requires_grad`` flag afterwards. For a LoRA layer the score
+is the loss (second-order variants then take one backward pass per sample). First-order structured scores
+take one backward pass in which each weight's gradient is turned into its group scores as soon as it is
+complete and then freed, so no copy of the weights' gradients is ever held whole; the ``.grad`` fields the
+model had are set aside and put back, and no optimizer is touched. Scoring runs in eval mode (no dropout) and
+restores every module's mode and ``requires_grad`` flag afterwards. For a LoRA layer the score
 uses the effective weight ``W + B @ A * scale``; ``dL/dW`` is the same for the base and the effective weight.
 """
 
@@ -60,20 +62,23 @@ def _scoring_mode(model: nn.Module, tensors: Sequence[torch.Tensor]):
             module.training = mode
 
 
+def _checked_loss(model: nn.Module, loss_fn: LossFn) -> torch.Tensor:
+    loss = loss_fn(model)
+    if not torch.is_tensor(loss) or loss.ndim > 1 or not loss.requires_grad:
+        raise TypeError(
+            "loss_fn(model) must return a scalar or 1-D tensor of per-sample losses computed from the "
+            f"model's forward pass (got {type(loss).__name__} "
+            f"{tuple(loss.shape) if torch.is_tensor(loss) else ''})"
+        )
+    if not torch.isfinite(loss).all():
+        raise ValueError(f"loss_fn(model) returned a non-finite loss {loss.detach().tolist()}: cannot score")
+    return loss
+
+
 def _gradients(model: nn.Module, loss_fn: LossFn, tensors: list[torch.Tensor], fisher: bool):
     """``(gradients, fisher diagonals or None)`` of the closure's loss w.r.t. ``tensors``."""
     with _scoring_mode(model, tensors):
-        loss = loss_fn(model)
-        if not torch.is_tensor(loss) or loss.ndim > 1 or not loss.requires_grad:
-            raise TypeError(
-                "loss_fn(model) must return a scalar or 1-D tensor of per-sample losses computed from the "
-                f"model's forward pass (got {type(loss).__name__} "
-                f"{tuple(loss.shape) if torch.is_tensor(loss) else ''})"
-            )
-        if not torch.isfinite(loss).all():
-            raise ValueError(
-                f"loss_fn(model) returned a non-finite loss {loss.detach().tolist()}: cannot score"
-            )
+        loss = _checked_loss(model, loss_fn)
         if not fisher or loss.ndim == 0 or loss.numel() == 1:
             grads = torch.autograd.grad(loss.mean(), tensors)
             return grads, [g.square() for g in grads] if fisher else None
@@ -86,6 +91,36 @@ def _gradients(model: nn.Module, loss_fn: LossFn, tensors: list[torch.Tensor], f
                 total.add_(grad)
                 square.addcmul_(grad, grad)
         return [s / count for s in sums], [q / count for q in squares]
+
+
+def _streamed_gradients(model: nn.Module, loss_fn: LossFn, tensors: list[torch.Tensor], consume) -> None:
+    """One backward pass; ``consume(index, gradient)`` gets each tensor's gradient once it is complete.
+
+    Each gradient is freed right after, so the gradients are never all held at once. The tensors' ``.grad``
+    fields are set aside for the pass and put back afterwards.
+    """
+    indices: dict[int, list[int]] = {}
+    for index, tensor in enumerate(tensors):
+        indices.setdefault(id(tensor), []).append(index)
+    unique = list({id(t): t for t in tensors}.values())
+
+    def hook(tensor: torch.Tensor) -> None:
+        for index in indices[id(tensor)]:
+            consume(index, tensor.grad)
+        tensor.grad = None
+
+    saved = [tensor.grad for tensor in unique]
+    with _scoring_mode(model, unique):
+        handles = [tensor.register_post_accumulate_grad_hook(hook) for tensor in unique]
+        try:
+            for tensor in unique:
+                tensor.grad = None
+            torch.autograd.backward(_checked_loss(model, loss_fn).mean(), inputs=unique)
+        finally:
+            for handle in handles:
+                handle.remove()
+            for tensor, grad in zip(unique, saved, strict=True):
+                tensor.grad = grad
 
 
 def _salience(weight, grad, fisher, importance: str, taylor: str) -> torch.Tensor:
@@ -111,13 +146,19 @@ def _check(importance: str, taylor: str, loss_fn: LossFn | None) -> None:
         raise ValueError("importance='taylor' needs loss_fn(model) -> loss tensor")
 
 
-def _tensors(model: nn.Module, loss_fn: LossFn | None, params: list[torch.Tensor], importance, taylor):
-    """Per-tensor ``(values, gradient, fisher)`` for the criterion (gradients only for Taylor)."""
+def _each_tensor(model, loss_fn, params: list[torch.Tensor], importance: str, taylor: str, consume) -> None:
+    """``consume(index, values, gradient, fisher)`` for every tensor (gradients only for Taylor)."""
     if importance != "taylor":
-        return [(p.detach(), None, None) for p in params]
-    grads, fisher = _gradients(model, loss_fn, params, taylor in ("param_second", "param_mix"))
-    fisher = fisher or [None] * len(params)
-    return list(zip(params, grads, fisher, strict=True))
+        for index, param in enumerate(params):
+            consume(index, param.detach(), None, None)
+    elif taylor in ("param_second", "param_mix"):
+        grads, fisher = _gradients(model, loss_fn, params, fisher=True)
+        for index, param in enumerate(params):
+            consume(index, param, grads[index], fisher[index])
+    else:
+        _streamed_gradients(
+            model, loss_fn, params, lambda index, grad: consume(index, params[index], grad, None)
+        )
 
 
 def family_scores(
@@ -132,25 +173,27 @@ def family_scores(
     _check(importance, taylor, loss_fn)
     if importance == "random":
         return [torch.rand(family.count, generator=generator) for family in families]
-    entries = []  # (family index, slot, weight tensor, bias tensor or None)
+    entries = []  # per tensor: (family index, slot, is a bias)
     params = []
     for index, family in enumerate(families):
         for slot in family.slots:
             linear = slot.linear
-            bias = linear.bias if slot.axis == 0 and linear.bias is not None else None
-            entries.append((index, slot, bias is not None))
-            params += [linear.weight] + ([bias] if bias is not None else [])
-    values = iter(_tensors(model, loss_fn, params, importance, taylor))
+            entries.append((index, slot, False))
+            params.append(linear.weight)
+            if slot.axis == 0 and linear.bias is not None:
+                entries.append((index, slot, True))
+                params.append(linear.bias)
     totals = [torch.zeros(family.count, dtype=torch.float32) for family in families]
-    for index, slot, has_bias in entries:
-        weight, grad, fisher = next(values)
-        if slot.module is not slot.linear:  # LoRA: score the effective weight
-            weight = effective_weight(slot.module)
-        per_index = _salience(weight.detach(), grad, fisher, importance, taylor).sum(dim=1 - slot.axis)
-        if has_bias:
-            bias, grad, fisher = next(values)
-            per_index = per_index + _salience(bias.detach(), grad, fisher, importance, taylor)
+
+    def consume(position, values, grad, fisher):
+        index, slot, is_bias = entries[position]
+        if not is_bias and slot.module is not slot.linear:  # LoRA: score the effective weight
+            values = effective_weight(slot.module)
+        salience = _salience(values.detach(), grad, fisher, importance, taylor)
+        per_index = salience if is_bias else salience.sum(dim=1 - slot.axis)
         totals[index] += per_index.view(-1, slot.width).sum(dim=1).float().cpu()
+
+    _each_tensor(model, loss_fn, params, importance, taylor, consume)
     return [total.abs() for total in totals]
 
 
@@ -167,5 +210,10 @@ def weight_scores(
     weights = [base_linear(module).weight for module in modules]
     if importance == "random":
         return [torch.rand(w.shape, generator=generator).to(w.device) for w in weights]
-    values = _tensors(model, loss_fn, weights, importance, taylor)
-    return [_salience(w.detach(), g, f, importance, taylor).abs() for w, g, f in values]
+    scores: list[torch.Tensor | None] = [None] * len(weights)
+
+    def consume(index, values, grad, fisher):
+        scores[index] = _salience(values.detach(), grad, fisher, importance, taylor).abs()
+
+    _each_tensor(model, loss_fn, weights, importance, taylor, consume)
+    return scores

@@ -32,18 +32,24 @@ def manual_taylor(model, loss_fn, layer: int):
         s["mlp.gate_proj.weight"].sum(1) + s["mlp.up_proj.weight"].sum(1) + s["mlp.down_proj.weight"].sum(0)
     )
     assert channels.numel() == mlp.gate_proj.weight.shape[0]
-    return attention, channels
+    heads = attn.q_proj.weight.shape[0] // 8
+    query = q.view(heads, -1).sum(1) + o.view(heads, -1).sum(1)
+    return attention, channels, query
 
 
 def test_taylor_param_first_matches_its_definition(batch_loss):
     model = tiny_model("qwen2")
     scores = family_scores(model, families(model, [1]), batch_loss)
-    attention, channels = manual_taylor(model, batch_loss, 1)
+    attention, channels, query = manual_taylor(model, batch_loss, 1)
     torch.testing.assert_close(scores[0], attention, rtol=1e-5, atol=1e-7)
     torch.testing.assert_close(scores[1], channels, rtol=1e-5, atol=1e-7)
+    query_scores = family_scores(model, families(model, [1], "query_heads"), batch_loss)
+    torch.testing.assert_close(query_scores[0], query, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(query_scores[1], channels, rtol=1e-5, atol=1e-7)
 
 
-def test_scoring_leaves_grads_optimizer_modes_and_flags_alone(batch_loss):
+@pytest.mark.parametrize("taylor", ["param_first", "param_mix"])
+def test_scoring_leaves_grads_optimizer_modes_and_flags_alone(taylor, batch_loss):
     model = tiny_model("llama")
     model.train()
     model.model.layers[0].mlp.up_proj.weight.requires_grad_(False)
@@ -52,7 +58,7 @@ def test_scoring_leaves_grads_optimizer_modes_and_flags_alone(batch_loss):
     optimizer.step()
     grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
     state = copy.deepcopy(optimizer.state_dict())
-    family_scores(model, families(model, [0, 1, 2]), batch_loss, taylor="param_mix")
+    family_scores(model, families(model, [0, 1, 2]), batch_loss, taylor=taylor)
     assert model.training and all(m.training for m in model.modules())
     assert not model.model.layers[0].mlp.up_proj.weight.requires_grad
     assert {n: p.grad for n, p in model.named_parameters() if p.grad is not None}.keys() == grads.keys()

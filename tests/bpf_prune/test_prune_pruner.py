@@ -45,6 +45,45 @@ def test_a_new_pruner_keeps_counting_from_the_dense_model(batch_loss):
         Pruner(model, batch_loss, layers="all")
 
 
+@pytest.mark.parametrize("attention", ["none", "query_heads", "kv_groups"])
+def test_uniform_allocation_never_overshoots(attention, batch_loss):
+    model = tiny_model("qwen2", layers=4, intermediate_size=128, num_attention_heads=8, hidden_size=64)
+    pruner = Pruner(model, batch_loss, layers="all", attention=attention)
+    one_channel = 3 * 64 / pruner.prunable_counts()[0] * 4  # one MLP channel in every layer
+    for target in (0.1, 0.2, 0.3, 0.45):
+        report = pruner.prune_to(target)
+        assert target - 0.05 < report.ratio <= target + one_channel, (target, report.ratio)
+        sizes = {(b.self_attn.q_proj.weight.shape, b.mlp.gate_proj.weight.shape) for b in model.model.layers}
+        assert len(sizes) == 1  # every prunable layer keeps the same shape
+    attention_rows = model.model.layers[0].self_attn.q_proj.weight.shape[0]
+    assert (attention_rows == 64) == (attention == "none")
+    kv_rows = model.model.layers[0].self_attn.k_proj.weight.shape[0]
+    assert (kv_rows == 16) == (attention != "kv_groups")  # 2 KV heads of 8 stay unless KV groups go
+
+
+def test_mlp_only_pruning_stops_short_of_an_unreachable_ratio(batch_loss):
+    model = tiny_model("llama", layers=2)
+    report = Pruner(model, batch_loss, layers="all", attention="none").prune_to(0.9)
+    assert report.ratio < 0.9 and model.model.layers[0].mlp.gate_proj.weight.shape[0] == 1
+    assert model.model.layers[0].self_attn.q_proj.weight.shape[0] == 32
+
+
+@pytest.mark.parametrize("attention", ["none", "query_heads"])
+def test_sensitivity_allocation_spreads_by_layer_cost_and_keeps_counting(attention, batch_loss):
+    model = tiny_model("llama", layers=6, intermediate_size=128)
+    pruner = Pruner(model, batch_loss, layers="all", allocation="sensitivity", attention=attention)
+    report = pruner.prune_to(0.2)
+    assert report.ratio == pytest.approx(0.2, abs=0.02)
+    sizes = [layer.mlp.gate_proj.weight.shape[0] for layer in model.model.layers]
+    assert len(set(sizes)) > 1  # the layers' Taylor costs differ
+    report = pruner.prune_to(0.35)
+    assert report.ratio == pytest.approx(0.35, abs=0.02)
+    assert all(
+        layer.mlp.gate_proj.weight.shape[0] <= size
+        for layer, size in zip(model.model.layers, sizes, strict=True)
+    )
+
+
 def test_global_allocation_ranks_across_layers(batch_loss):
     model = tiny_model("llama", layers=4, intermediate_size=128)
     report = Pruner(model, batch_loss, layers="all", allocation="global").prune_to(0.3)
@@ -79,6 +118,7 @@ def test_lower_ratio_removes_nothing_and_warns(batch_loss):
         ({"importance": "fisher"}, ValueError, "importance='fisher': choose one of"),
         ({"taylor": "first"}, ValueError, "taylor='first': choose one of"),
         ({"allocation": "greedy"}, ValueError, "allocation='greedy'"),
+        ({"attention": "heads"}, ValueError, "attention='heads': choose one of"),
         ({"mode": "sparse"}, ValueError, "mode='sparse'"),
         ({"mlp_align": 0}, ValueError, "mlp_align=0: must be a positive integer"),
         ({"layers": [0, 9]}, ValueError, r"indices must be integers in \[0, 3\)"),

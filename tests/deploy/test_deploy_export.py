@@ -23,8 +23,20 @@ VARIANTS = {
     # name: (bpf_prune options, GGUF architecture expected per family)
     "dense": (None, {"llama": "llama", "qwen2": "qwen2", "mistral": "llama"}),
     # every layer pruned alike (a stock shape); llama.cpp's qwen2 needs heads * head_dim == hidden: llama
-    "uniform": (dict(ratio=0.3, layers="all"), dict.fromkeys(FAMILIES, "llama")),
-    "per_layer": (dict(ratio=0.4, allocation="global", layers="all"), dict.fromkeys(FAMILIES, "deci")),
+    "uniform": (dict(ratio=0.3, layers="all", attention="kv_groups"), dict.fromkeys(FAMILIES, "llama")),
+    "per_layer": (
+        dict(ratio=0.4, allocation="global", layers="all", attention="kv_groups"),
+        dict.fromkeys(FAMILIES, "deci"),
+    ),
+    # query heads removed evenly from every KV group: llama.cpp's n_head / n_head_kv holds in every layer
+    "query_uniform": (
+        dict(ratio=0.3, layers="all", attention="query_heads"),
+        dict.fromkeys(FAMILIES, "llama"),
+    ),
+    "query_per_layer": (
+        dict(ratio=0.4, allocation="global", layers="all", attention="query_heads"),
+        dict.fromkeys(FAMILIES, "deci"),
+    ),
 }
 
 
@@ -53,8 +65,11 @@ def test_f16_export_matches_transformers(family, variant, smol_tokenizer, tmp_pa
     assert report.arch == arch[family]
     widths = [layer.mlp.gate_proj.weight.shape[0] for layer in model.model.layers]
     assert [layer.n_ff for layer in report.layers] == [-(-w // 32) * 32 for w in widths]
-    if variant == "per_layer":
-        heads = [layer.self_attn.q_proj.weight.shape[0] // 16 for layer in model.model.layers]
+    heads = [layer.self_attn.q_proj.weight.shape[0] // 16 for layer in model.model.layers]
+    kv_heads = [layer.self_attn.k_proj.weight.shape[0] // 16 for layer in model.model.layers]
+    if variant.startswith("query"):
+        assert kv_heads == [2, 2, 2] and heads != [4, 4, 4], "query heads go, KV heads stay"
+    if variant.endswith("per_layer"):
         assert len(set(heads)) > 1, "the global allocation should leave layers with different head counts"
         fields = GGUFReader(report.path).fields
         assert fields["deci.attention.head_count"].contents() == heads
