@@ -151,7 +151,7 @@ def torch_pruning_prune(model, loss_fn, batch, setting: str, ratio: float) -> di
             num_heads.update({attention.q_proj: heads, attention.k_proj: kv, attention.v_proj: kv})
         else:
             ignored += [attention.q_proj, attention.k_proj, attention.v_proj]
-    norms = {p: 0 for name, p in model.named_parameters() if "norm" in name}  # hidden size: never pruned
+    norms = [(p, 0) for name, p in model.named_parameters() if "norm" in name]  # hidden size: never pruned
     start = time.perf_counter()
     pruner = tp.pruner.MetaPruner(
         model,

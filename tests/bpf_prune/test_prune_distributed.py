@@ -105,8 +105,8 @@ def scenario_ddp_pruning(rank):
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)
     _train_step(ddp, optimizer, _tokens(100 + rank))
     calibration = next_token_loss({"input_ids": _tokens(rank)})
-    pruner = Pruner(ddp, calibration, layers="all")
-    local = family_scores(model, families(model, pruner.layers), calibration)
+    pruner = Pruner(ddp, calibration, layers="all", attention="query_heads")
+    local = family_scores(model, families(model, pruner.layers, "query_heads"), calibration)
     report = pruner.prune_to(0.3, optimizer=optimizer)
     weight = model.model.layers[1].mlp.down_proj.weight
     after_event = weight.detach().clone()
@@ -247,20 +247,27 @@ def test_a_loss_that_fails_on_one_rank_stops_every_rank(ranks):
     )
 
 
-def _lowest(scores: torch.Tensor, count: int) -> list[int]:
-    return sorted(scores.argsort(stable=True)[:count].tolist())
+def _lowest(scores: torch.Tensor, count: int, blocks: int = 1) -> list[int]:
+    """The ``count`` lowest scores, the same number from each of ``blocks`` equal blocks."""
+    size = len(scores) // blocks
+    per_block = [
+        scores[b * size : (b + 1) * size].argsort(stable=True)[: count // blocks] for b in range(blocks)
+    ]
+    return sorted(int(i) + b * size for b, chosen in enumerate(per_block) for i in chosen)
 
 
 def test_ranks_remove_the_groups_of_their_averaged_scores(ranks):
     first, second = (record["ddp_pruning"] for record in ranks)
     assert first["removed"] == second["removed"] and first["removed"]
     layers = sorted(first["removed"])
-    kinds = [(layer, kind) for layer in layers for kind in ("attention", "mlp")]
+    kinds = [(layer, kind) for layer in layers for kind in ("query", "mlp")]
+    assert all(set(first["removed"][layer]) == {"query", "mlp"} for layer in layers)
     alone = []  # what each rank would have removed from its own scores
     for (layer, kind), mine, theirs in zip(kinds, first["local_scores"], second["local_scores"], strict=True):
-        removed = first["removed"][layer].get(kind, [])
-        assert _lowest((mine + theirs) / 2, len(removed)) == removed
-        alone.append(_lowest(mine, len(removed)) != _lowest(theirs, len(removed)))
+        removed = first["removed"][layer][kind]
+        blocks = 2 if kind == "query" else 1  # query heads go evenly from the 2 KV groups
+        assert _lowest((mine + theirs) / 2, len(removed), blocks) == removed
+        alone.append(_lowest(mine, len(removed), blocks) != _lowest(theirs, len(removed), blocks))
     assert any(alone)
 
 

@@ -55,10 +55,12 @@ def test_uniform_allocation_never_overshoots(attention, batch_loss):
         assert target - 0.05 < report.ratio <= target + one_channel, (target, report.ratio)
         sizes = {(b.self_attn.q_proj.weight.shape, b.mlp.gate_proj.weight.shape) for b in model.model.layers}
         assert len(sizes) == 1  # every prunable layer keeps the same shape
-    attention_rows = model.model.layers[0].self_attn.q_proj.weight.shape[0]
-    assert (attention_rows == 64) == (attention == "none")
-    kv_rows = model.model.layers[0].self_attn.k_proj.weight.shape[0]
-    assert (kv_rows == 16) == (attention != "kv_groups")  # 2 KV heads of 8 stay unless KV groups go
+    # in one cut (earlier cuts leave the MLP too small to make up for a whole KV group: it then stays)
+    model = tiny_model("qwen2", layers=4, intermediate_size=128, num_attention_heads=8, hidden_size=64)
+    Pruner(model, batch_loss, layers="all", attention=attention).prune_to(0.45)
+    layer = model.model.layers[0].self_attn
+    q_rows, kv_rows = layer.q_proj.weight.shape[0], layer.k_proj.weight.shape[0]
+    assert (q_rows, kv_rows) == {"none": (64, 16), "query_heads": (32, 16), "kv_groups": (32, 8)}[attention]
 
 
 def test_mlp_only_pruning_stops_short_of_an_unreachable_ratio(batch_loss):
