@@ -6,7 +6,9 @@ architecture (``llama`` or ``qwen2``). llama.cpp builds those with layer 0's siz
 whose layers differ is written as ``deci``: llama.cpp's Llama variant that reads head counts and MLP widths per
 layer (from arrays), made for NVIDIA's Nemotron-NAS models. llama.cpp's ``qwen2`` also assumes
 ``heads * head_dim == hidden``, so a Qwen2 model with pruned heads is written as ``llama`` (or ``deci``): both
-have optional Q/K/V biases and compute what Qwen2 computes. The tensor-name mapping, the Q/K rope permutation
+have optional Q/K/V biases and compute what Qwen2 computes. llama.cpp (like transformers) serves every KV head
+of a layer to the same number of consecutive query heads; :mod:`bpf_prune` removes query heads evenly from
+every KV group, so a layer's head counts are written as they are. The tensor-name mapping, the Q/K rope permutation
 of the ``llama`` and ``deci`` architectures, the byte-level BPE tokenizer and the chat template are written
 here, with the ``gguf`` package's ``GGUFWriter``; llama.cpp's conversion script is not needed.
 
