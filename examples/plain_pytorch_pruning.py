@@ -36,7 +36,7 @@ def main(model_dir: str) -> None:
     optimizer = torch.optim.AdamW(model.parameters(), lr=2e-5)
     scheduler = get_linear_schedule_with_warmup(optimizer, num_warmup_steps=2, num_training_steps=STEPS)
     schedule = schedules.custom([("sft", 4, 0.1), ("sft", 8, 0.2)], sft_steps=STEPS)
-    pruner = Pruner(model, loss_fn)  # Taylor param_first, uniform allocation, 'auto' layers
+    pruner = Pruner(model, loss_fn)  # Taylor param_first, MLP channels, uniform allocation, 'auto' layers
 
     print(f"dense: {count_parameters(model):,} parameters")
     for step in range(1, STEPS + 1):
