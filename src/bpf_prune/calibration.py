@@ -48,9 +48,12 @@ def next_token_loss(batch: dict) -> LossFn:
         mask = torch.ones_like(input_ids) if mask is None else mask.to(device)
         labels = batch.get("labels")
         labels = input_ids.masked_fill(mask == 0, -100) if labels is None else labels.to(device)
-        logits = model(input_ids=input_ids, attention_mask=mask).logits[:, :-1].float()
-        targets = labels[:, 1:]
-        losses = F.cross_entropy(logits.transpose(1, 2), targets, ignore_index=-100, reduction="none")
+        logits = model(input_ids=input_ids, attention_mask=mask).logits.float()
+        # position t predicts token t + 1; the last position predicts nothing (no copy of the logits is made)
+        targets = torch.cat([labels[:, 1:], torch.full_like(labels[:, :1], -100)], dim=1)
+        losses = F.cross_entropy(
+            logits.view(-1, logits.shape[-1]), targets.reshape(-1), ignore_index=-100, reduction="none"
+        ).view(targets.shape)
         counted = (targets != -100).sum(dim=1).clamp(min=1)
         return losses.sum(dim=1) / counted
 

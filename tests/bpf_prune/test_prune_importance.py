@@ -111,3 +111,16 @@ def test_bad_losses_are_refused(tokens):
         family_scores(model, fams, lambda m: m(tokens).logits.sum() * float("nan"))
     with pytest.raises(ValueError, match="importance='l2'"):
         family_scores(model, fams, importance="l2")
+
+
+def test_next_token_loss_is_the_per_sample_causal_lm_loss(tokens):
+    from bpf_prune import next_token_loss
+
+    model = tiny_model("llama")
+    mask = torch.ones_like(tokens)
+    mask[1, -3:] = 0  # padding is ignored
+    losses = next_token_loss({"input_ids": tokens, "attention_mask": mask})(model)
+    for row in range(len(tokens)):
+        kept = int(mask[row].sum())
+        ids = tokens[row : row + 1, :kept]
+        torch.testing.assert_close(losses[row], model(input_ids=ids, labels=ids).loss, rtol=1e-5, atol=1e-6)
