@@ -13,15 +13,21 @@ from bpf_prune.groups import layer_families
 from bpf_prune.surgery import element_index
 
 
+def sgd_momentum(params):
+    return torch.optim.SGD(params, lr=1e-1, momentum=0.9)
+
+
 def train_step(model, optimizer, loss_fn):
     optimizer.zero_grad()
     loss_fn(model).mean().backward()
     optimizer.step()
 
 
-def kept_view(reference, report):
-    """The reference's parameters restricted to the entries the pruned model kept, by name."""
-    views = dict(reference.named_parameters())
+def kept_view(reference, report, tensors=None):
+    """The reference's parameters (or ``tensors`` shaped like them, by parameter name) restricted to the
+    entries the pruned model kept, by name."""
+    tensors = dict(reference.named_parameters()) if tensors is None else tensors
+    views = dict(tensors)
     for index, kinds in report.removed.items():
         for family in layer_families(reference, index):
             drop = set(kinds.get(family.kind, []))
@@ -31,9 +37,9 @@ def kept_view(reference, report):
             for slot in family.slots:
                 prefix = f"model.layers.{index}.{'mlp' if family.kind == 'mlp' else 'self_attn'}.{slot.name}"
                 rows = element_index(keep, slot.width)
-                views[f"{prefix}.weight"] = slot.linear.weight.index_select(slot.axis, rows)
+                views[f"{prefix}.weight"] = tensors[f"{prefix}.weight"].index_select(slot.axis, rows)
                 if slot.axis == 0 and slot.linear.bias is not None:
-                    views[f"{prefix}.bias"] = slot.linear.bias.index_select(0, rows)
+                    views[f"{prefix}.bias"] = tensors[f"{prefix}.bias"].index_select(0, rows)
     return views
 
 
@@ -43,7 +49,7 @@ def kept_view(reference, report):
     [
         lambda p: torch.optim.AdamW(p, lr=1e-2, weight_decay=0.1),
         lambda p: torch.optim.Adam(p, lr=1e-2, amsgrad=True),
-        lambda p: torch.optim.SGD(p, lr=1e-1, momentum=0.9),
+        sgd_momentum,
     ],
     ids=["adamw", "adam-amsgrad", "sgd-momentum"],
 )
@@ -62,15 +68,24 @@ def test_carried_step_equals_original_step_on_kept_entries(make, attention, batc
         "mlp",
     }
     zero_removed(reference, report.removed)  # same function as the pruned model: same grads on kept entries
+    ref_params = dict(reference.named_parameters())
+    for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq", "momentum_buffer"):  # the carried state, exactly
+        moments = {n: ref_optimizer.state[p][key] for n, p in ref_params.items() if key in ref_optimizer.state[p]}
+        if moments:
+            views = kept_view(reference, report, moments)
+            for name, param in model.named_parameters():
+                assert torch.equal(optimizer.state[param][key], views[name]), (key, name)
     train_step(model, optimizer, batch_loss)
     train_step(reference, ref_optimizer, batch_loss)
 
     views = kept_view(reference, report)
     ref_state = {id(p): s for p, s in ref_optimizer.state.items()}
-    ref_params = dict(reference.named_parameters())
     checked = 0
     for name, param in model.named_parameters():
-        torch.testing.assert_close(param, views[name], atol=1e-6, rtol=1e-5, msg=name)
+        # A key bias adds one constant to all of a query's scores, which softmax ignores: its gradient is zero
+        # in exact arithmetic, so an adaptive step on it is amplified rounding noise, not comparable.
+        if not (name.endswith("k_proj.bias") and make is not sgd_momentum):
+            torch.testing.assert_close(param, views[name], atol=1e-6, rtol=1e-5, msg=name)
         state = optimizer.state[param]
         for key, value in state.items():
             if torch.is_tensor(value) and value.ndim:
