@@ -127,7 +127,7 @@ def test_dtype_and_alignment_are_kept(tokens, batch_loss):
 @pytest.mark.parametrize("attention", ["query_heads", "kv_groups"])
 def test_lora_factors_are_sliced_and_merge_exactly(attention, tokens, batch_loss):
     peft = pytest.importorskip("peft")
-    base = tiny_model("qwen2")
+    base = tiny_model("qwen2").double()  # float64: a merge's own rounding stays far below the tolerance
     lora = peft.get_peft_model(
         base,
         peft.LoraConfig(
@@ -153,8 +153,8 @@ def test_lora_factors_are_sliced_and_merge_exactly(attention, tokens, batch_loss
             for channel in kinds.get("mlp", []):
                 block.mlp.down_proj.lora_A["default"].weight[:, channel] = 0
                 block.mlp.gate_proj.lora_B["default"].weight[channel] = 0
-    torch.testing.assert_close(logits(lora, tokens), logits(reference, tokens), atol=1e-5, rtol=0)
+    torch.testing.assert_close(logits(lora, tokens), logits(reference, tokens), atol=1e-10, rtol=0)
     q = lora.get_base_model().model.layers[0].self_attn.q_proj
     assert q.lora_B["default"].weight.shape[0] == q.base_layer.weight.shape[0] == q.out_features
     merged = lora.merge_and_unload()
-    torch.testing.assert_close(logits(merged, tokens), logits(reference, tokens), atol=1e-5, rtol=0)
+    torch.testing.assert_close(logits(merged, tokens), logits(reference, tokens), atol=1e-10, rtol=0)
