@@ -6,7 +6,9 @@ scheduler objects stay the same, so the scheduler keeps its position), and logs 
 ``bpf_prune`` and ``state.log_history``). Under GRPO (``args`` has ``steps_per_generation``) an event waits for
 the next generation boundary, so buffered rollouts and their old log-probs never straddle a pruning event.
 An ``rl`` callback also applies the schedule's ``post`` events when training ends. In unstructured mode the
-masks are re-applied after every optimizer step.
+masks are re-applied after every optimizer step. A run resumed from a checkpoint skips the events its model
+already holds, judged by the model's pruned ratio (a checkpoint written while an event waited for its
+generation boundary holds the unpruned model, so the event still applies at the next boundary).
 
 More than one process (``accelerate launch``): callbacks receive the unwrapped model but not the trainer,
 and the DDP wrapper the trainer built must follow every cut, so call :meth:`BPFCallback.attach` with the
@@ -26,7 +28,7 @@ from transformers import TrainerCallback
 
 from . import distributed
 from .importance import LossFn
-from .pruner import PruneConfig, Pruner, PruneReport
+from .pruner import RATIO_TOLERANCE, PruneConfig, Pruner, PruneReport
 from .schedules import PruneEvent, Schedule
 
 logger = logging.getLogger("bpf_prune")
@@ -100,12 +102,20 @@ class BPFCallback(TrainerCallback):
                 f"schedule {self.schedule.name!r}: {', '.join(map(str, late))} is after the last step "
                 f"({state.max_steps}) of this {self.stage} run"
             )
-        # A run resumed from a checkpoint saved after step N already holds the events up to N.
-        self.pending = [event for event in self.pending if event.step > state.global_step]
         ddp = isinstance(wrapped, DistributedDataParallel)
         self.pruner = Pruner(wrapped if ddp else model, self.loss_fn, config=self.config)
+        # A resumed run holds the events its checkpoint's model already has. The step cannot tell: a GRPO event
+        # waits for a generation boundary, so a checkpoint saved after its step may still be unpruned.
+        self.pending = [event for event in self.pending if not self._held(event)]
         if self.config.mode == "unstructured":
             self.pruner.apply_masks()
+
+    def _held(self, event: PruneEvent) -> bool:
+        """Whether the model is already pruned to ``event``'s ratio, within :data:`RATIO_TOLERANCE` (or half
+        the gap to the schedule's previous ratio, when events are closer than that)."""
+        events = self.schedule.events
+        previous = events[events.index(event) - 1].ratio if events.index(event) else 0.0
+        return self.pruner.ratio >= event.ratio - min(RATIO_TOLERANCE, (event.ratio - previous) / 2)
 
     def on_optimizer_step(self, args, state, control, **kwargs):
         if self.config.mode == "unstructured":

@@ -6,7 +6,7 @@ with the weights. Every state tensor shaped like the parameter before the cut (A
 ``exp_avg_sq``, ``max_exp_avg_sq``; SGD ``momentum_buffer``; RMSprop, Adagrad, ...) gets the same
 ``index_select``; scalars such as Adam's ``step`` are kept. This works unchanged for HF Trainer, TRL and plain
 loops (callbacks receive the optimizer but not the trainer). State of any other shape (e.g. Adafactor's
-factored moments) cannot be carried and raises an error naming it.
+factored moments) cannot be carried: :func:`check_carriable` refuses it, naming it, before anything is cut.
 """
 
 from __future__ import annotations
@@ -25,20 +25,24 @@ def unwrap_optimizer(optimizer: torch.optim.Optimizer) -> torch.optim.Optimizer:
     return optimizer
 
 
+def check_carriable(optimizer: torch.optim.Optimizer, params: Iterable[torch.nn.Parameter]) -> None:
+    """Raise a ``ValueError`` naming the first state tensor of ``params`` that is not shaped like its parameter."""
+    inner = unwrap_optimizer(optimizer)
+    for param in params:
+        for key, value in (inner.state.get(param) or {}).items():
+            if torch.is_tensor(value) and value.ndim and value.shape != param.shape:
+                raise ValueError(
+                    f"{type(inner).__name__} state '{key}' has shape {tuple(value.shape)}, not the parameter's "
+                    f"{tuple(param.shape)}: this optimizer's state cannot be carried through pruning (use "
+                    "Adam/AdamW, SGD or another optimizer with per-element state); nothing was pruned"
+                )
+
+
 def carry_state(optimizer: torch.optim.Optimizer, cuts: Iterable[Cut]) -> None:
-    """Slice the optimizer state of every cut parameter to its kept entries."""
+    """Slice the optimizer state of every cut parameter to its kept entries (checked by :func:`check_carriable`
+    before the cut)."""
     state = unwrap_optimizer(optimizer).state
     for cut in cuts:
-        entry = state.get(cut.param)
-        if not entry:
-            continue
-        for key, value in entry.items():
-            if not torch.is_tensor(value) or value.ndim == 0:
-                continue
-            if value.shape != cut.old_shape:
-                raise ValueError(
-                    f"{type(unwrap_optimizer(optimizer)).__name__} state '{key}' has shape {tuple(value.shape)}, "
-                    f"not the parameter's {tuple(cut.old_shape)}: this optimizer's state cannot be carried "
-                    "through pruning (use Adam/AdamW, SGD or another optimizer with per-element state)"
-                )
-            entry[key] = value.index_select(cut.axis, cut.index.to(value.device))
+        for key, value in (state.get(cut.param) or {}).items():
+            if torch.is_tensor(value) and value.ndim:
+                state[cut.param][key] = value.index_select(cut.axis, cut.index.to(value.device))

@@ -16,7 +16,8 @@ Allocation of the structured ratio:
 - ``global``: groups of all prunable layers are ranked together by score per parameter.
 
 ``mlp_align`` rounds every kept intermediate size to the nearest multiple (e.g. 256 for llama.cpp k-quants,
-64 or 32 for small models), so a deployment needs no padding.
+64 or 32 for small models), so a deployment needs no padding; the reached ratio can then miss the target on
+either side. A ``prune_to`` that ends more than :data:`RATIO_TOLERANCE` from its target warns.
 
 With more than one process (``torch.distributed`` initialised), ``prune_to`` is a collective: scores are
 averaged over the ranks, the ranks are checked to agree before and after the cut, and a DDP wrapper passed
@@ -37,11 +38,13 @@ from torch import nn
 from . import distributed
 from . import groups as G
 from .importance import IMPORTANCE, TAYLOR_VARIANTS, LossFn, family_scores, weight_scores
-from .optim import carry_state
+from .optim import carry_state, check_carriable
 from .surgery import slice_family, sync_config
 
 MODES = ("structured", "unstructured")
 ALLOCATIONS = ("uniform", "global")
+RATIO_TOLERANCE = 0.01
+"""A ``prune_to`` that ends farther than this from its target (as a fraction of the prunable parameters) warns."""
 
 
 @dataclass
@@ -263,9 +266,18 @@ class Pruner:
         if removed and self.wrapper is not None:
             distributed.rebuild_ddp(self.wrapper)
         after = self._remaining_parameters()
-        if after == before and ratio < self.ratio - 1e-6:
+        reached = self.ratio
+        if after == before and ratio < reached - 1e-6:
             warnings.warn(
-                f"prune_to({ratio}): the model is already pruned to {self.ratio:.4f}; nothing removed",
+                f"prune_to({ratio}): the model is already pruned to {reached:.4f}; nothing removed",
+                stacklevel=2,
+            )
+        elif abs(reached - ratio) > RATIO_TOLERANCE:
+            warnings.warn(
+                f"prune_to({ratio}) reached {reached:.4f} of the prunable parameters, "
+                f"{'short of' if reached < ratio else 'past'} the target by more than {RATIO_TOLERANCE}: "
+                "attention goes in whole KV groups, every pruned layer keeps at least one, and kept MLP sizes "
+                f"are multiples of mlp_align={self.config.mlp_align}",
                 stacklevel=2,
             )
         dense_all = after + dense_prunable - self.prunable_counts()[1]
@@ -321,6 +333,8 @@ class Pruner:
 
     def _remove_to(self, ratio: float, optimizer) -> dict[int, dict[str, list[int]]]:
         families = self._families()
+        if optimizer is not None:  # an event is all or nothing: refuse before any weight is cut
+            check_carriable(optimizer, [p for f in families for s in f.slots for p in s.module.parameters()])
         if self.config.allocation == "uniform":
             counts = self._uniform_counts(families, ratio)
             if counts == [f.count for f in families]:

@@ -8,7 +8,7 @@ import pytest
 import torch
 from prune_helpers import tiny_model, zero_removed
 
-from bpf_prune import Pruner
+from bpf_prune import Pruner, load_pruned
 from bpf_prune.groups import layer_families
 from bpf_prune.surgery import element_index
 
@@ -89,12 +89,19 @@ def test_pruned_layers_keep_training(batch_loss):
     assert not torch.equal(q, before[0]) and not torch.equal(down, before[1])
 
 
-def test_optimizer_with_factored_state_is_refused(batch_loss):
-    model = tiny_model("llama")
+def test_optimizer_with_factored_state_is_refused_before_anything_is_cut(tmp_path, tokens, batch_loss):
+    model = tiny_model("llama", layers=8)
     optimizer = torch.optim.Adafactor(model.parameters(), lr=1e-2)
     train_step(model, optimizer, batch_loss)
+    shapes, config = {n: p.shape for n, p in model.named_parameters()}, model.config.to_dict()
+    with torch.no_grad():
+        expected = model(tokens).logits
     with pytest.raises(ValueError, match=r"Adafactor state .* cannot be carried"):
-        Pruner(model, batch_loss, layers="all").prune_to(0.3, optimizer=optimizer)
+        Pruner(model, batch_loss).prune_to(0.3, optimizer=optimizer)
+    assert {n: p.shape for n, p in model.named_parameters()} == shapes and model.config.to_dict() == config
+    model.save_pretrained(tmp_path)
+    with torch.no_grad():
+        assert torch.equal(load_pruned(tmp_path)(tokens).logits, expected)
 
 
 def test_lora_factors_keep_training_after_pruning(batch_loss):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import warnings
 
 import pytest
 import torch
@@ -130,3 +131,16 @@ def test_unstructured_masks_grow_and_survive_training(allocation, batch_loss):
     assert torch.equal(q == 0, ~pruner.masks[model.model.layers[0].self_attn.q_proj])
     # exact zeros count as pruned for a new pruner (SFT masks carried into RL)
     assert Pruner(model, batch_loss, layers="all", mode="unstructured").ratio == pytest.approx(0.5, abs=1e-3)
+
+
+def test_a_ratio_that_cannot_be_reached_warns(batch_loss):
+    pruner = Pruner(tiny_model("llama"), batch_loss, layers="all")
+    with pytest.warns(UserWarning, match=r"prune_to\(0.99\) reached 0\.8\d+ .* short of the target"):
+        pruner.prune_to(0.99)  # every layer keeps one KV group and one MLP channel
+    pruner = Pruner(tiny_model("llama", intermediate_size=96), batch_loss, layers="all", mlp_align=32)
+    with pytest.warns(UserWarning, match=r"prune_to\(0.3\) reached 0\.375\d* .* past the target .* mlp_align=32"):
+        pruner.prune_to(0.3)  # the nearest multiple of 32 channels removes more than asked
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        report = Pruner(tiny_model("llama"), batch_loss, layers="all").prune_to(0.3)
+    assert abs(report.ratio - 0.3) <= 0.01

@@ -225,12 +225,68 @@ def test_generation_boundaries_follow_grpo_buffering():
     assert at_generation_boundary(SimpleNamespace(gradient_accumulation_steps=3), 5)  # not GRPO: any step
 
 
-def test_a_resumed_run_skips_the_events_its_checkpoint_holds(tmp_path, small_model, calibration_loss):
+def test_a_resumed_run_skips_the_events_its_model_holds(tmp_path, small_model, calibration_loss):
     from transformers import TrainerControl, TrainerState, TrainingArguments
 
-    bpf = BPFCallback(
-        schedules.custom([("rl", 2, 0.1), ("rl", 4, 0.2)]), stage="rl", loss_fn=calibration_loss
+    from bpf_prune import Pruner
+
+    schedule = schedules.custom([("rl", 2, 0.1), ("rl", 3, 0.15), ("rl", 4, 0.2)])
+    args, state = TrainingArguments(tmp_path, **COMMON), TrainerState(global_step=3, max_steps=6)
+    Pruner(small_model, calibration_loss).prune_to(0.1)  # the checkpoint holds step 2's event, not step 3's
+    bpf = BPFCallback(schedule, stage="rl", loss_fn=calibration_loss)
+    bpf.on_train_begin(args, state, TrainerControl(), model=small_model)
+    assert [event.step for event in bpf.pending] == [3, 4]  # step 3 is due: it applies at the next boundary
+
+
+def grpo_trainer(folder, tokenizer, model, callbacks, **overrides):
+    """A GRPO run whose rollouts are regenerated every 2 steps (so events wait for even steps)."""
+    from datasets import Dataset
+    from trl import GRPOConfig, GRPOTrainer
+
+    options = {**COMMON, "save_strategy": "steps", "save_steps": 1, **overrides}
+    args = GRPOConfig(
+        folder,
+        max_steps=6,
+        per_device_train_batch_size=4,
+        num_generations=2,
+        max_completion_length=6,
+        num_iterations=2,
+        activation_checkpointing=False,
+        **options,
     )
-    state = TrainerState(global_step=3, max_steps=6)
-    bpf.on_train_begin(TrainingArguments(tmp_path, **COMMON), state, TrainerControl(), model=small_model)
-    assert [event.step for event in bpf.pending] == [4]
+
+    def reward(completions, **kwargs):
+        return [len(set(text)) / 10 for text in completions]
+
+    return GRPOTrainer(
+        model,
+        reward_funcs=reward,
+        args=args,
+        train_dataset=Dataset.from_dict({"prompt": TEXTS[:8]}),
+        processing_class=tokenizer,
+        callbacks=callbacks,
+    )
+
+
+def test_a_grpo_run_resumed_while_an_event_waits_for_its_boundary_still_applies_it(tmp_path, tokenizer):
+    from bpf_prune import count_parameters, load_pruned
+
+    schedule = schedules.custom([("rl", 2, 0.2), ("rl", 5, 0.4)], rl_steps=6)
+
+    def callback():
+        return BPFCallback(schedule, stage="rl", importance="magnitude", layers="all")
+
+    def model():
+        return tiny_model("qwen2", layers=2, vocab=len(tokenizer), tie_word_embeddings=True).train()
+
+    whole = callback()
+    grpo_trainer(tmp_path / "whole", tokenizer, model(), [whole]).train()
+    assert [report.target for report in whole.reports] == [0.2, 0.4]
+    # The event due at step 5 waits for the generation boundary at step 6: checkpoint-5 holds the model at 0.2.
+    checkpoint = tmp_path / "whole" / "checkpoint-5"
+    resumed = callback()
+    trainer = grpo_trainer(tmp_path / "whole", tokenizer, load_pruned(checkpoint).train(), [resumed])
+    trainer.train(resume_from_checkpoint=str(checkpoint))
+    assert [report.target for report in resumed.reports] == [0.4]
+    assert count_parameters(trainer.model) == count_parameters(whole.pruner.model)
+    assert [e["step"] for e in trainer.state.log_history if "prune/ratio" in e] == [2, 6]
