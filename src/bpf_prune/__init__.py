@@ -11,7 +11,7 @@ Plain loops use :class:`Pruner` directly (``pruner.prune_to(0.2, optimizer=opt)`
 """
 
 from . import schedules
-from .calibration import calibration_batch, next_token_loss
+from .calibration import calibration_batch, next_token_loss, rollout_nll
 from .callbacks import BPFCallback
 from .groups import default_prunable_layers
 from .io import load_pruned
@@ -30,5 +30,6 @@ __all__ = [
     "default_prunable_layers",
     "load_pruned",
     "next_token_loss",
+    "rollout_nll",
     "schedules",
 ]

@@ -1,8 +1,9 @@
-"""A calibration batch and a next-token loss closure for Taylor scoring (SFT stage, post-training)."""
+"""Loss closures for Taylor scoring: a calibration batch with its next-token loss (SFT stage, post-training),
+and the reward-weighted likelihood of rollouts (RL stage)."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import torch
 from torch import nn
@@ -53,5 +54,67 @@ def next_token_loss(batch: dict) -> LossFn:
         losses = F.cross_entropy(logits.transpose(1, 2), targets, ignore_index=-100, reduction="none")
         counted = (targets != -100).sum(dim=1).clamp(min=1)
         return losses.sum(dim=1) / counted
+
+    return loss_fn
+
+
+ROLLOUT_KEYS = ("prompt_ids", "completion_ids", "weights")
+
+
+def rollout_nll(rollouts: Mapping | Callable[[], Mapping]) -> LossFn:
+    """A closure ``loss_fn(model)``: the reward-weighted NLL of the completion tokens of RL rollouts.
+
+    ``rollouts`` is a mapping read at every call (so it can be updated in place as training goes on), or a
+    function returning one, with ``prompt_ids`` and ``completion_ids`` (one sequence of token ids per rollout,
+    lists or 1-D tensors) and ``weights`` (one reward or advantage per rollout). Weights are shifted to be
+    positive and normalised, ``(w - min(w) + 1e-3) / sum``, so the best rollouts count most and a batch of
+    equal weights scores by the plain likelihood. A rollout's NLL is the mean over its completion tokens (an
+    empty completion counts nothing). Returns one loss per rollout; their mean is the weighted NLL.
+    """
+
+    def loss_fn(model: nn.Module) -> torch.Tensor:
+        batch = rollouts() if callable(rollouts) else rollouts
+        missing = [key for key in ROLLOUT_KEYS if key not in batch]
+        if missing:
+            raise ValueError(
+                f"rollouts lack {missing}: an RL pruning event needs {list(ROLLOUT_KEYS)} of at least one scored "
+                "generation (record them when rewards are computed)"
+            )
+        prompts = [torch.as_tensor(ids, dtype=torch.long).reshape(-1) for ids in batch["prompt_ids"]]
+        completions = [torch.as_tensor(ids, dtype=torch.long).reshape(-1) for ids in batch["completion_ids"]]
+        weights = torch.as_tensor(batch["weights"], dtype=torch.float32).reshape(-1)
+        count = len(prompts)
+        if not count or len(completions) != count or len(weights) != count:
+            raise ValueError(
+                f"rollouts: {count} prompt_ids, {len(completions)} completion_ids and {len(weights)} weights; "
+                "need one of each per rollout, at least one rollout"
+            )
+        if not torch.isfinite(weights).all():
+            raise ValueError(f"rollouts: weights must be finite, got {weights.tolist()}")
+        weights = weights - weights.min() + 1e-3
+        weights = weights / weights.sum()
+        # Left padding puts every completion at the end, so only the completion positions need logits.
+        width = max(len(p) + len(c) for p, c in zip(prompts, completions, strict=True))
+        keep = max(len(c) for c in completions) + 1
+        input_ids = torch.zeros(count, width, dtype=torch.long)
+        mask = torch.zeros(count, width, dtype=torch.long)
+        labels = torch.full((count, width), -100)
+        for row, (prompt, completion) in enumerate(zip(prompts, completions, strict=True)):
+            length = len(prompt) + len(completion)
+            input_ids[row, width - length :] = torch.cat([prompt, completion])
+            mask[row, width - length :] = 1
+            labels[row, width - len(completion) :] = completion
+        device = next(model.parameters()).device
+        mask = mask.to(device)
+        positions = (mask.cumsum(dim=1) - 1).clamp(min=0)
+        output = model(
+            input_ids=input_ids.to(device), attention_mask=mask, position_ids=positions, logits_to_keep=keep
+        )
+        targets = labels[:, width - keep + 1 :].to(device)
+        losses = F.cross_entropy(
+            output.logits[:, :-1].float().transpose(1, 2), targets, ignore_index=-100, reduction="none"
+        )
+        nll = losses.sum(dim=1) / (targets != -100).sum(dim=1).clamp(min=1)
+        return nll * weights.to(device) * count
 
     return loss_fn

@@ -18,6 +18,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from importlib import resources
@@ -123,26 +125,39 @@ def search_teacher(
 def teacher_params(
     track: str, budget: int = 40, progress: Progress = None
 ) -> dict[tuple[str, float | None], Teacher]:
-    """Teachers for every training command's (behaviour, target speed) on ``track``, cached on disk."""
+    """Teachers for every training command's (behaviour, target speed) on ``track``, cached on disk.
+
+    The cache holds one JSON file per teacher, written to a temporary file and renamed into place: a reader
+    never sees a half-written file, and runs searching at the same time keep each other's teachers (the
+    search is deterministic, so two runs that find the same one write the same file). An unreadable file
+    (e.g. from a crash of an older version) is searched again.
+    """
     keys = sorted({(c.behavior, c.target_speed) for c in behaviors.commands("train")}, key=str)
-    path = cache_dir() / "teacher" / f"{Path(track).stem}-{simulator_fingerprint()}-b{budget}.json"
-    cached = json.loads(path.read_text()) if path.is_file() else {}
+    folder = cache_dir() / "teacher" / f"{Path(track).stem}-{simulator_fingerprint()}-b{budget}"
     found = {}
     todo = keys if progress is None else progress(keys, len(keys), "teacher search")
     for behavior, target in todo:
-        key = f"{behavior}|{target}"
-        if key not in cached:
+        path = folder / f"{behavior}-{target}.json"
+        try:
+            entry = json.loads(path.read_text())
+        except (OSError, ValueError):
             teacher = search_teacher(behavior, target, track, budget)
-            cached[key] = {
-                "params": teacher.params,
-                "error": teacher.error,
-                "default_error": teacher.default_error,
-            }
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(cached, indent=1))
-        entry = cached[key]
+            entry = {"params": teacher.params, "error": teacher.error, "default_error": teacher.default_error}
+            _write_atomically(path, json.dumps(entry, indent=1))
         found[(behavior, target)] = Teacher(entry["params"], entry["error"], entry["default_error"])
     return found
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, scratch = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(descriptor, "w") as file:
+            file.write(text)
+        os.replace(scratch, path)
+    except BaseException:
+        Path(scratch).unlink(missing_ok=True)
+        raise
 
 
 def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
@@ -159,6 +174,13 @@ def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
     return f"{goal}, so I {changes}."
 
 
+def _check_training_split(env_kwargs: dict) -> None:
+    if env_kwargs.get("split") != "train":
+        raise ValueError(
+            "training data comes from training commands only: env_kwargs['split'] must be 'train'"
+        )
+
+
 def _rows(
     env_id: str, count: int, seed: int, env_kwargs: dict, progress: Progress
 ) -> list[tuple[int, dict, dict]]:
@@ -167,10 +189,7 @@ def _rows(
     The command is drawn here and passed as a reset option, so resetting with the same seed and options
     rebuilds the very same observation (a reset that samples its own command draws differently).
     """
-    if env_kwargs.get("split") != "train":
-        raise ValueError(
-            "training data comes from training commands only: env_kwargs['split'] must be 'train'"
-        )
+    _check_training_split(env_kwargs)
     env = gymnasium.make(env_id, **env_kwargs)
     rng = np.random.default_rng(seed)
     behaviors_ = env.unwrapped.config.behaviors
@@ -197,6 +216,7 @@ def sft_examples(
 
     ``env_kwargs`` configure the env that makes the prompts (``split`` must be ``"train"``).
     """
+    _check_training_split(env_kwargs)  # before the teacher search, which can take minutes
     examples = []
     if module == "mpc":
         teachers = teacher_params(env_kwargs["track"], teacher_budget, progress)

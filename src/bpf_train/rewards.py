@@ -8,9 +8,9 @@ the completion's text. All completions of one prompt go to one worker, so the de
 they are compared with is simulated once.
 
 :meth:`EnvRewards.rollout_loss` turns the last scored batch into the loss that RL-stage pruning events
-score importance with: the reward-weighted negative log-likelihood of those completions. The batch is
-kept with every checkpoint (:meth:`EnvRewards.save_last`), so a run resumed right before an event, or
-right before the post-training prune, scores with the rollouts it would have had.
+score importance with: :func:`bpf_prune.rollout_nll`, the reward-weighted negative log-likelihood of those
+completions. The batch is kept with every checkpoint (:meth:`EnvRewards.save_last`), so a run resumed right
+before an event, or right before the post-training prune, scores with the rollouts it would have had.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from pathlib import Path
 import gymnasium
 import torch
 
+from bpf_prune import rollout_nll
 from bpf_train.data import env_options
 
 ENV_IDS = {"mpc": "RaceLLM-v0", "decision": "RaceLLMDecision-v0"}
@@ -138,38 +139,29 @@ class EnvRewards:
             self.last = json.loads((folder / ROLLOUTS).read_text())
 
     def rollout_loss(self, tokenizer) -> Callable[[torch.nn.Module], torch.Tensor]:
-        """Importance loss of RL-stage pruning events: reward-weighted NLL of the last batch's completions.
+        """Importance loss of RL-stage pruning events: :func:`bpf_prune.rollout_nll` of the last batch's
+        completions, weighted by their rewards."""
 
-        Weights are the rewards shifted to be positive and normalised (so a batch whose rewards are all
-        equal still scores by the plain likelihood of its rollouts); the NLL is per completion token.
-        """
-
-        def loss_fn(model: torch.nn.Module) -> torch.Tensor:
+        def rollouts() -> dict:
             if self.last is None:
                 raise RuntimeError(
                     "no batch has been scored yet: RL pruning events need one generation first (a run "
                     f"resumed from a checkpoint without {ROLLOUTS} has none until it generates)"
                 )
-            rewards = torch.tensor([r["reward"] for r in self.last["results"]], dtype=torch.float32)
-            weights = rewards - rewards.min() + 1e-3
-            weights = weights / weights.sum()
-            total = 0.0
-            device = next(model.parameters()).device
-            for prompt, text, weight in zip(
-                self.last["prompts"], self.last["completions"], weights, strict=True
-            ):
-                context = tokenizer.apply_chat_template(prompt, tokenize=False, add_generation_prompt=True)
-                prompt_ids = tokenizer(context, add_special_tokens=False)["input_ids"]
-                answer_ids = tokenizer(text, add_special_tokens=False)["input_ids"] or [
-                    tokenizer.eos_token_id
-                ]
-                ids = torch.tensor([prompt_ids + answer_ids], device=device)
-                logits = model(input_ids=ids).logits[0, len(prompt_ids) - 1 : -1]
-                nll = torch.nn.functional.cross_entropy(logits.float(), ids[0, len(prompt_ids) :])
-                total = total + weight.to(device) * nll
-            return total
+            prompts = [
+                tokenizer.apply_chat_template(prompt, tokenize=False, add_generation_prompt=True)
+                for prompt in self.last["prompts"]
+            ]
+            return {
+                "prompt_ids": [tokenizer(text, add_special_tokens=False)["input_ids"] for text in prompts],
+                "completion_ids": [
+                    tokenizer(text, add_special_tokens=False)["input_ids"] or [tokenizer.eos_token_id]
+                    for text in self.last["completions"]
+                ],
+                "weights": [result["reward"] for result in self.last["results"]],
+            }
 
-        return loss_fn
+        return rollout_nll(rollouts)
 
     def close(self) -> None:
         self.pool.shutdown(cancel_futures=True)

@@ -21,6 +21,8 @@ import numpy as np
 
 REVERSE_TARGET = -1.0
 """Target speed of the reverse behaviour, m/s."""
+SPEED_RANGE = (0.1, 10.0)
+"""Target speeds a ``refvel`` command may ask for, m/s (every entry point checks with :func:`check_target_speed`)."""
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,15 @@ def check_behavior(name: str) -> Behavior:
     if name not in BEHAVIORS:
         raise ValueError(f"unknown behaviour {name!r}; choose one of {', '.join(BEHAVIORS)}")
     return BEHAVIORS[name]
+
+
+def check_target_speed(speed: object) -> float:
+    """``speed`` as a float if it is a number in :data:`SPEED_RANGE`, else a ``ValueError`` saying so."""
+    low, high = SPEED_RANGE
+    number = isinstance(speed, int | float | np.integer | np.floating) and not isinstance(speed, bool)
+    if not number or not low <= speed <= high:  # NaN fails too
+        raise ValueError(f"target_speed must be a number in [{low:g}, {high:g}] m/s, got {speed!r}")
+    return float(speed)
 
 
 def residuals(
@@ -297,7 +308,7 @@ def check_split(split: str) -> str:
 def _command(phrasing: str, behavior: str, target_speed: float | None) -> Command:
     if target_speed is None:
         return Command(phrasing, behavior)
-    speed = float(target_speed)
+    speed = check_target_speed(target_speed)
     return Command(phrasing.format(speed=f"{speed:g}"), behavior, speed)
 
 
@@ -313,9 +324,10 @@ def reference_params(behavior: str, target_speed: float | None = None) -> dict[s
     if name == "centerline":
         return {"track_safety_margin": 0.7}
     if name == "refvel":
-        if target_speed is None or not np.isfinite(target_speed):
-            raise ValueError("reference_params('refvel') needs a finite target_speed in m/s")
-        return {"v_min": min(float(target_speed), 4.0), "v_max": float(target_speed)}
+        if target_speed is None:
+            raise ValueError("reference_params('refvel') needs a target_speed in m/s")
+        speed = check_target_speed(target_speed)
+        return {"v_min": min(speed, 4.0), "v_max": speed}
     if name == "reverse":
         return {"v_min": REVERSE_TARGET, "v_max": REVERSE_TARGET}
     return {"v_max": 2.0, "a_max": 1.0, "a_min": -6.0, "alat_max": 3.0, "qac": 1.0, "qddelta": 1.0}

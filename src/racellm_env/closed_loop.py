@@ -9,6 +9,7 @@ the plant over four RK4 substeps of 12.5 ms with the commands that the delay mak
 from __future__ import annotations
 
 import functools
+import os
 
 import casadi as ca
 import numpy as np
@@ -18,7 +19,7 @@ from racellm_env.car import Car
 from racellm_env.compiled import compiled
 from racellm_env.mpc import SOLVERS
 from racellm_env.mpc import formulation as F
-from racellm_env.tracks import Track, load_track
+from racellm_env.tracks import Track, load_track, track_source
 
 SUBSTEPS = 4
 """Plant RK4 substeps per control period."""
@@ -111,7 +112,11 @@ class ClosedLoop:
         return np.concatenate([plant_state, queue, plan])
 
 
+def closed_loop(track: str | os.PathLike, solver: str = "rti") -> ClosedLoop:
+    """The cached :class:`ClosedLoop` of a track (name or CSV path; a CSV per contents) and solver."""
+    return _closed_loop(track_source(track), solver)
+
+
 @functools.cache
-def closed_loop(track: str, solver: str = "rti") -> ClosedLoop:
-    """The cached :class:`ClosedLoop` of a track (name or CSV path) and solver."""
-    return ClosedLoop(load_track(track), solver)
+def _closed_loop(source: tuple[str, str], solver: str) -> ClosedLoop:
+    return ClosedLoop(load_track(source[0]), solver)

@@ -15,6 +15,7 @@ racing line) or its state stops being finite; the behaviour's penalty then fills
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
@@ -25,7 +26,7 @@ from racellm_env import params as P
 from racellm_env.car import Car
 from racellm_env.closed_loop import LOG, closed_loop
 from racellm_env.mpc.formulation import DT
-from racellm_env.tracks import load_track
+from racellm_env.tracks import load_track, track_source
 
 CHUNK = 20
 """Control periods per rollout call (1 s); termination is checked after each."""
@@ -40,7 +41,7 @@ class Task:
     Args:
         behavior: one of :data:`racellm_env.behaviors.BEHAVIORS`.
         target_speed: the commanded speed in m/s; required for ``refvel``, fixed to -1.0 for ``reverse``.
-        track: a built-in track name or a TUMFTM CSV path.
+        track: a built-in track name or a TUMFTM CSV path (a ``str`` or ``pathlib.Path``).
         duration: seconds driven with the tested parameters; ``None`` means one lap time of the racing
             line at its speed profile (about 17 s on ``grand_tour``).
         warmup: seconds driven with the warm-up parameters before the switch.
@@ -54,9 +55,13 @@ class Task:
 
     def __post_init__(self):
         behaviors.check_behavior(self.behavior)
+        if not isinstance(self.track, str | os.PathLike):
+            raise ValueError(f"Task.track must be a track name or a CSV path, got {self.track!r}")
+        object.__setattr__(self, "track", os.fspath(self.track))
         if self.behavior == "refvel":
-            if self.target_speed is None or not np.isfinite(self.target_speed):
-                raise ValueError("a refvel task needs a finite target_speed in m/s")
+            if self.target_speed is None:
+                raise ValueError("a refvel task needs a target_speed in m/s")
+            object.__setattr__(self, "target_speed", behaviors.check_target_speed(self.target_speed))
         elif self.behavior == "reverse":
             object.__setattr__(self, "target_speed", behaviors.REVERSE_TARGET)
         elif self.target_speed is not None:
@@ -278,9 +283,13 @@ def simulate(
     return trajectory
 
 
-@functools.lru_cache(maxsize=8192)
 def default_error(task: Task, seed: int, solver: str = "rti") -> float:
-    """The error of the default parameters on ``task`` from ``seed`` (cached)."""
+    """The error of the default parameters on ``task`` from ``seed`` (cached per track contents)."""
+    return _default_error(task, track_source(task.track), seed, solver)
+
+
+@functools.lru_cache(maxsize=8192)
+def _default_error(task: Task, source: tuple[str, str], seed: int, solver: str) -> float:
     return simulate(P.DEFAULTS, task, seed, solver=solver, with_default=False).error
 
 

@@ -290,3 +290,29 @@ def test_a_grpo_run_resumed_while_an_event_waits_for_its_boundary_still_applies_
     assert [report.target for report in resumed.reports] == [0.4]
     assert count_parameters(trainer.model) == count_parameters(whole.pruner.model)
     assert [e["step"] for e in trainer.state.log_history if "prune/ratio" in e] == [2, 6]
+
+
+def test_the_readme_example_runs_as_written(tmp_path, monkeypatch, tokenizer):
+    from pathlib import Path
+
+    from datasets import Dataset
+
+    readme = (Path(__file__).parents[2] / "README.md").read_text()
+    section = readme[readme.index("## bpf_prune") :]
+    code = section[section.index("```python\n") + 10 : section.index("\n```\n")]
+    budget = "sft_steps, rl_steps = 200, 900"
+    assert budget in code
+    namespace = {
+        "model": tiny_model(
+            "qwen2", layers=2, vocab=len(tokenizer), tie_word_embeddings=True, max_position_embeddings=1024
+        ).train(),
+        "tokenizer": tokenizer,
+        "sft_data": Dataset.from_dict({"text": TEXTS * 5}),
+        "prompts": Dataset.from_dict({"prompt": TEXTS[:8]}),
+        "options": {**COMMON, "activation_checkpointing": False},
+    }
+    monkeypatch.chdir(tmp_path)
+    exec(code.replace(budget, "sft_steps, rl_steps = 4, 9"), namespace)  # the paper's budget, scaled down
+    assert [report.target for report in namespace["sft_cb"].reports] == [pytest.approx(0.15)]
+    assert [report.target for report in namespace["rl_cb"].reports] == pytest.approx([0.2, 0.25, 0.3])
+    assert namespace["rl_cb"].reports[-1].ratio == pytest.approx(0.3, abs=0.01)

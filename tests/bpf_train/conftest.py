@@ -34,6 +34,14 @@ def _corpus() -> list[str]:
     return texts
 
 
+@pytest.fixture(scope="module", autouse=True)
+def empty_teacher_cache(tmp_path_factory):
+    """Every test module starts with an empty teacher cache: no test may depend on a warm one."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("BPF_CACHE_DIR", str(tmp_path_factory.mktemp("bpf-cache")))
+        yield
+
+
 @pytest.fixture(scope="session")
 def tiny_model_dir(tmp_path_factory, embedded_model_dir):
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers

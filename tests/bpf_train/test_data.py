@@ -26,8 +26,40 @@ def test_evaluation_phrasings_never_reach_training_data(mpc_examples):
     for text in texts:
         command = text.split("## Human command\n")[1].split("\n")[0]
         assert normalize_command(command) not in evaluation
+
+
+def test_the_evaluation_split_is_refused_before_any_teacher_search(monkeypatch):
+    def search(*args, **kwargs):
+        raise AssertionError("the teacher search ran before the split was checked")
+
+    monkeypatch.setattr(data, "search_teacher", search)
+    for module in ("mpc", "decision"):
+        with pytest.raises(ValueError, match="training commands only"):
+            data.sft_examples(module, 2, {**ENV, "split": "eval"})
     with pytest.raises(ValueError, match="training commands only"):
-        data.sft_examples("mpc", 2, {**ENV, "split": "eval"})
+        data.rl_prompts("mpc", 2, {**ENV, "split": "eval"})
+
+
+def test_teacher_cache_keeps_a_concurrent_runs_teachers_and_skips_a_cut_off_file(monkeypatch):
+    keys = sorted({(c.behavior, c.target_speed) for c in behaviors.commands("train")}, key=str)
+    searched = []
+    search = data.search_teacher
+    monkeypatch.setattr(data, "search_teacher", lambda *a, **k: searched.append(a[:2]) or search(*a, **k))
+
+    def first_teacher_only(items, total, description):
+        # Another run searches (and caches) the last teacher after this one has started; then this run
+        # searches the first teacher and is interrupted.
+        data.teacher_params("training_ring", 0, progress=lambda items, total, description: list(items)[-1:])
+        yield next(iter(items))
+
+    data.teacher_params("training_ring", 0, progress=first_teacher_only)
+    assert searched == [keys[-1], keys[0]]
+    assert len(data.teacher_params("training_ring", 0)) == len(keys)
+    assert searched[2:] == keys[1:-1]  # both runs' teachers came from the cache
+    (folder,) = (data.cache_dir() / "teacher").iterdir()
+    (folder / f"{keys[0][0]}-{keys[0][1]}.json").write_text('{"params": {"v_m')  # cut off mid-write
+    data.teacher_params("training_ring", 0)
+    assert searched[len(keys) :] == [keys[0]] and not list(folder.glob(".*"))  # no temporary file left
 
 
 def test_teacher_answers_parse_back_to_the_teacher_parameters(mpc_examples):

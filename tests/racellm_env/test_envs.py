@@ -102,7 +102,9 @@ def test_seeding_is_exact_and_seeds_differ():
     a = env.reset(seed=11)
     b = env.reset(seed=11)
     c = env.reset(seed=12)
-    assert a[0]["prompt"] == b[0]["prompt"] and np.array_equal(a[0]["history"], b[0]["history"]) and a[1] == b[1]
+    assert (
+        a[0]["prompt"] == b[0]["prompt"] and np.array_equal(a[0]["history"], b[0]["history"]) and a[1] == b[1]
+    )
     assert a[0]["prompt"] != c[0]["prompt"]
     answer = format_answer({"qn": 5.0}, "r")
     env.reset(seed=11)
@@ -119,7 +121,10 @@ def test_options_choose_command_track_and_start_parameters():
     assert (info["command"], info["target_speed"]) == ("Set the driving speed to 3.5 m/s", 3.5)
     _, info = env.reset(seed=0, options={"target_speed": 2.5})
     assert info["behavior"] == "refvel" and info["target_speed"] == 2.5 and "2.5" in info["command"]
-    obs, info = env.reset(seed=0, options={"command": "Go!", "behavior": "smooth", "track": "grand_tour", "params": {"v_max": 3.0}})
+    obs, info = env.reset(
+        seed=0,
+        options={"command": "Go!", "behavior": "smooth", "track": "grand_tour", "params": {"v_max": 3.0}},
+    )
     assert info["track"] == "grand_tour" and info["params"]["v_max"] == 3.0
     assert "## Human command\nGo!" in obs["prompt"] and "'v_max': 3.0" in obs["prompt"]
     assert np.abs(obs["history"][-1, 6]) < 5.0
@@ -133,6 +138,8 @@ def test_options_choose_command_track_and_start_parameters():
         ({"command": "Drive at 2", "behavior": "refvel"}, "target_speed'\\] is required for refvel"),
         ({"behavior": "fly"}, "unknown behaviour 'fly'"),
         ({"target_speed": 50}, r"target_speed must be a number in \[0.1, 10\] m/s, got 50"),
+        ({"command": behaviors.Command("Drive at 99", "refvel", 99.0)}, r"in \[0.1, 10\] m/s, got 99.0"),
+        ({"target_speed": 1e9, "behavior": "refvel"}, r"in \[0.1, 10\] m/s, got 1000000000.0"),
         ({"command": "Fahr schön", "behavior": "smooth"}, "outside the prompt charset"),
         ({"track": "monza"}, "unknown track 'monza'"),
         ({"params": {"qv": 1000}}, r"'qv' = 1000.0 is outside its range \[0.0, 100.0\]"),

@@ -1,6 +1,7 @@
 """Closed-loop runs: laps, behaviours, determinism, bad input, solver failures."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,6 +84,14 @@ def test_invalid_tasks_and_seeds():
         Task("refvel")
     with pytest.raises(ValueError, match="takes no target_speed"):
         Task("smooth", target_speed=2.0)
+    for speed in (-3, 0.0, 1e9, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=r"target_speed must be a number in \[0.1, 10\] m/s"):
+            Task("refvel", target_speed=speed)
+    with pytest.raises(ValueError, match=r"target_speed must be a number in \[0.1, 10\] m/s, got '3'"):
+        Task("refvel", target_speed="3")
+    with pytest.raises(ValueError, match=r"Task\.track must be a track name or a CSV path, got 7"):
+        Task(track=7)
+    assert Task(track=Path("my.csv")) == Task(track="my.csv")
     with pytest.raises(ValueError, match="duration"):
         Task("smooth", duration=-1.0)
     assert Task("reverse").target_speed == -1.0

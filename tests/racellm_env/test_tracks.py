@@ -110,3 +110,25 @@ def test_non_numeric_and_missing_files(tmp_path):
         read_csv(tmp_path / "missing.csv")
     with pytest.raises(TrackError, match="unknown track"):
         load_track("monza")
+
+
+def test_a_csv_that_is_not_utf8_fails_naming_the_file_and_line(tmp_path):
+    path = write(tmp_path, circle())
+    path.write_bytes(path.read_bytes() + b"1.0,\xff\xfe,0.5,0.5\n")
+    with pytest.raises(TrackError, match=r"track\.csv:42: not UTF-8 text \(byte 0xff at offset \d+\)"):
+        load_track(path)
+
+
+def test_tracks_load_from_paths_and_an_edited_csv_is_read_again(tmp_path, monkeypatch):
+    from racellm_env.closed_loop import closed_loop
+
+    path = write(tmp_path, circle(radius=6.0))
+    assert load_track(path) is load_track(str(path))  # a pathlib.Path or a str, one cached track
+    assert load_track(path).length == pytest.approx(2 * np.pi * 6.0, rel=1e-3)
+    monkeypatch.setenv("RACELLM_COMPILE", "0")  # no C compiler run for these throwaway tracks
+    first = closed_loop(path)
+    write(tmp_path, circle(radius=7.0))  # edited in place, same process
+    assert load_track(path).length == pytest.approx(2 * np.pi * 7.0, rel=1e-3)
+    assert closed_loop(path) is not first and closed_loop(path).track is load_track(path)
+    with pytest.raises(TrackError, match=r"a track is a built-in name or a \.csv path, got 3"):
+        load_track(3)

@@ -142,9 +142,7 @@ def choose_command(
     together with ``behavior`` and, for ``refvel``, ``target_speed``), else one sampled from the split."""
     command, behavior, speed = options.get("command"), options.get("behavior"), options.get("target_speed")
     if speed is not None:
-        if isinstance(speed, bool) or not isinstance(speed, int | float) or not 0.1 <= speed <= 10.0:
-            raise ValueError(f"target_speed must be a number in [0.1, 10] m/s, got {speed!r}")
-        speed = float(speed)
+        speed = behaviors.check_target_speed(speed)
     if isinstance(command, behaviors.Command):
         if behavior is not None or speed is not None:
             raise ValueError("give either a Command or behavior/target_speed, not both")
@@ -169,6 +167,8 @@ def choose_command(
 
 def check_command(command: behaviors.Command) -> behaviors.Command:
     behaviors.check_behavior(command.behavior)
+    if command.behavior == "refvel":
+        behaviors.check_target_speed(command.target_speed)
     text = command.text
     if not text.strip() or len(text) > MAX_COMMAND_CHARS:
         raise ValueError(f"a command must be 1 to {MAX_COMMAND_CHARS} characters, got {len(text)}")

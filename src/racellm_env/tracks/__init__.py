@@ -2,7 +2,15 @@
 
 from racellm_env.tracks.path import ClosedPath
 from racellm_env.tracks.raceline import SpeedLimits
-from racellm_env.tracks.track import BUILTIN_TRACKS, RacingLine, Track, TrackError, load_track, read_csv
+from racellm_env.tracks.track import (
+    BUILTIN_TRACKS,
+    RacingLine,
+    Track,
+    TrackError,
+    load_track,
+    read_csv,
+    track_source,
+)
 
 __all__ = [
     "BUILTIN_TRACKS",
@@ -13,4 +21,5 @@ __all__ = [
     "TrackError",
     "load_track",
     "read_csv",
+    "track_source",
 ]

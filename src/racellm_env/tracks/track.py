@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-import functools
+import hashlib
+import os
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -173,7 +174,7 @@ def _self_intersection(points: np.ndarray) -> np.ndarray | None:
     return None
 
 
-def read_csv(path: str | Path, limits: SpeedLimits | None = None) -> Track:
+def read_csv(path: str | os.PathLike, limits: SpeedLimits | None = None) -> Track:
     """Load a track in the TUMFTM racetrack-database CSV format.
 
     Columns ``x_m, y_m, w_tr_right_m, w_tr_left_m``, one closed-loop centreline point per row, the first
@@ -183,8 +184,20 @@ def read_csv(path: str | Path, limits: SpeedLimits | None = None) -> Track:
     path = Path(path)
     if not path.is_file():
         raise TrackError(f"track file {path} does not exist")
+    return _parse_csv(path, path.read_bytes(), limits)
+
+
+def _parse_csv(path: Path, content: bytes, limits: SpeedLimits | None = None) -> Track:
+    try:
+        decoded = content.decode("utf-8")
+    except UnicodeDecodeError as error:
+        line = content[: error.start].count(b"\n") + 1
+        raise TrackError(
+            f"{path}:{line}: not UTF-8 text (byte 0x{content[error.start]:02x} at offset {error.start}); "
+            "a track file is a CSV of numbers"
+        ) from None
     rows = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(decoded.splitlines(), start=1):
         text = line.strip()
         if not text or text.startswith("#"):
             continue
@@ -207,15 +220,37 @@ def read_csv(path: str | Path, limits: SpeedLimits | None = None) -> Track:
     return Track.from_points(path.stem, data[:, 0], data[:, 1], data[:, 2], data[:, 3], limits)
 
 
-@functools.cache
-def load_track(name: str) -> Track:
-    """A built-in track by name (see :data:`BUILTIN_TRACKS`), or a TUMFTM CSV file by path; cached."""
-    if name in BUILTIN_TRACKS:
-        with resources.as_file(resources.files("racellm_env.tracks") / "data" / f"{name}.csv") as csv:
-            track = read_csv(csv)
-        return Track(name, track.centreline, track.w_left, track.w_right, track.racing_line)
-    if name.endswith(".csv"):
-        return read_csv(name)
-    raise TrackError(
-        f"unknown track {name!r}: built-in tracks are {', '.join(BUILTIN_TRACKS)}, or give a .csv path"
-    )
+_TRACKS: dict[tuple[str, str], Track] = {}
+
+
+def track_source(name: str | os.PathLike) -> tuple[str, str]:
+    """What a track name stands for: ``(name, "")`` for a built-in track, ``(resolved path, SHA-256 of the
+    file)`` for a CSV, so that caches keyed on it reload an edited file."""
+    if isinstance(name, str) and name in BUILTIN_TRACKS:
+        return name, ""
+    if not isinstance(name, str | os.PathLike):
+        raise TrackError(f"a track is a built-in name or a .csv path, got {name!r}")
+    path = Path(name)
+    if path.suffix != ".csv":
+        raise TrackError(
+            f"unknown track {os.fspath(name)!r}: built-in tracks are {', '.join(BUILTIN_TRACKS)}, or give a "
+            ".csv path"
+        )
+    if not path.is_file():
+        raise TrackError(f"track file {path} does not exist")
+    return str(path.resolve()), hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def load_track(name: str | os.PathLike) -> Track:
+    """A built-in track by name (see :data:`BUILTIN_TRACKS`), or a TUMFTM CSV file by path (``str`` or
+    ``pathlib.Path``); cached, a CSV per contents (an edited file is read again)."""
+    source = track_source(name)
+    if source not in _TRACKS:
+        if source[1]:
+            track = read_csv(source[0])
+        else:
+            with resources.as_file(resources.files("racellm_env.tracks") / "data" / f"{name}.csv") as csv:
+                parsed = read_csv(csv)
+            track = Track(name, parsed.centreline, parsed.w_left, parsed.w_right, parsed.racing_line)
+        _TRACKS[source] = track
+    return _TRACKS[source]
