@@ -14,7 +14,7 @@ from . import schedules
 from .calibration import calibration_batch, next_token_loss, rollout_nll
 from .callbacks import BPFCallback
 from .groups import default_prunable_layers
-from .io import load_pruned
+from .io import load_pruned, save_uniform
 from .pruner import PruneConfig, Pruner, PruneReport, count_parameters
 from .schedules import PruneEvent, Schedule
 
@@ -31,5 +31,6 @@ __all__ = [
     "load_pruned",
     "next_token_loss",
     "rollout_nll",
+    "save_uniform",
     "schedules",
 ]

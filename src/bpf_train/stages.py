@@ -10,20 +10,25 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import shutil
+import tempfile
 import time
 import warnings
 from pathlib import Path
 
 import torch
+from accelerate import PartialState
 from datasets import Dataset
 from transformers import TrainerCallback
 
-from bpf_prune import BPFCallback, Schedule, load_pruned
+from bpf_prune import BPFCallback, Schedule, load_pruned, save_uniform
 from bpf_train.config import RunConfig
 from bpf_train.rewards import EnvRewards
 
 FINAL = "final"
 """Sub-folder holding a finished stage's model and tokenizer."""
+REFERENCE = "reference"
+"""Sub-folder of an RL stage holding its starting model, GRPO's KL reference (``beta > 0``)."""
 
 
 class StepTimes(TrainerCallback):
@@ -201,10 +206,13 @@ def run_rl(
     from trl import GRPOConfig, GRPOTrainer
 
     resume = last_checkpoint(folder)
+    reference = _kl_reference(model, config, folder)
     rewards = EnvRewards(config.module, config.reward_workers, **config.env_kwargs("train"))
     if resume is not None:
         model = load_model(resume, config)
         rewards.load_last(resume)
+    if reference is not None:
+        model.config.name_or_path = str(reference)  # where TRL loads its reference model from
     times = StepTimes()
     model.generate = times.timed(model.generate, "generation")
     rewards.score = times.timed(rewards.score, "rewards")
@@ -239,6 +247,27 @@ def run_rl(
     finally:
         rewards.close()
         vars(model).pop("generate", None)  # the timing wrapper
+
+
+def _kl_reference(model, config: RunConfig, folder: Path) -> Path | None:
+    """The stage's starting model as a folder stock ``from_pretrained`` reads (see :func:`bpf_prune.save_uniform`):
+    TRL's GRPO loads its KL reference model (``beta > 0``, no LoRA) from ``model.config.name_or_path``.
+
+    Written once, by the main process, before any training, so a resumed stage keeps the same reference.
+    """
+    if config.beta == 0 or config.lora:
+        return None
+    reference = folder / REFERENCE
+    state = PartialState()
+    with state.main_process_first():
+        if state.is_main_process and not (reference / "config.json").is_file():
+            staging = Path(tempfile.mkdtemp(prefix=".reference-", dir=folder))
+            try:
+                save_uniform(model, staging)
+                staging.rename(reference)
+            finally:
+                shutil.rmtree(staging, ignore_errors=True)
+    return reference
 
 
 def _lora(config: RunConfig):

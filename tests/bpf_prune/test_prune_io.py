@@ -9,7 +9,7 @@ import torch
 from prune_helpers import tiny_model
 from transformers import AutoModelForCausalLM
 
-from bpf_prune import Pruner, load_pruned
+from bpf_prune import Pruner, load_pruned, save_uniform
 
 
 def logits(model, tokens):
@@ -69,3 +69,16 @@ def test_load_pruned_keeps_or_converts_the_dtype(tmp_path, tokens, batch_loss):
     converted = load_pruned(tmp_path, dtype=torch.float32)
     assert {p.dtype for p in converted.parameters()} == {torch.float32}
     assert torch.isfinite(logits(converted, tokens)).all()
+
+
+@pytest.mark.parametrize("family", ["llama", "qwen2", "qwen3"])
+def test_save_uniform_writes_a_stock_model_with_the_same_logits(tmp_path, tokens, batch_loss, family):
+    model = tiny_model(family, layers=8)
+    Pruner(model, batch_loss, allocation="global").prune_to(0.4)
+    assert model.config.bpf_layer_sizes  # per-layer sizes: stock from_pretrained cannot read them
+    save_uniform(model, tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert not {"bpf_layer_sizes", "bpf_dense"} & set(config)
+    assert (config["num_key_value_heads"], config["intermediate_size"]) == (2, 64)  # the dense layers' sizes
+    reloaded = AutoModelForCausalLM.from_pretrained(tmp_path)
+    torch.testing.assert_close(logits(reloaded, tokens), logits(model, tokens), atol=1e-5, rtol=1e-5)

@@ -238,7 +238,7 @@ def test_a_resumed_run_skips_the_events_its_model_holds(tmp_path, small_model, c
     assert [event.step for event in bpf.pending] == [3, 4]  # step 3 is due: it applies at the next boundary
 
 
-def grpo_trainer(folder, tokenizer, model, callbacks, **overrides):
+def grpo_trainer(folder, tokenizer, model, callbacks, max_steps=6, **overrides):
     """A GRPO run whose rollouts are regenerated every 2 steps (so events wait for even steps)."""
     from datasets import Dataset
     from trl import GRPOConfig, GRPOTrainer
@@ -246,7 +246,7 @@ def grpo_trainer(folder, tokenizer, model, callbacks, **overrides):
     options = {**COMMON, "save_strategy": "steps", "save_steps": 1, **overrides}
     args = GRPOConfig(
         folder,
-        max_steps=6,
+        max_steps=max_steps,
         per_device_train_batch_size=4,
         num_generations=2,
         max_completion_length=6,
@@ -316,3 +316,22 @@ def test_the_readme_example_runs_as_written(tmp_path, monkeypatch, tokenizer):
     assert [report.target for report in namespace["sft_cb"].reports] == [pytest.approx(0.15)]
     assert [report.target for report in namespace["rl_cb"].reports] == pytest.approx([0.2, 0.25, 0.3])
     assert namespace["rl_cb"].reports[-1].ratio == pytest.approx(0.3, abs=0.01)
+
+
+def test_grpo_with_a_kl_term_trains_a_per_layer_model_against_its_uniform_copy(tmp_path, tokenizer):
+    from bpf_prune import Pruner, load_pruned, save_uniform
+
+    model = tiny_model("qwen2", layers=2, vocab=len(tokenizer), tie_word_embeddings=True)
+    Pruner(model, importance="magnitude", layers=[1]).prune_to(0.3)
+    model.save_pretrained(tmp_path / "pruned")
+    model = load_pruned(tmp_path / "pruned").train()
+    with pytest.raises(RuntimeError, match="ignore_mismatched_sizes"):  # TRL loads the reference stock
+        grpo_trainer(tmp_path / "run", tokenizer, model, [], beta=0.1)
+    model.config.name_or_path = str(save_uniform(model, tmp_path / "reference"))  # README's recipe
+    trainer = grpo_trainer(tmp_path / "run", tokenizer, model, [], max_steps=2, beta=0.1, save_strategy="no")
+    tokens = torch.tensor([[5, 9, 3, 7]])
+    with torch.no_grad():
+        torch.testing.assert_close(trainer.ref_model(tokens).logits, model.eval()(tokens).logits)
+    trainer.train()
+    kl = [entry["kl"] for entry in trainer.state.log_history if "kl" in entry]
+    assert len(kl) == 2 and all(math.isfinite(value) for value in kl)

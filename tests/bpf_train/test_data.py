@@ -40,7 +40,8 @@ def test_the_evaluation_split_is_refused_before_any_teacher_search(monkeypatch):
         data.rl_prompts("mpc", 2, {**ENV, "split": "eval"})
 
 
-def test_teacher_cache_keeps_a_concurrent_runs_teachers_and_skips_a_cut_off_file(monkeypatch):
+def test_teacher_cache_keeps_a_concurrent_runs_teachers_and_skips_a_cut_off_file(tmp_path, monkeypatch):
+    monkeypatch.setenv("BPF_CACHE_DIR", str(tmp_path))
     keys = sorted({(c.behavior, c.target_speed) for c in behaviors.commands("train")}, key=str)
     searched = []
     search = data.search_teacher

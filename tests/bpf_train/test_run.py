@@ -149,3 +149,20 @@ def test_another_configuration_in_the_same_folder_is_refused(tmp_path, tiny_mode
     other = resolve(overrides={**config.to_dict(), "sft_steps": 3})
     with pytest.raises(ValueError, match=r"another configuration .* sft_steps"):
         run(other)
+
+
+def test_grpo_with_a_kl_term_starts_from_a_per_layer_sft_model(tmp_path, tiny_model_dir):
+    from transformers import AutoModelForCausalLM
+
+    config = config_for(tmp_path, tiny_model_dir, "bpf-sft-rl", beta=0.1, prune_layers=[1])
+    run(config, until="sft")  # RL then starts from sft/final, reloaded with its per-layer sizes
+    assert load_pruned(config.folder / "sft" / "final").config.bpf_layer_sizes
+    results = run(config)
+    steps = [e for e in json.loads((config.folder / "rl" / "log.json").read_text()) if "kl" in e]
+    assert len(steps) == 3 and all(math.isfinite(e["kl"]) for e in steps)
+    reference = AutoModelForCausalLM.from_pretrained(config.folder / "rl" / "reference")  # stock loading
+    tokens = torch.tensor([[5, 9, 3, 7]])
+    with torch.no_grad():
+        expected = load_pruned(config.folder / "sft" / "final")(tokens).logits
+        torch.testing.assert_close(reference(tokens).logits, expected)
+    assert results["params"] < results["params_dense"]
