@@ -35,8 +35,9 @@ def _corpus() -> list[str]:
 
 
 @pytest.fixture(scope="module", autouse=True)
-def empty_teacher_cache(tmp_path_factory):
-    """Every test module starts with an empty teacher cache: no test may depend on a warm one."""
+def empty_teacher_cache(tmp_path_factory, embedded_model_dir):
+    """Every test module starts with an empty teacher cache: no test may depend on a warm one (the embedded
+    model is converted, or found, in the real cache first)."""
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("BPF_CACHE_DIR", str(tmp_path_factory.mktemp("bpf-cache")))
         yield
