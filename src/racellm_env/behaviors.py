@@ -325,7 +325,7 @@ def reference_params(behavior: str, target_speed: float | None = None) -> dict[s
         return {"track_safety_margin": 0.7}
     if name == "refvel":
         if target_speed is None:
-            raise ValueError("reference_params('refvel') needs a target_speed in m/s")
+            raise ValueError("reference_params('refvel') needs a finite target_speed in m/s")
         speed = check_target_speed(target_speed)
         return {"v_min": min(speed, 4.0), "v_max": speed}
     if name == "reverse":

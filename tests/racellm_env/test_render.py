@@ -40,7 +40,7 @@ def test_png_files_are_written(run, tmp_path):
 
 
 def test_an_early_end_is_marked():
-    task = Task("refvel", 30.0, track="training_ring", duration=3.0, warmup=0.0)
+    task = Task("refvel", 10.0, track="training_ring", duration=3.0, warmup=0.0)  # the fastest target allowed
     reckless = {"v_min": 4.0, "v_max": 30.0, "a_max": 20.0, "alat_max": 20.0, "track_safety_margin": 0.0, "qn": 0.0}
     crash = simulate(reckless, task, seed=0, with_default=False)
     assert crash.events.left_track_at is not None
