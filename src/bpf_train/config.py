@@ -1,9 +1,10 @@
 """Run configuration: one dataclass whose fields are the CLI flags, the YAML keys and the Python arguments.
 
-A run's settings come, each later one overriding, from the field defaults (the paper's setup), a preset
-(:data:`PRESETS`), a YAML file and command-line flags. The pruning settings are
-:class:`bpf_prune.PruneConfig`'s own fields, nested as ``RunConfig.prune`` in Python and prefixed with
-``prune_`` as flags and YAML keys (``--prune-importance magnitude``, ``prune_importance: magnitude``).
+A run's settings come, each later one overriding, from the field defaults (the paper's setup, but for what
+attention loses: see the ``paper`` preset), a preset (:data:`PRESETS`), a YAML file and command-line flags.
+The pruning settings are :class:`bpf_prune.PruneConfig`'s own fields, nested as ``RunConfig.prune`` in
+Python and prefixed with ``prune_`` as flags and YAML keys (``--prune-importance magnitude``,
+``prune_importance: magnitude``).
 """
 
 from __future__ import annotations
@@ -19,9 +20,11 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from transformers.integrations import INTEGRATION_TO_CALLBACK
 
 from bpf_prune import PruneConfig
 from bpf_train.models import EMBEDDED
+from racellm_env.prompts import PROMPT_STYLES
 
 MODULES = ("mpc", "decision")
 RECIPES = ("dense", "ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl")
@@ -31,25 +34,28 @@ CONFIG_VERSION = 1
 """Version of the run-folder layout; a folder written by another version is refused."""
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
+    # the paper prunes like LLM-Pruner: whole KV groups and MLP channels, the same fraction in every layer
+    "paper": {"prune_attention": "kv_groups", "prune_allocation": "uniform"},
     "cpu-quick": {
-        "sft_steps": 8,
-        "sft_batch_size": 4,
+        "sft_steps": 16,
+        "sft_batch_size": 8,
         "sft_learning_rate": 1e-4,
-        "sft_examples": 64,
-        "teacher_budget": 8,
+        "sft_examples": 128,
         "rl_steps": 8,
         "rl_prompts_per_step": 1,
         "num_generations": 4,
-        "max_completion_length": 160,
+        "max_completion_length": 128,
+        "temperature": 0.7,
         "rl_learning_rate": 1e-5,
         "reward_duration": 6.0,
         "calibration_samples": 4,
         "history_samples": 3,
-        "compact_prompt": True,
-        "micro_batch_size": 2,
-        "save_steps": 4,
-        "eval_episodes": 1,
+        "prompt_style": "minimal",
+        "graded_form": True,
+        "train_track": "grand_tour",
+        "micro_batch_size": 4,
+        "save_steps": 8,
+        "eval_episodes": 2,
         "eval_decision_cases": 16,
     },
 }
@@ -62,9 +68,11 @@ PRESETS["cpu-study"] = {
     "save_steps": 6,
 }
 """Named bundles of settings. ``paper`` is the seed paper's setup (SFT 200 steps, RL 900, its pruning
-steps); ``cpu-quick`` runs end to end on a 2-core CPU with the embedded model, with the same event
-structure scaled down; ``cpu-study`` is the schedule study's (benchmarks/study.py): a little longer, so
-that the RL events are two steps apart, and each arm fits in 30 minutes."""
+steps, LLM-Pruner's whole KV groups + MLP channels spread uniformly); ``cpu-quick`` runs end to end on a
+2-core CPU with the embedded model, with the same event structure scaled down; ``cpu-study`` is the
+schedule study's (benchmarks/study.py): a little longer, so that the RL events are two steps apart, and each
+arm fits in 30 minutes. The CPU presets prune with :class:`bpf_prune.PruneConfig`'s defaults (see the
+README's bpf_prune section for the measurements behind them)."""
 
 
 def _help(text: str, choices: tuple | None = None) -> dict:
@@ -95,6 +103,14 @@ class RunConfig:
     )
     overwrite: bool = field(
         default=False, metadata=_help("Replace a finished run in run_dir instead of refusing.")
+    )
+    report_to: str = field(
+        default="none",
+        metadata=_help(
+            "Experiment tracker of losses, reward terms, pruning events and evaluation scores, as transformers "
+            "names them (TensorBoard: the tensorboard extra, logs under the stage folders' runs/).",
+            ("none", "all", *INTEGRATION_TO_CALLBACK),
+        ),
     )
     dtype: str = field(
         default="float32", metadata=_help("Weights' dtype.", ("float32", "bfloat16", "float16"))
@@ -133,6 +149,14 @@ class RunConfig:
         default=5e-6, metadata=_help("GRPO peak learning rate (cosine schedule).")
     )
     beta: float = field(default=0.0, metadata=_help("KL coefficient of GRPO (0: no reference model)."))
+    scale_rewards: str = field(
+        default="group",
+        metadata=_help(
+            "GRPO advantage scaling: divide by the group's reward std ('group', the paper's), the batch's, or "
+            "not at all ('none': a group of near-equal rewards then moves the policy little).",
+            ("group", "batch", "none"),
+        ),
+    )
     max_grad_norm: float = field(default=0.1, metadata=_help("Gradient clipping of both stages."))
     recovery_steps: int | None = field(
         default=None, metadata=_help("ptp+r: RL steps after pruning; default a third of rl_steps.")
@@ -144,10 +168,18 @@ class RunConfig:
         default=None, metadata=_help("Seconds driven per reward simulation; default: the env's.")
     )
     history_samples: int = field(default=10, metadata=_help("Rows of state history in the prompts."))
-    compact_prompt: bool = field(
+    prompt_style: str = field(
+        default="full",
+        metadata=_help(
+            "Prompt variant: 'full' (RobotxR1's), 'compact' or 'minimal' (about a quarter of full's tokens).",
+            PROMPT_STYLES,
+        ),
+    )
+    graded_form: bool = field(
         default=False,
         metadata=_help(
-            "Short prompts (no MPC formulation, column legend or parameter meanings) for small models on CPUs."
+            "Partial credit in the env's form terms, so that a group of broken answers still has a reward "
+            "spread (False: RobotxR1's all-or-nothing terms)."
         ),
     )
     train_track: str = field(
@@ -245,7 +277,8 @@ class RunConfig:
             "split": split,
             "track": track or self.train_track,
             "history_samples": self.history_samples,
-            "compact_prompt": self.compact_prompt,
+            "prompt_style": self.prompt_style,
+            "graded_form": self.graded_form,
         }
         if self.module == "mpc" and self.reward_duration and split == "train":
             kwargs["duration"] = self.reward_duration

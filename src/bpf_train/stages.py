@@ -23,6 +23,7 @@ from transformers import TrainerCallback
 
 from bpf_prune import BPFCallback, Schedule, load_pruned, save_uniform
 from bpf_train.config import RunConfig
+from bpf_train.generation import share_prompt_prefill
 from bpf_train.rewards import EnvRewards
 
 FINAL = "final"
@@ -55,6 +56,18 @@ class StepTimes(TrainerCallback):
         if logs and "step_time" in logs and state.log_history:
             state.log_history[-1].update({f"time/{phase}": seconds for phase, seconds in self.spent.items()})
             self.spent = dict.fromkeys(self.spent, 0.0)
+
+
+class GroupSpread(TrainerCallback):
+    """Adds the rewards' within-group spread of every term (:meth:`EnvRewards.pop_spread`) to each GRPO
+    log entry: where the learning signal comes from, driving or form."""
+
+    def __init__(self, rewards: EnvRewards):
+        self.rewards = rewards
+
+    def on_log(self, args, state, control, logs=None, **kwargs):
+        if logs and "step_time" in logs and state.log_history:
+            state.log_history[-1].update(self.rewards.pop_spread())
 
 
 class StageClock(TrainerCallback):
@@ -117,7 +130,7 @@ def _common(config: RunConfig, folder: Path, steps: int, learning_rate: float) -
         "logging_steps": 1,
         "save_steps": config.save_steps,
         "save_total_limit": 2,
-        "report_to": "none",
+        "report_to": config.report_to,
         "seed": config.seed,
         "use_cpu": not cuda,
         "bf16": cuda and config.dtype == "bfloat16",
@@ -214,7 +227,7 @@ def run_rl(
     if reference is not None:
         model.config.name_or_path = str(reference)  # where TRL loads its reference model from
     times = StepTimes()
-    model.generate = times.timed(model.generate, "generation")
+    model.generate = times.timed(share_prompt_prefill(model, model.generate), "generation")
     rewards.score = times.timed(rewards.score, "rewards")
     group = config.group_size
     generation = config.rl_prompts_per_step * group
@@ -230,6 +243,7 @@ def run_rl(
         max_completion_length=config.completion_tokens,
         temperature=config.temperature,
         beta=config.beta,
+        scale_rewards=config.scale_rewards,
         **_common(config, folder, steps, config.rl_learning_rate),
     )
     prune = _prune_callbacks(config, schedule, "rl", rewards.rollout_loss(tokenizer))
@@ -239,7 +253,14 @@ def run_rl(
         args=args,
         train_dataset=Dataset.from_list(rows),
         processing_class=tokenizer,
-        callbacks=[*prune, times, StageClock(), KeepRollouts(rewards), *extra_callbacks],
+        callbacks=[
+            *prune,
+            times,
+            GroupSpread(rewards),
+            StageClock(),
+            KeepRollouts(rewards),
+            *extra_callbacks,
+        ],
         peft_config=_lora(config) if resume is None else None,
     )
     try:

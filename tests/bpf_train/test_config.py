@@ -24,8 +24,8 @@ def test_yaml_round_trip_and_flag_names(tmp_path):
     assert RunConfig.load(tmp_path / "config.yaml") == config
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    flags = vars(parser.parse_args(["--rl-steps", "5", "--prune-layers", "1,2", "--compact-prompt"]))
-    assert flags == {"rl_steps": 5, "prune_layers": [1, 2], "compact_prompt": True}
+    flags = vars(parser.parse_args(["--rl-steps", "5", "--prune-layers", "1,2", "--prompt-style", "minimal"]))
+    assert flags == {"rl_steps": 5, "prune_layers": [1, 2], "prompt_style": "minimal"}
     assert set(flags) <= set(config.to_dict())
 
 
@@ -44,6 +44,18 @@ def test_yaml_round_trip_and_flag_names(tmp_path):
 def test_bad_values_name_the_key(values, message):
     with pytest.raises(ValueError, match=message):
         resolve(overrides=values)
+
+
+def test_report_to_takes_the_trackers_transformers_knows_and_reaches_the_trainers(tmp_path):
+    from bpf_train.stages import _common
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert vars(parser.parse_args(["--report-to", "tensorboard"])) == {"report_to": "tensorboard"}
+    assert resolve().report_to == "none"
+    assert _common(resolve(overrides={"report_to": "wandb"}), tmp_path, 10, 1e-5)["report_to"] == "wandb"
+    with pytest.raises(ValueError, match="report_to='tensorbored' is not allowed; choose one of none, all, "):
+        resolve(overrides={"report_to": "tensorbored"})
 
 
 def test_unknown_yaml_key_and_version(tmp_path):
