@@ -331,8 +331,9 @@ class Pruner:
             warnings.warn(
                 f"prune_to({ratio}) reached {reached:.4f} of the prunable parameters, "
                 f"{'short of' if reached < ratio else 'past'} the target by more than {RATIO_TOLERANCE}: "
-                "attention goes in whole KV groups, every pruned layer keeps at least one, and kept MLP sizes "
-                f"are multiples of mlp_align={self.config.mlp_align}",
+                f"attention={self.config.attention!r} cuts attention in whole units (or not at all), every "
+                "pruned layer keeps at least one unit and one MLP block, and kept MLP sizes are multiples of "
+                f"mlp_align={self.config.mlp_align}",
                 stacklevel=2,
             )
         dense_all = after + dense_prunable - self.prunable_counts()[1]

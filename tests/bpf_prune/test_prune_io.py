@@ -93,14 +93,20 @@ def test_load_pruned_keeps_or_converts_the_dtype(tmp_path, tokens, batch_loss):
     assert torch.isfinite(logits(converted, tokens)).all()
 
 
-@pytest.mark.parametrize("family", ["llama", "qwen2", "qwen3"])
-def test_save_uniform_writes_a_stock_model_with_the_same_logits(tmp_path, tokens, batch_loss, family):
-    model = tiny_model(family, layers=8)
-    Pruner(model, batch_loss, allocation="global").prune_to(0.4)
-    assert model.config.bpf_layer_sizes  # per-layer sizes: stock from_pretrained cannot read them
+@pytest.mark.parametrize(
+    ("family", "attention"), [("llama", "kv_groups"), ("qwen2", "query_heads"), ("qwen3", "kv_groups")]
+)
+def test_save_uniform_writes_a_stock_model_with_the_same_logits(
+    tmp_path, tokens, batch_loss, family, attention
+):
+    model = tiny_model(family, layers=8, num_attention_heads=8, head_dim=4)
+    Pruner(model, batch_loss, allocation="global", attention=attention).prune_to(0.4)
+    sizes = model.config.bpf_layer_sizes  # per-layer sizes: stock from_pretrained cannot read them
+    assert len({(layer["num_attention_heads"], layer["num_key_value_heads"]) for layer in sizes}) > 1
     save_uniform(model, tmp_path)
     config = json.loads((tmp_path / "config.json").read_text())
     assert not {"bpf_layer_sizes", "bpf_dense"} & set(config)
-    assert (config["num_key_value_heads"], config["intermediate_size"]) == (2, 64)  # the dense layers' sizes
+    dense = (config["num_attention_heads"], config["num_key_value_heads"], config["intermediate_size"])
+    assert dense == (8, 2, 64)  # the unpruned first and last layers' sizes
     reloaded = AutoModelForCausalLM.from_pretrained(tmp_path)
     torch.testing.assert_close(logits(reloaded, tokens), logits(model, tokens), atol=1e-5, rtol=1e-5)

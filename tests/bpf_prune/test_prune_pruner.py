@@ -176,14 +176,14 @@ def test_unstructured_masks_grow_and_survive_training(allocation, batch_loss):
 
 
 def test_a_ratio_that_cannot_be_reached_warns(batch_loss):
-    pruner = Pruner(tiny_model("llama"), batch_loss, layers="all")
-    with pytest.warns(UserWarning, match=r"prune_to\(0.99\) reached 0\.8\d+ .* short of the target"):
+    pruner = Pruner(tiny_model("llama"), batch_loss, layers="all", attention="kv_groups")
+    with pytest.warns(UserWarning, match=r"prune_to\(0.99\) reached 0\.82\d+ .* short of the target"):
         pruner.prune_to(0.99)  # every layer keeps one KV group and one MLP channel
-    pruner = Pruner(tiny_model("llama", intermediate_size=96), batch_loss, layers="all", mlp_align=32)
+    pruner = Pruner(tiny_model("llama"), batch_loss, layers="all", mlp_align=32)
     with pytest.warns(
-        UserWarning, match=r"prune_to\(0.3\) reached 0\.375\d* .* past the target .* mlp_align=32"
+        UserWarning, match=r"prune_to\(0.3\) reached 0\.333\d* .* past the target .* mlp_align=32"
     ):
-        pruner.prune_to(0.3)  # the nearest multiple of 32 channels removes more than asked
+        pruner.prune_to(0.3)  # 64 channels keep 32 or 64: the nearest multiple removes more than asked
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         report = Pruner(tiny_model("llama"), batch_loss, layers="all").prune_to(0.3)
