@@ -16,9 +16,10 @@ Allocation of the structured ratio over the prunable layers:
 
 - ``uniform``: every prunable layer loses the same fraction of its prunable parameters. Attention loses
   whole units (one KV group, or one query head from every KV group), the count nearest to the ratio, at least
-  one kept and never more than the MLP left by earlier events can make up for; the MLP makes up the rest. So
-  the ratio is never overshot (by less than one MLP channel, or ``mlp_align`` channels, per layer), and all
-  prunable layers keep equal shapes.
+  one kept and never more than the MLP left by earlier events can make up for; the MLP makes up the rest,
+  rounded to the nearest channel (or multiple of ``mlp_align``). So the ratio lands within half an MLP channel
+  (half of ``mlp_align`` channels) per layer of the target, on either side, unless a layer is at its minimum;
+  all prunable layers keep equal shapes.
 - ``sensitivity``: layer ``l`` loses a fraction ``r_l`` proportional to ``1 / c_l``, where ``c_l`` is the
   Taylor cost (the summed scores) of the groups a uniform cut of ``ratio`` would remove from it now; the
   ``r_l`` are scaled so that the layers together lose ``ratio`` (each within what it has already lost and what
@@ -26,8 +27,10 @@ Allocation of the structured ratio over the prunable layers:
   with the square of its cut, these fractions minimise the summed cost; the rounding of each layer's counts
   may leave the total a little above or below the target.
 - ``global``: groups of all prunable layers are ranked together by score per parameter.
+
 ``mlp_align`` rounds every kept intermediate size to the nearest multiple (e.g. 256 for llama.cpp k-quants,
-64 or 32 for small models), so a deployment needs no padding.
+64 or 32 for small models), so a deployment needs no padding; the reached ratio can then miss the target on
+either side. A ``prune_to`` that ends more than :data:`RATIO_TOLERANCE` from its target warns.
 
 With more than one process (``torch.distributed`` initialised), ``prune_to`` is a collective: scores are
 averaged over the ranks, the ranks are checked to agree before and after the cut, and a DDP wrapper passed
@@ -48,12 +51,14 @@ from torch import nn
 from . import distributed
 from . import groups as G
 from .importance import IMPORTANCE, TAYLOR_VARIANTS, LossFn, family_scores, weight_scores
-from .optim import carry_state
+from .optim import carry_state, check_carriable
 from .surgery import slice_family, sync_config
 
 MODES = ("structured", "unstructured")
 DENSE_KEYS = ("num_attention_heads", "num_key_value_heads", "intermediate_size")
 ALLOCATIONS = ("uniform", "sensitivity", "global")
+RATIO_TOLERANCE = 0.01
+"""A ``prune_to`` that ends farther than this from its target (as a fraction of the prunable parameters) warns."""
 
 
 @dataclass
@@ -316,9 +321,19 @@ class Pruner:
         if removed and self.wrapper is not None:
             distributed.rebuild_ddp(self.wrapper)
         after = self._remaining_parameters()
-        if after == before and ratio < self.ratio - 1e-6:
+        reached = self.ratio
+        if after == before and ratio < reached - 1e-6:
             warnings.warn(
-                f"prune_to({ratio}): the model is already pruned to {self.ratio:.4f}; nothing removed",
+                f"prune_to({ratio}): the model is already pruned to {reached:.4f}; nothing removed",
+                stacklevel=2,
+            )
+        elif abs(reached - ratio) > RATIO_TOLERANCE:
+            warnings.warn(
+                f"prune_to({ratio}) reached {reached:.4f} of the prunable parameters, "
+                f"{'short of' if reached < ratio else 'past'} the target by more than {RATIO_TOLERANCE}: "
+                f"attention={self.config.attention!r} cuts attention in whole units (or not at all), every "
+                "pruned layer keeps at least one unit and one MLP block, and kept MLP sizes are multiples of "
+                f"mlp_align={self.config.mlp_align}",
                 stacklevel=2,
             )
         dense_all = after + dense_prunable - self.prunable_counts()[1]
@@ -425,6 +440,8 @@ class Pruner:
         layers = self._layer_families()
         chosen = [G.pruned_families(layer, self.config.attention) for layer in layers]
         families = [family for group in chosen for family in group]
+        if optimizer is not None:  # an event is all or nothing: refuse before any weight is cut
+            check_carriable(optimizer, [p for f in families for s in f.slots for p in s.module.parameters()])
         if self.config.allocation == "uniform":
             counts = [
                 count

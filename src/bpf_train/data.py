@@ -19,6 +19,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from importlib import resources
@@ -146,21 +148,41 @@ def search_teacher(behavior: str, track: str, budget: int, duration: float = 8.0
 
 
 def teacher_params(track: str, budget: int = 40, progress: Progress = None) -> dict[str, Teacher]:
-    """One teacher per behaviour on ``track``, cached on disk per simulator version and budget."""
-    name = f"{Path(track).stem}-{simulator_fingerprint()}-v{TEACHER_VERSION}-b{budget}.json"
-    path = cache_dir() / "teacher" / name
-    cached = json.loads(path.read_text()) if path.is_file() else {}
+    """One teacher per behaviour on ``track``, cached on disk per simulator version and budget.
+
+    The cache holds one JSON file per teacher, written to a temporary file and renamed into place: a reader
+    never sees a half-written file, and runs searching at the same time keep each other's teachers (the
+    search is deterministic, so two runs that find the same one write the same file). An unreadable file
+    (e.g. cut off by a crash) is searched again.
+    """
+    folder = (
+        cache_dir() / "teacher" / f"{Path(track).stem}-{simulator_fingerprint()}-v{TEACHER_VERSION}-b{budget}"
+    )
     found = {}
     names = list(behaviors.BEHAVIORS)
     todo = names if progress is None else progress(names, len(names), "teacher search")
     for behavior in todo:
-        if behavior not in cached:
+        path = folder / f"{behavior}.json"
+        try:
+            entry = json.loads(path.read_text())
+        except (OSError, ValueError):
             teacher = search_teacher(behavior, track, budget)
-            cached[behavior] = {"extra": teacher.extra, "error": teacher.error}
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(cached, indent=1))
-        found[behavior] = Teacher(behavior, cached[behavior]["extra"], cached[behavior]["error"])
+            entry = {"extra": teacher.extra, "error": teacher.error}
+            _write_atomically(path, json.dumps(entry, indent=1))
+        found[behavior] = Teacher(behavior, entry["extra"], entry["error"])
     return found
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, scratch = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(descriptor, "w") as file:
+            file.write(text)
+        os.replace(scratch, path)
+    except BaseException:
+        Path(scratch).unlink(missing_ok=True)
+        raise
 
 
 def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
@@ -173,6 +195,13 @@ def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
     return f"{goal}." if params else f"{goal}. The defaults already do it."
 
 
+def _check_training_split(env_kwargs: dict) -> None:
+    if env_kwargs.get("split") != "train":
+        raise ValueError(
+            "training data comes from training commands only: env_kwargs['split'] must be 'train'"
+        )
+
+
 def _rows(
     env_id: str, count: int, seed: int, env_kwargs: dict, progress: Progress
 ) -> list[tuple[int, dict, dict]]:
@@ -181,10 +210,7 @@ def _rows(
     The command is drawn here and passed as a reset option, so resetting with the same seed and options
     rebuilds the very same observation (a reset that samples its own command draws differently).
     """
-    if env_kwargs.get("split") != "train":
-        raise ValueError(
-            "training data comes from training commands only: env_kwargs['split'] must be 'train'"
-        )
+    _check_training_split(env_kwargs)
     env = gymnasium.make(env_id, **env_kwargs)
     rng = np.random.default_rng(seed)
     behaviors_ = env.unwrapped.config.behaviors
@@ -211,6 +237,7 @@ def sft_examples(
 
     ``env_kwargs`` configure the env that makes the prompts (``split`` must be ``"train"``).
     """
+    _check_training_split(env_kwargs)  # before the teacher search, which can take minutes
     examples = []
     if module == "mpc":
         teachers = teacher_params(env_kwargs["track"], teacher_budget, progress)
