@@ -190,7 +190,11 @@ class RunConfig:
         default_factory=PruneConfig, metadata=_help("Pruning settings (flags --prune-*).")
     )
     calibration_samples: int = field(
-        default=8, metadata=_help("Calibration sequences for SFT-stage importance scores.")
+        default=8,
+        metadata=_help(
+            "Importance scores' calibration: SFT examples for SFT-stage events, the most recent GRPO "
+            "batches (all their completions) for RL-stage ones."
+        ),
     )
     rl_prune_events: int = field(default=3, metadata=_help("Pruning events during RL (BPF-RL, BPF-SFT/RL)."))
     sft_share: float = field(default=0.5, metadata=_help("BPF-SFT/RL: part of the target pruned during SFT."))

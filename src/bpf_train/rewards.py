@@ -7,10 +7,12 @@ with the seed and options of its prompt's row (the same observation the model sa
 the completion's text. All completions of one prompt go to one worker, so the default-parameter run
 they are compared with is simulated once.
 
-:meth:`EnvRewards.rollout_loss` turns the last scored batch into the loss that RL-stage pruning events
-score importance with: :func:`bpf_prune.rollout_nll`, the reward-weighted negative log-likelihood of those
-completions. The batch is kept with every checkpoint (:meth:`EnvRewards.save_last`), so a run resumed right
-before an event, or right before the post-training prune, scores with the rollouts it would have had.
+:meth:`EnvRewards.rollout_loss` turns the most recent scored batches into the loss that RL-stage pruning
+events score importance with: :func:`bpf_prune.rollout_nll`, the reward-weighted negative log-likelihood of
+those completions. Several batches, because one batch can be one prompt's group: scored on one command
+alone, an event keeps the channels that command needs and cuts those of the others. The batches are kept
+with every checkpoint (:meth:`EnvRewards.save_recent`), so a run resumed right before an event, or right
+before the post-training prune, scores with the rollouts it would have had.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -80,11 +82,11 @@ def completion_text(completion) -> str:
 class EnvRewards:
     """TRL reward functions of one module, backed by a pool of env worker processes.
 
-    ``functions`` are the reward functions (one per term, named ``<term>``); ``last`` holds the last
-    scored batch (prompts, completions, rewards and per-completion env results).
+    ``functions`` are the reward functions (one per term, named ``<term>``); ``recent`` holds the last
+    ``keep`` scored batches, oldest first (each: prompts, completions and per-completion env results).
     """
 
-    def __init__(self, module: str, workers: int = 2, **env_config):
+    def __init__(self, module: str, workers: int = 2, keep: int = 1, **env_config):
         if module not in ENV_IDS:
             raise ValueError(f"unknown module {module!r}; choose one of {', '.join(ENV_IDS)}")
         self.module, self.terms = module, TERMS[module]
@@ -95,7 +97,7 @@ class EnvRewards:
         self.pool = ProcessPoolExecutor(
             workers, mp_context=context, initializer=_start_worker, initargs=(ENV_IDS[module], env_config)
         )
-        self.last: dict | None = None
+        self.recent: deque[dict] = deque(maxlen=keep)
         self._key = None
         self._spreads: list[dict[str, float]] = []
         self.functions = [self._term_function(term) for term in self.terms]
@@ -134,10 +136,10 @@ class EnvRewards:
                 for i, result in zip(members, futures[seed].result(), strict=True):
                     results[i] = result
             self._key = key
-            self.last = {"prompts": list(prompts), "completions": texts, "results": results}
+            self.recent.append({"prompts": list(prompts), "completions": texts, "results": results})
             for members in groups.values():
                 self._spreads.append(_spread([results[i] for i in members], self.terms))
-        return self.last["results"]
+        return self.recent[-1]["results"]
 
     def pop_spread(self) -> dict[str, float]:
         """Mean within-group standard deviation of each reward term and of the reward over the groups
@@ -148,37 +150,42 @@ class EnvRewards:
             return {}
         return {f"spread/{name}": float(np.mean([s[name] for s in spreads])) for name in spreads[0]}
 
-    def save_last(self, folder: Path) -> None:
-        """Write the last scored batch to ``folder/rollouts.json`` (nothing when none was scored)."""
-        if self.last is not None:
-            (folder / ROLLOUTS).write_text(json.dumps(self.last))
+    def save_recent(self, folder: Path) -> None:
+        """Write the recent scored batches to ``folder/rollouts.json`` (nothing when none was scored)."""
+        if self.recent:
+            (folder / ROLLOUTS).write_text(json.dumps(list(self.recent)))
 
-    def load_last(self, folder: Path) -> None:
-        """Restore the batch :meth:`save_last` wrote to ``folder``, if it did."""
+    def load_recent(self, folder: Path) -> None:
+        """Restore the batches :meth:`save_recent` wrote to ``folder``, if it did (a file holding one
+        batch, as written before batches were kept, counts as one)."""
         if (folder / ROLLOUTS).is_file():
-            self.last = json.loads((folder / ROLLOUTS).read_text())
+            saved = json.loads((folder / ROLLOUTS).read_text())
+            self.recent.extend(saved if isinstance(saved, list) else [saved])
 
     def rollout_loss(self, tokenizer) -> Callable[[torch.nn.Module], torch.Tensor]:
-        """Importance loss of RL-stage pruning events: :func:`bpf_prune.rollout_nll` of the last batch's
+        """Importance loss of RL-stage pruning events: :func:`bpf_prune.rollout_nll` of the recent batches'
         completions, weighted by their rewards."""
 
         def rollouts() -> dict:
-            if self.last is None:
+            if not self.recent:
                 raise RuntimeError(
                     "no batch has been scored yet: RL pruning events need one generation first (a run "
                     f"resumed from a checkpoint without {ROLLOUTS} has none until it generates)"
                 )
+            batches = list(self.recent)
             prompts = [
                 tokenizer.apply_chat_template(prompt, tokenize=False, add_generation_prompt=True)
-                for prompt in self.last["prompts"]
+                for batch in batches
+                for prompt in batch["prompts"]
             ]
             return {
                 "prompt_ids": [tokenizer(text, add_special_tokens=False)["input_ids"] for text in prompts],
                 "completion_ids": [
                     tokenizer(text, add_special_tokens=False)["input_ids"] or [tokenizer.eos_token_id]
-                    for text in self.last["completions"]
+                    for batch in batches
+                    for text in batch["completions"]
                 ],
-                "weights": [result["reward"] for result in self.last["results"]],
+                "weights": [result["reward"] for batch in batches for result in batch["results"]],
             }
 
         return rollout_nll(rollouts)

@@ -89,14 +89,14 @@ def stage_seconds(log: list[dict]) -> float | None:
 
 
 class KeepRollouts(TrainerCallback):
-    """Saves the rewards' last scored batch into every checkpoint the trainer writes."""
+    """Saves the rewards' recent scored batches into every checkpoint the trainer writes."""
 
     def __init__(self, rewards: EnvRewards):
         self.rewards = rewards
 
     def on_save(self, args, state, control, **kwargs):
         if state.is_world_process_zero:
-            self.rewards.save_last(Path(args.output_dir) / f"checkpoint-{state.global_step}")
+            self.rewards.save_recent(Path(args.output_dir) / f"checkpoint-{state.global_step}")
 
 
 def last_checkpoint(folder: Path) -> Path | None:
@@ -220,10 +220,12 @@ def run_rl(
 
     resume = last_checkpoint(folder)
     reference = _kl_reference(model, config, folder)
-    rewards = EnvRewards(config.module, config.reward_workers, **config.env_kwargs("train"))
+    rewards = EnvRewards(
+        config.module, config.reward_workers, config.calibration_samples, **config.env_kwargs("train")
+    )
     if resume is not None:
         model = load_model(resume, config)
-        rewards.load_last(resume)
+        rewards.load_recent(resume)
     if reference is not None:
         model.config.name_or_path = str(reference)  # where TRL loads its reference model from
     times = StepTimes()
