@@ -46,7 +46,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "num_generations": 4,
         "max_completion_length": 128,
         "temperature": 0.7,
-        "rl_learning_rate": 1e-5,
+        "rl_learning_rate": 2e-6,
         "reward_duration": 6.0,
         "calibration_samples": 4,
         "history_samples": 3,
@@ -192,8 +192,8 @@ class RunConfig:
     calibration_samples: int = field(
         default=8,
         metadata=_help(
-            "Importance scores' calibration: SFT examples for SFT-stage events, the most recent GRPO "
-            "batches (all their completions) for RL-stage ones."
+            "Importance scores' calibration: SFT examples for SFT-stage events; for RL-stage ones the most "
+            "recent GRPO batches, the best completion of each prompt group in them."
         ),
     )
     rl_prune_events: int = field(default=3, metadata=_help("Pruning events during RL (BPF-RL, BPF-SFT/RL)."))

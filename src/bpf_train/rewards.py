@@ -9,8 +9,10 @@ they are compared with is simulated once.
 
 :meth:`EnvRewards.rollout_loss` turns the most recent scored batches into the loss that RL-stage pruning
 events score importance with: :func:`bpf_prune.rollout_nll`, the reward-weighted negative log-likelihood of
-those completions. Several batches, because one batch can be one prompt's group: scored on one command
-alone, an event keeps the channels that command needs and cuts those of the others. The batches are kept
+the best completion of every prompt group in them. Several batches, because one batch can be one prompt's
+group: scored on one command alone, an event keeps the channels that command needs and cuts those of the
+others; one completion per group, so that an event's backward pass holds as many sequences as an SFT-stage
+one (``calibration_samples``) rather than ``num_generations`` times more. The batches are kept
 with every checkpoint (:meth:`EnvRewards.save_recent`), so a run resumed right before an event, or right
 before the post-training prune, scores with the rollouts it would have had.
 """
@@ -34,7 +36,7 @@ from bpf_train.data import env_options
 
 ENV_IDS = {"mpc": "RaceLLM-v0", "decision": "RaceLLMDecision-v0"}
 ROLLOUTS = "rollouts.json"
-"""File of a checkpoint holding the last scored batch."""
+"""File of a checkpoint holding the recent scored batches."""
 TERMS = {"mpc": ("driving", "format", "extraction", "validity"), "decision": ("correctness", "format")}
 
 _worker_env = None
@@ -70,6 +72,17 @@ def _spread(results: list[dict], terms: tuple[str, ...]) -> dict[str, float]:
     columns = {term: [r["terms"][term] for r in results] for term in terms}
     columns["reward"] = [r["reward"] for r in results]
     return {name: float(np.std(values)) for name, values in columns.items()}
+
+
+def best_of_groups(batch: dict) -> list[int]:
+    """Index of the highest-reward completion of each prompt in a scored batch (the first of equals), in
+    the order the prompts first appear."""
+    best: dict[str, int] = {}
+    for index, (prompt, result) in enumerate(zip(batch["prompts"], batch["results"], strict=True)):
+        key = json.dumps(prompt)
+        if key not in best or result["reward"] > batch["results"][best[key]]["reward"]:
+            best[key] = index
+    return list(best.values())
 
 
 def completion_text(completion) -> str:
@@ -163,8 +176,8 @@ class EnvRewards:
             self.recent.extend(saved if isinstance(saved, list) else [saved])
 
     def rollout_loss(self, tokenizer) -> Callable[[torch.nn.Module], torch.Tensor]:
-        """Importance loss of RL-stage pruning events: :func:`bpf_prune.rollout_nll` of the recent batches'
-        completions, weighted by their rewards."""
+        """Importance loss of RL-stage pruning events: :func:`bpf_prune.rollout_nll` of the best completion
+        of each prompt group in the recent batches (the first of equals), weighted by its reward."""
 
         def rollouts() -> dict:
             if not self.recent:
@@ -172,20 +185,20 @@ class EnvRewards:
                     "no batch has been scored yet: RL pruning events need one generation first (a run "
                     f"resumed from a checkpoint without {ROLLOUTS} has none until it generates)"
                 )
-            batches = list(self.recent)
+            best = [best_of_groups(batch) for batch in self.recent]
+            chosen = [(batch, i) for batch, indices in zip(self.recent, best, strict=True) for i in indices]
             prompts = [
-                tokenizer.apply_chat_template(prompt, tokenize=False, add_generation_prompt=True)
-                for batch in batches
-                for prompt in batch["prompts"]
+                tokenizer.apply_chat_template(batch["prompts"][i], tokenize=False, add_generation_prompt=True)
+                for batch, i in chosen
             ]
             return {
                 "prompt_ids": [tokenizer(text, add_special_tokens=False)["input_ids"] for text in prompts],
                 "completion_ids": [
-                    tokenizer(text, add_special_tokens=False)["input_ids"] or [tokenizer.eos_token_id]
-                    for batch in batches
-                    for text in batch["completions"]
+                    tokenizer(batch["completions"][i], add_special_tokens=False)["input_ids"]
+                    or [tokenizer.eos_token_id]
+                    for batch, i in chosen
                 ],
-                "weights": [result["reward"] for batch in batches for result in batch["results"]],
+                "weights": [batch["results"][i]["reward"] for batch, i in chosen],
             }
 
         return rollout_nll(rollouts)

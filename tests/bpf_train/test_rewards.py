@@ -1,4 +1,5 @@
-"""EnvRewards: the recent scored batches that RL-stage pruning events score importance on."""
+"""EnvRewards: the recent scored batches that RL-stage pruning events score importance on (the best
+completion of each prompt group)."""
 
 from __future__ import annotations
 
@@ -37,8 +38,11 @@ def test_rl_events_score_the_recent_batches_and_a_resume_keeps_them(tmp_path, ti
 
     tokenizer = AutoTokenizer.from_pretrained(tiny_model_dir)
     model = AutoModelForCausalLM.from_pretrained(tiny_model_dir).eval()
-    recent = [(row, text, result) for row, batch in zip(rows[1:], rewards.recent, strict=True)
-              for text, result in zip(batch["completions"], batch["results"], strict=True)]  # fmt: skip
+    recent = []  # the best completion of each of the two recent groups (the first of equals)
+    for row, batch in zip(rows[1:], rewards.recent, strict=True):
+        rewards_ = [result["reward"] for result in batch["results"]]
+        best = rewards_.index(max(rewards_))
+        recent.append((row, batch["completions"][best], batch["results"][best]))
     chat = [tokenizer.apply_chat_template(row["prompt"], tokenize=False, add_generation_prompt=True)
             for row, _, _ in recent]  # fmt: skip
     expected = rollout_nll(
