@@ -305,7 +305,8 @@ def _lora(config: RunConfig):
 
 
 def _fit(trainer, prune: list[BPFCallback], resume: Path | None, tokenizer, folder: Path):
-    """Train (resuming from ``resume``), then save the final model from the main process only.
+    """Train (resuming from ``resume``), then save the final model from the main process only (a save cut
+    off, e.g. by a full disk, leaves no ``final`` folder, so the stage resumes from its last checkpoint).
 
     Pruning callbacks are attached to the trainer: under DDP they re-build the wrapper after each event.
     """
@@ -317,9 +318,12 @@ def _fit(trainer, prune: list[BPFCallback], resume: Path | None, tokenizer, fold
         model = model.merge_and_unload()
     accelerator = trainer.accelerator
     accelerator.wait_for_everyone()
-    if accelerator.is_main_process:
-        model.save_pretrained(folder / FINAL)
-        tokenizer.save_pretrained(folder / FINAL)
+    if accelerator.is_main_process:  # written aside and renamed: a stage is finished once its model is whole
+        staging = folder / f".{FINAL}-partial"
+        shutil.rmtree(staging, ignore_errors=True)
+        model.save_pretrained(staging)
+        tokenizer.save_pretrained(staging)
+        staging.rename(folder / FINAL)
     accelerator.wait_for_everyone()
     log = [
         entry

@@ -144,6 +144,29 @@ def test_a_checkpoint_cut_off_while_saving_is_skipped(tmp_path):
     assert last_checkpoint(tmp_path / "missing") is None
 
 
+def test_a_final_save_cut_off_leaves_the_stage_to_resume(tmp_path, tiny_model_dir, monkeypatch):
+    from transformers import PreTrainedTokenizerBase
+
+    whole = config_for(tmp_path, tiny_model_dir, "dense", save_steps=1)
+    run(whole, until="sft")
+    cut = config_for(tmp_path, tiny_model_dir, "dense", save_steps=1, run_dir=str(tmp_path / "cut"))
+
+    save = PreTrainedTokenizerBase.save_pretrained
+
+    def full_disk_at_the_end(tokenizer, directory, *args, **kwargs):  # checkpoints are written, "final" not
+        if "checkpoint-" not in str(directory):
+            raise OSError(28, "No space left on device")
+        return save(tokenizer, directory, *args, **kwargs)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(PreTrainedTokenizerBase, "save_pretrained", full_disk_at_the_end)
+        with pytest.raises(OSError, match="No space left"):
+            run(cut, until="sft")
+    assert not (cut.folder / "sft" / "final").exists()
+    run(cut, until="sft")  # resumes from the stage's last checkpoint and writes the whole model
+    assert_same_model(cut.folder / "sft" / "final", whole.folder / "sft" / "final")
+
+
 def test_another_configuration_in_the_same_folder_is_refused(tmp_path, tiny_model_dir):
     config = config_for(tmp_path, tiny_model_dir, "dense")
     run(config, until="sft")
