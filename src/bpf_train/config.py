@@ -46,7 +46,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "num_generations": 4,
         "max_completion_length": 128,
         "temperature": 0.7,
-        "rl_learning_rate": 2e-6,
+        "rl_learning_rate": 1e-5,
         "reward_duration": 6.0,
         "calibration_samples": 4,
         "history_samples": 3,
