@@ -1,62 +1,214 @@
-"""The schedule study: every arm of the paper on the embedded model, same seeds and step budget, and a report.
+"""The schedule study: every arm of the paper on both modules, the cascade and the deployment table.
 
-    python benchmarks/study.py run                 # all arms, resumable; each finished arm is kept
-    python benchmarks/study.py run --arms dense bpf-rl@0.2 --seeds 0   # some arms, in this order
-    python benchmarks/study.py report              # table + figures from benchmarks/results/
+    python benchmarks/study.py plan                        # what is not run yet, with the commands, in order
+    python benchmarks/study.py run --module mpc            # dense + every arm at 20% and 45%, seeds 0-2
+    python benchmarks/study.py run --module decision --seeds 1 --arms dense bpf-rl@0.2   # some arms, in order
+    python benchmarks/study.py cascade                     # trained decision -> MPC modules, the paper's pairs
+    python benchmarks/study.py deploy                      # llama.cpp Q5_K_M table of the trained models
+    python benchmarks/study.py report                      # every table and figure, from --results
 
-Arms: ``dense`` and, at each target ratio, ``ptp``, ``ptp+r``, ``sft-stage``, ``bpf-rl`` and ``bpf-sft-rl``
-for the MPC module, with the ``cpu-study`` preset (``--preset`` picks another). Arms whose SFT stage does
-not prune (dense, ptp, ptp+r, bpf-rl) share one SFT per seed, copied into their run folders before they
-start (it is the same computation). Likewise ``ptp`` resumes from the dense arm's last RL checkpoint (one
-that kept its rollouts, which the post-training prune scores with), so its RL stage only prunes, and
-``ptp+r`` starts from the ``ptp`` arm's finished RL stage, so it only adds the recovery. A shared stage's
-clock comes with its log, so an arm's ``seconds`` are what it costs on its own. Run folders live in ``--work`` (not committed; a finished arm keeps its final models and logs,
-its checkpoints are freed unless ``--keep-checkpoints``); each finished arm's ``results.json`` is summarised
-into ``--results`` (default ``benchmarks/results/``) as ``<arm>-<ratio>-s<seed>.json`` with the command,
-versions and seeds that produced it, and those files are committed. Give each preset its own ``--work`` and
-``--results``.
+Everything resumes where it stopped: a finished arm, pair or table is kept (its results JSON exists) and
+skipped; an interrupted arm resumes from its newest checkpoint (``bpf-train``'s resume).
+
+**Arms.** ``dense`` and, at each target ratio, ``ptp``, ``ptp+r``, ``sft-stage``, ``bpf-rl`` and ``bpf-sft-rl``
+(see :mod:`bpf_train.recipes`), for ``--module mpc`` or ``decision``, with the same seeds and step budgets: the
+``--preset`` (default ``cpu-study``) plus the study's own settings, the same for every arm: 200 decision
+evaluation cases (``--decision-cases``; one case is half a point of accuracy), kept MLP widths a multiple of 32
+(``--mlp-align``; see "Deployment" below) and any ``--set KEY=VALUE`` (a :class:`bpf_train.config.RunConfig`
+key). The MPC module is scored by AvgImprove on the evaluation commands, the decision module by its accuracy
+on the held-out cases, its format rate and tokens per answer.
+
+**Sharing identical computation.** Arms that would compute the same steps share them; a shared stage's clock
+comes with its log, so an arm's ``seconds`` are what it costs on its own, and ``own_seconds`` what this study
+spent on it (``seconds`` less ``shared[stage]["seconds"]``). Before an arm shares, its settings are checked to
+equal the source's in everything but the recipe and the target; otherwise it trains on its own.
+
+- ``ptp``, ``ptp+r`` and ``bpf-rl`` do not prune during SFT: they copy the dense arm's finished SFT stage.
+- ``ptp`` resumes from the dense arm's last RL checkpoint (which holds the rollouts the post-training prune
+  scores with), so its RL stage only prunes; ``ptp+r`` copies the ``ptp`` arm's RL stage and adds the recovery.
+- ``sft-stage`` and ``bpf-sft-rl`` prune at SFT step ``k`` (the same ``k`` for both; 6 of 12 in ``cpu-study``).
+  Their first ``k - 1`` SFT steps are the dense arm's (same seed, data, learning-rate schedule): the dense arm
+  saves a checkpoint after step ``k - 1`` and keeps a copy of it as ``sft/prefix-<k-1>`` (out of the trainer's
+  rotation), and these arms resume from that copy. Resuming *before* the event step rather than at it makes
+  this independent of how a resumed ``BPFCallback`` decides which events are still due: the event at step
+  ``k`` lies ahead of the checkpoint under either rule (by step or by the ratio the model already has), and is
+  applied by the same ``on_step_end`` as in an arm that trains alone. It costs one SFT step per arm. A
+  prefix is ~1.6 GB for SmolLM2 (weights and AdamW moments) per module and seed, and is kept for the ratios
+  still to come; delete ``<work>/*dense*/sft/prefix-*`` when the study is done. Arms whose dense arm ran
+  without a prefix (an older study) train their SFT alone.
+
+**Results** (``--results``, default ``benchmarks/results/``; committed), each with the command, versions and
+seconds of each stage:
+
+- ``<module>-<recipe>-<ratio>-s<seed>.json``: one arm (config, seed, sizes, pruning events, evaluation without
+  the per-episode answers, which stay in the run folder's ``results.json``). Files of an older study named
+  ``<recipe>-<ratio>-s<seed>.json`` are read as MPC arms.
+- ``cascade-d<decision ratio>-m<MPC ratio>-s<seed>.json``: one pair of the cascade (paper Figs. 5-6): the
+  trained decision and MPC runs (``dense`` at 0, ``bpf-sft-rl`` otherwise) of that seed; end-to-end AvgImprove
+  through the cascade (:func:`bpf_train.evaluate.evaluate_mpc` with its ``decision_model``) and end-to-end
+  latency on llama.cpp (both models exported to Q5_K_M; per case the prompt and generated tokens and seconds
+  of each stage, :func:`bpf_train.deploy.run_cascade`, one case per evaluation command).
+- ``deploy-<module>-s<seed>.json``: the paper's Table 1 for the trained models: dense and ``bpf-sft-rl`` at
+  every ratio, exported to Q5_K_M once per ``--align-mlp`` (0: as pruned; 256: zero-padded for k-quants),
+  benchmarked side by side like ``benchmarks/bench_deploy.py`` (size, memory, prefill and decode tok/s).
+
+Run folders (checkpoints, the exported GGUF files under ``<work>/gguf``) live in ``--work`` (not committed); a
+finished arm keeps its final models and logs and frees its checkpoints unless ``--keep-checkpoints`` (the
+dense arm keeps its last RL checkpoint for ``ptp`` and its SFT prefix). Give each preset its own ``--work``
+and ``--results``.
+
+**Deployment and** ``--mlp-align``. llama.cpp's k-quants need rows that are multiples of 256, and SmolLM2's
+hidden size (576) is not one, so attention and gate/up are stored as Q5_1 whatever is pruned; only ffn_down's
+rows (the MLP width) can be k-quants, and Q5_1 needs multiples of 32. Pruning with ``mlp_align=256`` (the README's
+advice for a single prune) collapses SmolLM2's uniform schedules onto steps of 12.5% of the prunable
+parameters (measured: targets 0.1/0.2/0.3/0.45 end at 0.125/0.25/0.25/0.458, and BPF-SFT/RL at 10% prunes
+nothing during SFT); ``mlp_align=32`` ends within 0.7 points of every event's ratio, and every width stays
+quantizable without padding. ``deploy`` measures both exports of each trained model.
+
+**The report.** Per module and ratio: every arm's score (AvgImprove % or accuracy %) mean ± sd over seeds, the
+four errors (MPC, mean ± sd over the runs in which some answer parsed) or the format rate (decision), parse
+rate and tokens, the parameters removed per point lost against the dense arm (the paper's efficiency
+measure; for a smaller dense model in the results, against the largest: the pick-a-smaller-model baseline),
+and the paired per-seed differences ``bpf-sft-rl - ptp+r`` and ``bpf-rl - ptp+r`` with their mean ± sd. The
+sentence on the paper's ordering (``bpf-sft-rl >= bpf-rl > ptp+r >= ptp``, ``sft-stage`` lowest) is decided on
+paired differences ``d`` of the seeds both arms have, by this rule: ``A > B`` holds when ``mean(d) > sd(d)``
+(the gain exceeds its own seed-to-seed spread; with 3 seeds that is a t statistic above 1.7), ``A >= B`` when
+``mean(d) >= -sd(d)`` (A is not clearly below B), "sft-stage lowest" when every other pruned arm is ``>=`` it;
+the ordering holds when every link holds, and is undecided with fewer than 2 paired seeds or a missing arm.
+Then the cascade table and its Pareto figure, the deployment table, and the measured time of every part.
+
+**How long each part takes on 2 cores.** With ``S``, ``R``, ``V``, ``E`` the seconds of an SFT stage, an RL
+stage, a ``ptp+r`` recovery and an evaluation, ``P`` a post-training prune, and ``k`` the SFT event step of
+``N`` SFT steps, one seed of one module at ``n`` ratios costs::
+
+    T = (S + R + E)  +  n * (5 E + 3 R + V + P + 2 S (N - k + 1) / N)
+        dense           ptp (P+E), ptp+r (V+E), bpf-rl (R+E), sft-stage and bpf-sft-rl (S (N-k+1)/N + R + E each)
+
+so the MPC or decision part (n = 2, 3 seeds) is ``3 T``; 10% and 30% add ``3 n (...)`` without the dense
+arm. A cascade pair costs its cascade evaluation (``E`` plus the decision stage's generation), the llama.cpp
+latency of 20 cases and, once per model, a GGUF export; the deployment table one export and ~20 s of
+benchmark per model and ``--align-mlp`` value. ``report`` prints the measured terms (mean ``own_seconds`` per
+module, recipe and stage) and every part's hours, and ``plan`` the hours of what is left, from the same
+measurements.
 
 With the Qwen2.5 family on a machine that has it (a GPU and the hub or its cache), the paper's study is::
 
-    python benchmarks/study.py run --preset paper --work runs/study-paper --results benchmarks/results-paper \
-        --model Qwen/Qwen2.5-3B-Instruct --ratios 0.2 0.45
-    python benchmarks/study.py run --preset paper --work runs/study-paper --results benchmarks/results-paper \
-        --model Qwen/Qwen2.5-1.5B-Instruct --arms dense
-    python benchmarks/study.py report --results benchmarks/results-paper --figure paper_pareto.png \
-        --efficiency-figure paper_efficiency.png
+    python benchmarks/study.py run --module mpc --preset paper --work runs/study-paper \
+        --results benchmarks/results-paper --model Qwen/Qwen2.5-3B-Instruct --mlp-align 256
+    python benchmarks/study.py run --module mpc --preset paper --work runs/study-paper \
+        --results benchmarks/results-paper --model Qwen/Qwen2.5-1.5B-Instruct --mlp-align 256 --arms dense
+    python benchmarks/study.py report --results benchmarks/results-paper --figures docs/paper
 
-where the smaller dense model is the pick-a-smaller-model baseline of the removed-parameters-per-lost-point
-figure (``report`` draws it whenever such a result exists).
+(Qwen2.5-3B's hidden size, 2048, is a multiple of 256: there every tensor can be a k-quant.) The smaller dense
+model is the pick-a-smaller-model baseline of the removed-parameters-per-lost-point figure.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import os
 import shutil
 import sys
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
+from transformers import TrainerCallback
 
-from bpf_train.config import PRESETS, resolve
+from bpf_train import recipes
+from bpf_train.config import PRESETS, RECIPES, RunConfig, resolve
 from bpf_train.models import EMBEDDED
-from bpf_train.plots import pareto, removed_per_lost_point
+from bpf_train.plots import cascade_pareto, pareto, removed_per_lost_point
 from bpf_train.rewards import ROLLOUTS
-from bpf_train.run import RESULTS, prepare_folder, run
-from bpf_train.stages import last_checkpoint
+from bpf_train.run import LOCAL_KEYS, RESULTS, _versions, prepare_folder, run
+from bpf_train.stages import FINAL, last_checkpoint, stage_seconds
 
+SCRIPT = "python benchmarks/study.py"
 RESULTS_DIR = Path(__file__).parent / "results"
+MODULES = ("mpc", "decision")
+PRUNED = RECIPES[1:]
+"""The pruned arms, in the report's order."""
 BEHAVIORS = ("centerline", "refvel", "reverse", "smooth")
-RECIPES = ("ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl")
-CHECKPOINTS = shutil.ignore_patterns("checkpoint-*")
-SHARED_SFT = ("dense", "ptp", "ptp+r", "bpf-rl")
-"""Recipes whose SFT stage trains without pruning, so one SFT per seed serves them all."""
+ERRORS = ("E_c", "E_v", "E_r", "E_s")
+SHARED_SFT = ("ptp", "ptp+r", "bpf-rl")
+"""Arms whose SFT stage does not prune: they copy the dense arm's."""
+SHARED_PREFIX = ("sft-stage", "bpf-sft-rl")
+"""Arms that prune during SFT: they resume from the dense arm's SFT checkpoint just before their event."""
+PREFIX = "prefix-"
+SHARED = "shared.json"
+"""What a run folder took from other arms' (stage -> source run, steps, seconds)."""
+CASCADE_RECIPE = "bpf-sft-rl"
+CASCADE_PAIRS = ((0.0, 0.0), (0.1, 0.1), (0.3, 0.1), (0.1, 0.3), (0.3, 0.3), (0.45, 0.1))
+"""(decision ratio, MPC ratio) of the paper's cascade (Figs. 5-6); 0 is the dense arm."""
+DECISION_CASES = 200
+MLP_ALIGN = 32
+QUANT = "Q5_K_M"
+CHECKPOINTS = shutil.ignore_patterns("checkpoint-*", f"{PREFIX}*")
 
 
-def arms(ratios: list[float]) -> list[tuple[str, float]]:
-    return [("dense", 0.0)] + [(recipe, ratio) for ratio in ratios for recipe in RECIPES]
+# --------------------------------------------------------------------------------------------- settings
+
+
+@dataclass
+class Study:
+    """The settings every arm of one study shares, and where its runs and results go."""
+
+    preset: str = "cpu-study"
+    model: str = EMBEDDED
+    work: Path = Path("runs/study")
+    results: Path = RESULTS_DIR
+    decision_cases: int = DECISION_CASES
+    mlp_align: int = MLP_ALIGN
+    overrides: dict = field(default_factory=dict)
+    keep_checkpoints: bool = False
+
+    @property
+    def tag(self) -> str:
+        return "" if self.model == EMBEDDED else self.model.replace("/", "_") + "-"
+
+    def name(self, module: str, recipe: str, ratio: float, seed: int) -> str:
+        return f"{self.tag}{module}-{recipe}-{0 if recipe == 'dense' else ratio:g}-s{seed}"
+
+    def folder(self, module: str, recipe: str, ratio: float, seed: int) -> Path:
+        return self.work / self.name(module, recipe, ratio, seed)
+
+    def result(self, module: str, recipe: str, ratio: float, seed: int) -> Path:
+        return self.results / f"{self.name(module, recipe, ratio, seed)}.json"
+
+    def config(self, module: str, recipe: str, ratio: float, seed: int) -> RunConfig:
+        overrides = {
+            "module": module,
+            "recipe": recipe,
+            "target": 0.0 if recipe == "dense" else ratio,
+            "seed": seed,
+            "model": self.model,
+            "run_dir": str(self.folder(module, recipe, ratio, seed)),
+            "eval_decision_cases": self.decision_cases,
+            "prune_mlp_align": self.mlp_align,
+            **self.overrides,
+        }
+        return resolve(self.preset, overrides=overrides)
+
+    def flags(self) -> str:
+        """The command-line flags that give this study (those that differ from the defaults)."""
+        default, parts = Study(), []
+        for option, value in (
+            ("--preset", self.preset),
+            ("--model", self.model),
+            ("--work", self.work),
+            ("--results", self.results),
+            ("--decision-cases", self.decision_cases),
+            ("--mlp-align", self.mlp_align),
+        ):
+            if value != getattr(default, option[2:].replace("-", "_")):
+                parts.append(f"{option} {value}")
+        parts += [f"--set {key}={value}" for key, value in self.overrides.items()]
+        return "".join(" " + part for part in parts)
 
 
 def parse_arm(arm: str, parser: argparse.ArgumentParser) -> tuple[str, float]:
@@ -68,106 +220,417 @@ def parse_arm(arm: str, parser: argparse.ArgumentParser) -> tuple[str, float]:
         target = float(ratio)
     except ValueError:
         target = None
-    if recipe not in RECIPES or target is None or not 0 < target < 1:
+    if recipe not in PRUNED or target is None or not 0 < target < 1:
         parser.error(
-            f"arm {arm!r}: expected recipe@ratio with recipe in {', '.join(RECIPES)} and 0 < ratio < 1"
+            f"arm {arm!r}: expected recipe@ratio with recipe in {', '.join(PRUNED)} and 0 < ratio < 1"
         )
     return (recipe, target)
 
 
-def name(recipe: str, ratio: float, seed: int, model_tag: str) -> str:
-    return f"{model_tag}{recipe}-{ratio:g}-s{seed}"
+def arms(ratios, with_dense: bool = True, recipes_=PRUNED) -> list[tuple[str, float]]:
+    """Arms in the order they must run (the ones a later arm shares come first)."""
+    return [("dense", 0.0)] * with_dense + [(recipe, ratio) for ratio in ratios for recipe in recipes_]
 
 
-def _share(recipe: str, dense: Path, ptp: Path, folder: Path) -> None:
-    """Copy into a new arm's ``folder`` the stages it shares: the dense arm's SFT, and for ``ptp`` the dense
-    arm's last RL checkpoint, for ``ptp+r`` the ``ptp`` arm's RL stage (only those that are finished)."""
-    if recipe in SHARED_SFT[1:] and (dense / "sft" / "final").is_dir() and not (folder / "sft").exists():
-        shutil.copytree(dense / "sft", folder / "sft", ignore=CHECKPOINTS)
-    if (folder / "rl").exists():
-        return
-    if recipe == "ptp" and (dense / "rl" / "final").is_dir():
-        checkpoint = last_checkpoint(dense / "rl")
-        if checkpoint is not None and (checkpoint / ROLLOUTS).is_file():
-            shutil.copytree(checkpoint, folder / "rl" / checkpoint.name)
-    if recipe == "ptp+r" and (ptp / "rl" / "final").is_dir():
-        shutil.copytree(ptp / "rl", folder / "rl", ignore=CHECKPOINTS)
+def arm_label(recipe: str, ratio: float) -> str:
+    return "dense" if recipe == "dense" else f"{recipe}@{ratio:g}"
+
+
+# ------------------------------------------------------------------------------------------ the arms
+
+
+class KeepPrefix(TrainerCallback):
+    """Saves a checkpoint after each of ``steps`` optimizer steps and keeps a copy of it as ``prefix-<step>``
+    next to the checkpoints, out of the trainer's rotation (``save_total_limit``), for arms that share the
+    steps before it."""
+
+    def __init__(self, steps: set[int]):
+        self.steps = steps
+
+    def on_step_end(self, args, state, control, **kwargs):
+        if state.global_step in self.steps:
+            control.should_save = True
+
+    def on_save(self, args, state, control, **kwargs):
+        folder = Path(args.output_dir)
+        if state.global_step in self.steps and state.is_world_process_zero:
+            _copy(folder / f"checkpoint-{state.global_step}", folder / f"{PREFIX}{state.global_step}")
+
+
+def _copy(source: Path, target: Path, ignore=None) -> None:
+    """Copy a folder; the target appears complete or not at all."""
+    partial = target.with_name(target.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    shutil.copytree(source, partial, ignore=ignore)
+    partial.rename(target)
+
+
+def sft_event_step(config: RunConfig, recipe: str) -> int:
+    """The SFT step at which ``recipe`` prunes with ``config``'s step budgets."""
+    schedule = recipes.schedule(dataclasses.replace(config, recipe=recipe, target=0.5))
+    return schedule.for_stage("sft")[0].step
+
+
+def _same_training(source: Path, config: RunConfig) -> bool:
+    """Whether the run in ``source`` has ``config``'s settings in everything but the recipe and target."""
+    saved = source / "config.yaml"
+    if not saved.is_file():
+        return False
+    old, new = RunConfig.load(saved).to_dict(), config.to_dict()
+    differ = [k for k in new if k not in (*LOCAL_KEYS, "recipe", "target") and old.get(k) != new[k]]
+    if differ:
+        print(
+            f"{config.folder.name}: not sharing {source.name}'s steps: settings differ in {', '.join(differ)}"
+        )
+    return not differ
+
+
+def _checkpoint_seconds(checkpoint: Path) -> float:
+    """Training seconds up to a checkpoint, from its trainer state's log."""
+    state = json.loads((checkpoint / "trainer_state.json").read_text())
+    return stage_seconds(state["log_history"]) or 0.0
+
+
+def _stage_log_seconds(stage: Path) -> float:
+    return stage_seconds(json.loads((stage / "log.json").read_text())) or 0.0
+
+
+def share(study: Study, config: RunConfig) -> dict:
+    """Copy into a new arm's folder the steps it shares with arms already trained (see the module docstring);
+    returns and records (``shared.json``) what it took: stage -> source run, steps and seconds."""
+    folder, module, recipe, seed = config.folder, config.module, config.recipe, config.seed
+    record = folder / SHARED
+    shared = json.loads(record.read_text()) if record.is_file() else {}
+    dense = study.folder(module, "dense", 0.0, seed)
+    if not (folder / "sft").exists():
+        if recipe in SHARED_SFT and (dense / "sft" / FINAL).is_dir() and _same_training(dense, config):
+            _copy(dense / "sft", folder / "sft", ignore=CHECKPOINTS)
+            shared["sft"] = {"from": dense.name, "steps": config.sft_steps,
+                             "seconds": _stage_log_seconds(dense / "sft")}  # fmt: skip
+        elif recipe in SHARED_PREFIX:
+            step = sft_event_step(config, recipe) - 1
+            prefix = dense / "sft" / f"{PREFIX}{step}"
+            if (prefix / "trainer_state.json").is_file() and _same_training(dense, config):
+                _copy(prefix, folder / "sft" / f"checkpoint-{step}")
+                shared["sft"] = {"from": dense.name, "steps": step, "seconds": _checkpoint_seconds(prefix)}
+    if not (folder / "rl").exists():
+        if recipe == "ptp" and (dense / "rl" / FINAL).is_dir() and _same_training(dense, config):
+            checkpoint = last_checkpoint(dense / "rl")
+            if checkpoint is not None and (checkpoint / ROLLOUTS).is_file():
+                _copy(checkpoint, folder / "rl" / checkpoint.name)
+                shared["rl"] = {"from": dense.name, "steps": int(checkpoint.name.split("-")[1]),
+                                "seconds": _checkpoint_seconds(checkpoint)}  # fmt: skip
+        ptp = study.folder(module, "ptp", config.target, seed)
+        if recipe == "ptp+r" and (ptp / "rl" / FINAL).is_dir() and _same_training(ptp, config):
+            _copy(ptp / "rl", folder / "rl", ignore=CHECKPOINTS)
+            shared["rl"] = {"from": ptp.name, "steps": config.rl_steps,
+                            "seconds": _stage_log_seconds(ptp / "rl")}  # fmt: skip
+    record.write_text(json.dumps(shared, indent=1))
+    return shared
+
+
+def _prefix_callbacks(config: RunConfig) -> dict:
+    """The dense arm keeps its SFT checkpoints just before the SFT events of the arms that share them."""
+    if config.recipe != "dense":
+        return {}
+    steps = {sft_event_step(config, recipe) - 1 for recipe in SHARED_PREFIX} - {0}
+    return {"sft": [KeepPrefix(steps)]} if steps else {}
 
 
 def _drop_checkpoints(folder: Path, keep_last_rl: bool) -> None:
     """Free a finished arm's checkpoints (about 1.5 GB each for SmolLM2 with AdamW state); the final models,
-    logs and results stay. The dense arm keeps its last RL checkpoint, which ``ptp`` resumes from."""
+    logs, results and SFT prefixes stay. The dense arm keeps its last RL checkpoint, which ``ptp`` resumes from."""
     keep = last_checkpoint(folder / "rl") if keep_last_rl else None
     for checkpoint in folder.glob("*/checkpoint-*"):
         if checkpoint != keep:
             shutil.rmtree(checkpoint)
 
 
-def run_arm(recipe: str, ratio: float, seed: int, args) -> Path:
-    tag = "" if args.model == EMBEDDED else args.model.replace("/", "_") + "-"
-    out = args.results / f"{name(recipe, ratio, seed, tag)}.json"
+def _without_lists(mapping: dict) -> dict:
+    return {k: v for k, v in mapping.items() if not isinstance(v, list)}
+
+
+def run_arm(study: Study, module: str, recipe: str, ratio: float, seed: int) -> Path:
+    """Train, evaluate and summarise one arm (or resume it, or find it done); returns its results file."""
+    out = study.result(module, recipe, ratio, seed)
     if out.is_file():
         print(f"{out.name}: done")
         return out
-    folder = args.work / name(recipe, ratio, seed, tag)
-    config = resolve(
-        args.preset,
-        overrides={
-            "recipe": recipe,
-            "target": ratio,
-            "seed": seed,
-            "run_dir": str(folder),
-            "model": args.model,
-        },
-    )
-    dense = args.work / name("dense", 0.0, seed, tag)
+    config = study.config(module, recipe, ratio, seed)
+    folder = config.folder
     if not (folder / RESULTS).is_file():
         prepare_folder(config)
-        _share(recipe, dense, args.work / name("ptp", ratio, seed, tag), folder)
-        run(config)
-    if not args.keep_checkpoints:
+        share(study, config)
+        run(config, callbacks=_prefix_callbacks(config))
+    if not study.keep_checkpoints:
         _drop_checkpoints(folder, keep_last_rl=recipe == "dense")
     results = json.loads((folder / RESULTS).read_text())
-    summary = {
-        key: results[key]
-        for key in (
-            "module",
-            "recipe",
-            "target",
-            "seed",
-            "model",
-            "params",
-            "params_dense",
-            "pruning",
-            "seconds",
-            "versions",
-            "config",
-        )
+    shared = json.loads((folder / SHARED).read_text()) if (folder / SHARED).is_file() else {}
+    keys = ("module", "recipe", "target", "seed", "model", "params", "params_dense", "pruning", "seconds",
+            "versions", "config", "command")  # fmt: skip
+    summary = {"kind": "arm", **{key: results[key] for key in keys}}
+    summary["eval"] = _without_lists(results["eval"])
+    summary["shared"] = shared
+    summary["own_seconds"] = {
+        stage: max(0.0, seconds - shared.get(stage, {}).get("seconds", 0.0))
+        for stage, seconds in results["seconds"].items()
     }
-    summary["eval"] = {k: v for k, v in results["eval"].items() if k != "episodes"}
-    summary["command"] = " ".join(sys.argv)
-    args.results.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(summary, indent=1, default=str))
+    _write(out, summary)
     return out
 
 
-def _short(model: str) -> str:
-    return model.split(":")[-1].split("/")[-1]
+def _write(path: Path, content: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps(content, indent=1, default=str))
+    partial.rename(path)
 
 
-def report(paths: list[Path], figure: Path, efficiency_figure: Path) -> str:
-    """The markdown table of every arm (mean over seeds) and the two figures.
+# ------------------------------------------------------------------------------ cascade and deployment
 
-    "M removed per lost point" is the paper's efficiency measure: parameters removed (millions) per point
-    of AvgImprove lost against the dense arm of the same model; for a smaller dense model, against the
-    largest dense model in the results (the pick-a-smaller-model baseline).
-    """
-    groups: dict[tuple[str, str, float], list[dict]] = {}
-    for path in paths:
+
+def _cascade_recipe(ratio: float) -> str:
+    return "dense" if ratio == 0 else CASCADE_RECIPE
+
+
+def pair_label(decision: float, mpc: float) -> str:
+    return f"{decision:.0%}/{mpc:.0%}"
+
+
+def cascade_result(study: Study, decision: float, mpc: float, seed: int) -> Path:
+    return study.results / f"{study.tag}cascade-d{decision:g}-m{mpc:g}-s{seed}.json"
+
+
+def _versions_with_llama() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        llama = version("llama-cpp-python")
+    except PackageNotFoundError:
+        llama = "not installed"
+    return {**_versions(), "llama-cpp-python": llama}
+
+
+def gguf(study: Study, run_dir: Path, align_mlp: int, threads: int) -> Path:
+    """The run's final model exported to Q5_K_M (kept in ``<work>/gguf``; written once)."""
+    from bpf_train.cli import final_model
+    from bpf_train.deploy import ExportConfig, export_model
+
+    path = study.work / "gguf" / f"{run_dir.name}-{QUANT}-align{align_mlp}.gguf"
+    if not path.is_file():
+        partial = path.with_name(path.name + ".partial")
+        config = ExportConfig(
+            model=str(final_model(run_dir)),
+            output=str(partial),
+            quant=QUANT,
+            align_mlp=align_mlp,
+            threads=threads,
+        )
+        print(export_model(config).summary(), flush=True)
+        partial.rename(path)
+    return path
+
+
+def run_pair(study: Study, decision: float, mpc: float, seed: int, args) -> Path | None:
+    """One cascade pair: end-to-end AvgImprove (transformers, greedy) and llama.cpp latency; None if a run
+    it needs is not finished."""
+    from transformers import AutoTokenizer
+
+    from bpf_train.cli import final_model
+    from bpf_train.deploy import CascadeCase, LlamaCppRunner, run_cascade
+    from bpf_train.evaluate import evaluate_mpc, evaluation_prompts
+    from bpf_train.stages import load_model
+
+    out = cascade_result(study, decision, mpc, seed)
+    if out.is_file():
+        print(f"{out.name}: done")
+        return out
+    ratios = {"decision": decision, "mpc": mpc}
+    runs = {m: study.folder(m, _cascade_recipe(r), r, seed) for m, r in ratios.items()}
+    missing = [m for m, folder in runs.items() if not (folder / RESULTS).is_file()]
+    if missing:
+        needed = ", ".join(f"{m} {arm_label(_cascade_recipe(ratios[m]), ratios[m])}" for m in missing)
+        print(f"cascade {pair_label(decision, mpc)} seed {seed}: needs the finished {needed} arm")
+        return None
+    configs = {m: RunConfig.load(folder / "config.yaml") for m, folder in runs.items()}
+    trained = {m: json.loads((folder / RESULTS).read_text()) for m, folder in runs.items()}
+    seconds, load = {}, [os.getloadavg()[0]]
+
+    started = time.perf_counter()
+    models = {m: load_model(final_model(folder), configs[m]) for m, folder in runs.items()}
+    tokenizer = AutoTokenizer.from_pretrained(final_model(runs["mpc"]))
+    evaluation = evaluate_mpc(models["mpc"], tokenizer, configs["mpc"], decision_model=models["decision"])
+    seconds["eval"] = time.perf_counter() - started
+
+    started = time.perf_counter()
+    files = {m: gguf(study, folder, args.align_mlp, args.threads) for m, folder in runs.items()}
+    seconds["export"] = time.perf_counter() - started
+
+    started = time.perf_counter()
+    prompts_ = evaluation_prompts(configs["mpc"])[:: configs["mpc"].eval_episodes][: args.latency_cases]
+    cases = [CascadeCase(p.command, p.decision, p.with_decision) for p in prompts_]
+    with (
+        LlamaCppRunner(files["decision"], n_ctx=args.n_ctx, threads=args.threads) as first,
+        LlamaCppRunner(files["mpc"], n_ctx=args.n_ctx, threads=args.threads) as second,
+    ):
+        done = run_cascade(
+            first, second, cases, decision_max_tokens=configs["decision"].completion_tokens,
+            mpc_max_tokens=configs["mpc"].completion_tokens,
+        )  # fmt: skip
+    seconds["latency"] = time.perf_counter() - started
+    load.append(os.getloadavg()[0])
+    rows = []
+    for result in done:
+        row = {"case": result.case, "seconds": result.seconds}
+        for stage in ("decision", "mpc"):
+            c = getattr(result, stage)
+            row |= {f"{stage}_prompt_tokens": c.prompt_tokens, f"{stage}_tokens": c.generated_tokens,
+                    f"{stage}_seconds": c.seconds, f"{stage}_text": c.text}  # fmt: skip
+        rows.append(row)
+    numbers = [key for key in rows[0] if key != "case" and not key.endswith("_text")]
+    latency = {key: float(np.mean([row[key] for row in rows])) for key in numbers}
+    summary = {
+        "kind": "cascade", "decision_target": decision, "mpc_target": mpc, "seed": seed, "model": study.model,
+        "runs": {m: folder.name for m, folder in runs.items()},
+        "params": {m: trained[m]["params"] for m in runs},
+        "alone": {"mpc_avg_improve": trained["mpc"]["eval"]["avg_improve"],
+                  "decision_accuracy": trained["decision"]["eval"]["accuracy"]},
+        "eval": _without_lists(evaluation),
+        "latency": {**latency, "quant": QUANT, "align_mlp": args.align_mlp, "threads": args.threads,
+                    "cases": rows},
+        "seconds": seconds, "load_average": load, "command": " ".join(sys.argv),
+        "versions": _versions_with_llama(),
+    }  # fmt: skip
+    _write(out, summary)
+    return out
+
+
+def deploy_result(study: Study, module: str, seed: int) -> Path:
+    return study.results / f"{study.tag}deploy-{module}-s{seed}.json"
+
+
+def run_deploy(study: Study, module: str, seed: int, args) -> Path | None:
+    """The deployment table of one module's trained models (dense and ``bpf-sft-rl`` at every ratio)."""
+    from bpf_train.deploy import bench_models
+
+    out = deploy_result(study, module, seed)
+    if out.is_file():
+        print(f"{out.name}: done")
+        return out
+    arms_ = [(_cascade_recipe(r), r) for r in (0.0, *args.ratios)]
+    runs = {(recipe, r): study.folder(module, recipe, r, seed) for recipe, r in arms_}
+    missing = [arm_label(*arm) for arm, folder in runs.items() if not (folder / RESULTS).is_file()]
+    if missing:
+        print(f"deploy {module} seed {seed}: needs the finished {', '.join(missing)} arm(s)")
+        return None
+    load, started = [os.getloadavg()[0]], time.perf_counter()
+    rows, files = [], []
+    for (recipe, ratio), folder in runs.items():
+        for align in args.align_mlp:
+            files.append(gguf(study, folder, align, args.threads))
+            trained = json.loads((folder / RESULTS).read_text())
+            rows.append({"recipe": recipe, "target": ratio, "align_mlp": align, "run": folder.name,
+                         "params": trained["params"]})  # fmt: skip
+    export_seconds = time.perf_counter() - started
+    started = time.perf_counter()
+    measured = bench_models(
+        files, n_prompt=args.n_prompt, n_gen=args.n_gen, repetitions=args.repetitions, threads=args.threads
+    )
+    for row, result in zip(rows, measured, strict=True):
+        row.update(dataclasses.asdict(result))
+    load.append(os.getloadavg()[0])
+    summary = {
+        "kind": "deploy", "module": module, "seed": seed, "model": study.model, "quant": QUANT,
+        "settings": {"n_prompt": args.n_prompt, "n_gen": args.n_gen, "repetitions": args.repetitions,
+                     "threads": args.threads},
+        "rows": rows, "seconds": {"export": export_seconds, "bench": time.perf_counter() - started},
+        "load_average": load, "command": " ".join(sys.argv), "versions": _versions_with_llama(),
+    }  # fmt: skip
+    _write(out, summary)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ the report
+
+
+def load_results(folder: Path) -> dict[str, list[dict]]:
+    """The results JSONs of ``folder`` by kind ('arm', 'cascade', 'deploy'); older arm files (no kind, no
+    module) are MPC arms."""
+    found: dict[str, list[dict]] = {"arm": [], "cascade": [], "deploy": []}
+    for path in sorted(Path(folder).glob("*.json")):
         result = json.loads(path.read_text())
-        groups.setdefault((result["model"], result["recipe"], result["target"]), []).append(result)
-    score = {arm: np.array([g["eval"]["avg_improve"] for g in group]) for arm, group in groups.items()}
-    params = {arm: float(np.mean([g["params"] for g in group])) for arm, group in groups.items()}
+        result.setdefault("kind", "arm")
+        if result["kind"] == "arm":
+            result.setdefault("module", "mpc")
+        result["path"] = path
+        found[result["kind"]].append(result)
+    return found
+
+
+def score(result: dict) -> float:
+    """AvgImprove % (MPC) or accuracy % (decision)."""
+    evaluation = result["eval"]
+    return evaluation["avg_improve"] if result["module"] == "mpc" else 100 * evaluation["accuracy"]
+
+
+def _mean_sd(values, digits: int = 1) -> str:
+    values = [v for v in values if not (isinstance(v, float) and math.isnan(v))]
+    if not values:
+        return "-"
+    spread = f"{np.std(values, ddof=1):.{digits}f}" if len(values) > 1 else "-"
+    return f"{np.mean(values):.{digits}f} ± {spread}"
+
+
+def _sd(values) -> float:
+    return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+
+
+def paired(a: list[dict], b: list[dict]) -> dict[int, float]:
+    """Per seed both arms have: score(a) - score(b)."""
+    first, second = {r["seed"]: score(r) for r in a}, {r["seed"]: score(r) for r in b}
+    return {seed: first[seed] - second[seed] for seed in sorted(first.keys() & second.keys())}
+
+
+def link(a: list[dict] | None, b: list[dict] | None, strict: bool) -> bool | None:
+    """Whether ``A > B`` (strict) or ``A >= B`` holds on the paired differences; None when undecided."""
+    if not a or not b:
+        return None
+    d = list(paired(a, b).values())
+    if len(d) < 2:
+        return None
+    mean, sd = float(np.mean(d)), float(np.std(d, ddof=1))
+    return mean > sd if strict else mean >= -sd
+
+
+def ordering(group: dict[str, list[dict]]) -> str:
+    """The sentence on the paper's ordering at one ratio (``group``: recipe -> results), by :func:`link`."""
+    links = [("bpf-sft-rl", "bpf-rl", False), ("bpf-rl", "ptp+r", True), ("ptp+r", "ptp", False)]
+    links += [(other, "sft-stage", False) for other in ("ptp", "ptp+r", "bpf-rl", "bpf-sft-rl")]
+    missing = [r for r in PRUNED if r not in group]
+    if missing:
+        return f"cannot be decided yet: no {', '.join(missing)} result"
+    verdicts = {(a, b): link(group[a], group[b], strict) for a, b, strict in links}
+    if any(v is None for v in verdicts.values()):
+        return "cannot be decided yet: fewer than 2 seeds paired for some arms"
+
+    def text(a, b, strict):
+        d = list(paired(group[a], group[b]).values())
+        return f"{a} {'>' if strict else '>='} {b} ({np.mean(d):+.1f} ± {np.std(d, ddof=1):.1f})"
+
+    failed = [text(a, b, strict) for a, b, strict in links if not verdicts[(a, b)]]
+    if not failed:
+        return "holds: " + ", ".join(text(a, b, s) for a, b, s in links[:3]) + ", and sft-stage is lowest"
+    return "does not hold: " + "; ".join(failed) + " fails"
+
+
+def module_report(module: str, results: list[dict], figures: Path) -> str:
+    """Per model and ratio: the arms' table, the paired differences and the ordering sentence; the module's
+    Pareto and removed-per-lost-point figures."""
+    groups: dict[tuple[str, str, float], list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["model"], r["recipe"], r["target"]), []).append(r)
+    params = {arm: float(np.mean([r["params"] for r in group])) for arm, group in groups.items()}
+    mean = {arm: float(np.mean([score(r) for r in group])) for arm, group in groups.items()}
     dense = {arm[0]: arm for arm in groups if arm[1] == "dense"}
     largest = max(dense, key=lambda model: params[dense[model]], default=None)
 
@@ -176,74 +639,320 @@ def report(paths: list[Path], figure: Path, efficiency_figure: Path) -> str:
         reference = dense.get(largest if recipe == "dense" else model)
         if reference is None or reference == arm:
             return None
-        lost = score[reference].mean() - score[arm].mean()
+        lost = mean[reference] - mean[arm]
         return (params[reference] - params[arm]) / 1e6 / lost if lost > 0 else math.inf
 
-    lines = [
-        "| model | arm | target | seeds | parameters (M) | AvgImprove % (mean ± sd) | "
-        "M removed per lost point | E_c | E_v | E_r | E_s | parse % | tokens |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    what = "AvgImprove %" if module == "mpc" else "accuracy %"
+    columns = ["model", "arm", "target", "seeds", "parameters (M)", f"{what} (mean ± sd)"]
+    columns += [
+        "M removed per lost point",
+        *((*ERRORS, "parse %") if module == "mpc" else ("format %",)),
+        "tokens",
     ]
-    order = {r: i for i, r in enumerate(("dense", *RECIPES))}
-    bars = []
-    for arm in sorted(groups, key=lambda a: (-params[dense.get(a[0], a)], a[2], order.get(a[1], 99))):
-        model, recipe, target = arm
-        group, scores = groups[arm], score[arm]
-        errors = [  # over the runs in which some answer parsed; none is '-'
-            np.mean(
-                [e for g in group if not np.isnan(e := g["eval"]["per_behavior"][b]["error"])] or [np.nan]
-            )
-            for b in BEHAVIORS
-        ]
-        spread = f"{scores.std(ddof=1):.1f}" if len(scores) > 1 else "-"
-        efficiency = removed_per_point(arm)
-        if efficiency is not None and math.isfinite(efficiency):
-            label = f"{_short(model)}\n{recipe} {target:.0%}" if len(dense) > 1 else f"{recipe}\n{target:.0%}"
-            bars.append((label, recipe, efficiency))
-        lines.append(
-            f"| {_short(model)} | {recipe} | {target:g} | {len(group)} | {params[arm] / 1e6:.1f} | "
-            f"{scores.mean():.1f} ± {spread} | "
-            + ("-" if efficiency is None else "no loss" if math.isinf(efficiency) else f"{efficiency:.2f}")
-            + " | "
-            + " | ".join("-" if np.isnan(e) else f"{e:.3f}" for e in errors)
-            + f" | {100 * np.mean([g['eval']['parse_rate'] for g in group]):.0f} | "
-            f"{np.mean([g['eval']['tokens_per_answer'] for g in group]):.0f} |"
+
+    def row(arm) -> str:
+        group, efficiency = groups[arm], removed_per_point(arm)
+        cells = [_short(arm[0]), arm[1], f"{arm[2]:g}", str(len(group)), f"{params[arm] / 1e6:.1f}"]
+        cells.append(_mean_sd([score(r) for r in group]))
+        cells.append(
+            "-" if efficiency is None else "no loss" if math.isinf(efficiency) else f"{efficiency:.2f}"
         )
-    pareto(paths, figure, title="Schedule study: parameters vs AvgImprove (MPC module)")
+        if module == "mpc":
+            cells += [_mean_sd([r["eval"]["per_behavior"][b]["error"] for r in group], 3) for b in BEHAVIORS]
+            cells.append(f"{100 * np.mean([r['eval']['parse_rate'] for r in group]):.0f}")
+        else:
+            cells.append(f"{100 * np.mean([r['eval']['format_rate'] for r in group]):.0f}")
+        cells.append(f"{np.mean([r['eval']['tokens_per_answer'] for r in group]):.0f}")
+        return "| " + " | ".join(cells) + " |"
+
+    order = {recipe: i for i, recipe in enumerate(RECIPES)}
+    lines = [f"## {'MPC' if module == 'mpc' else 'Decision'} module ({what})"]
+    bars = []
+    for model in sorted({arm[0] for arm in groups}, key=lambda m: -params.get(dense.get(m), 0)):
+        mine = sorted((a for a in groups if a[0] == model), key=lambda a: (a[2], order[a[1]]))
+        for target in sorted({a[2] for a in mine if a[1] != "dense"}) or [None]:
+            shown = [a for a in mine if a[1] == "dense" or a[2] == target]
+            title = _short(model) + (f", {target:.0%}" if target else "")
+            lines += ["", f"### {title}", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+            lines += [row(arm) for arm in shown]
+            if target is None:
+                continue
+            at = {a[1]: groups[a] for a in shown if a[1] != "dense"}
+            lines.append("")
+            for a in ("bpf-sft-rl", "bpf-rl"):
+                if a in at and "ptp+r" in at:
+                    d = paired(at[a], at["ptp+r"])
+                    each = ", ".join(f"s{seed} {v:+.1f}" for seed, v in d.items())
+                    lines.append(f"- paired {a} - ptp+r: {_mean_sd(list(d.values()))} points ({each})")
+            lines.append(f"- at {target:.0%}, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, "
+                         f"sft-stage lowest) {ordering(at)}.")  # fmt: skip
+        for arm in mine:
+            efficiency = removed_per_point(arm)
+            if efficiency is not None and math.isfinite(efficiency):
+                label = f"{arm[1]}\n{arm[2]:.0%}"
+                bars.append((f"{_short(model)}\n{label}" if len(dense) > 1 else label, arm[1], efficiency))
+    figures.mkdir(parents=True, exist_ok=True)
+    name = "AvgImprove" if module == "mpc" else "decision accuracy"
+    pareto([r["path"] for r in results], figures / f"study_{module}_pareto.png",
+           title=f"Schedule study: parameters vs {name} ({module} module)")  # fmt: skip
     if bars:
-        removed_per_lost_point(bars, efficiency_figure)
+        removed_per_lost_point(bars, figures / f"study_{module}_efficiency.png")
     return "\n".join(lines)
 
 
-def main() -> None:
+def _short(model: str) -> str:
+    return model.split(":")[-1].split("/")[-1]
+
+
+def cascade_report(results: list[dict], figures: Path) -> str:
+    groups: dict[tuple[float, float], list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["decision_target"], r["mpc_target"]), []).append(r)
+    lines = ["## The cascade (decision -> MPC, BPF-SFT/RL; latency on llama.cpp Q5_K_M)", "",
+             "| pair (decision/MPC) | seeds | parameters decision + MPC (M) | end-to-end AvgImprove % | "
+             "MPC alone % | decision accuracy % | decision tokens | MPC tokens | latency s | decision s | MPC s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    points = []
+    for (d, m), group in sorted(groups.items()):
+        total = [(r["params"]["decision"] + r["params"]["mpc"]) / 1e6 for r in group]
+        latency = [r["latency"]["seconds"] for r in group]
+        scores = [r["eval"]["avg_improve"] for r in group]
+        lines.append(
+            f"| {pair_label(d, m)} | {len(group)} | {np.mean(total):.1f} | {_mean_sd(scores)} | "
+            f"{_mean_sd([r['alone']['mpc_avg_improve'] for r in group])} | "
+            f"{_mean_sd([100 * r['alone']['decision_accuracy'] for r in group])} | "
+            f"{np.mean([r['latency']['decision_tokens'] for r in group]):.0f} | "
+            f"{np.mean([r['latency']['mpc_tokens'] for r in group]):.0f} | {_mean_sd(latency, 2)} | "
+            f"{np.mean([r['latency']['decision_seconds'] for r in group]):.2f} | "
+            f"{np.mean([r['latency']['mpc_seconds'] for r in group]):.2f} |"
+        )
+        points.append({"label": pair_label(d, m), "params": float(np.mean(total)), "latency": float(np.mean(latency)),
+                       "latency_sd": _sd(latency), "score": float(np.mean(scores)), "score_sd": _sd(scores)})  # fmt: skip
+    cascade_pareto(points, figures / "study_cascade.png")
+    return "\n".join(lines)
+
+
+def deploy_report(results: list[dict]) -> str:
+    from bpf_train.deploy import BenchResult, format_bench_table
+
+    lines = ["## Deployment of the trained models (llama.cpp Q5_K_M)"]
+    names = [f.name for f in dataclasses.fields(BenchResult)]
+    for r in sorted(results, key=lambda r: (r["module"], r["seed"])):
+        s = r["settings"]
+        lines += ["", f"### {r['module']} module, seed {r['seed']} ({s['threads']} thread(s), pp{s['n_prompt']} + "
+                  f"tg{s['n_gen']}, median of {s['repetitions']}; load average {r['load_average'][0]:.1f} -> "
+                  f"{r['load_average'][-1]:.1f})", ""]  # fmt: skip
+        rows = []
+        for row in r["rows"]:
+            name = "dense" if row["recipe"] == "dense" else f"{row['recipe']} {row['target']:.0%}"
+            label = f"{name} ({row['params'] / 1e6:.1f} M, align {row['align_mlp']})"
+            rows.append(BenchResult(**{**{k: row[k] for k in names}, "name": label}))
+        lines.append(format_bench_table(rows))
+    return "\n".join(lines)
+
+
+def _own_seconds(result: dict) -> dict[str, float]:
+    return result["own_seconds"] if "own_seconds" in result else result["seconds"]
+
+
+def time_report(found: dict[str, list[dict]]) -> str:
+    """Measured own seconds per module, recipe and stage (mean over runs), and the hours of what ran."""
+    lines = ["## Time on 2 cores (mean own seconds per arm; shared steps counted once)", "",
+             "| module | arm | runs | SFT s | RL s | recovery s | eval s | total h |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    by_arm: dict[tuple[str, str], list[dict]] = {}
+    for r in found["arm"]:
+        by_arm.setdefault((r["module"], r["recipe"]), []).append(_own_seconds(r))
+    for (module, recipe), runs in sorted(by_arm.items(), key=lambda x: (x[0][0], RECIPES.index(x[0][1]))):
+        cells = [
+            f"{np.mean([s.get(stage, 0.0) for s in runs]):.0f}" for stage in ("sft", "rl", "recovery", "eval")
+        ]
+        lines.append(f"| {module} | {recipe} | {len(runs)} | {' | '.join(cells)} | "
+                     f"{np.mean([sum(s.values()) for s in runs]) / 3600:.2f} |")  # fmt: skip
+    parts = [("arms", sum(sum(_own_seconds(r).values()) for r in found["arm"]))]
+    parts.append(("cascade pairs", sum(sum(r["seconds"].values()) for r in found["cascade"])))
+    parts.append(("deployment tables", sum(sum(r["seconds"].values()) for r in found["deploy"])))
+    lines += ["", "So far: " + ", ".join(f"{name} {seconds / 3600:.1f} h" for name, seconds in parts) + "."]
+    return "\n".join(lines)
+
+
+def report(results_dir: Path, figures: Path) -> str:
+    """Every table (markdown) and figure of the study from the results JSONs in ``results_dir``."""
+    found = load_results(results_dir)
+    sections = []
+    for module in MODULES:
+        results = [r for r in found["arm"] if r["module"] == module]
+        if results:
+            sections.append(module_report(module, results, figures))
+    if found["cascade"]:
+        sections.append(cascade_report(found["cascade"], figures))
+    if found["deploy"]:
+        sections.append(deploy_report(found["deploy"]))
+    if found["arm"]:
+        sections.append(time_report(found))
+    return "\n\n".join(sections) or f"no results in {results_dir}"
+
+
+# -------------------------------------------------------------------------------------------- the plan
+
+
+def plan(study: Study, seeds: list[int]) -> str:
+    """What is not run yet, part by part in the issue's order, with the exact commands that run it and its
+    hours estimated from the arms already measured (mean own seconds of the same module and recipe)."""
+    found = load_results(study.results)
+    measured: dict[tuple[str, str], list[float]] = {}
+    for r in found["arm"]:
+        if r["model"] == study.model:
+            measured.setdefault((r["module"], r["recipe"]), []).append(sum(_own_seconds(r).values()))
+    flags = study.flags()
+    lines, number = [], 0
+
+    def arms_part(title: str, module: str, chosen: list[tuple[str, float]]) -> None:
+        nonlocal number
+        number += 1
+        todo = {s: [a for a in chosen if not study.result(module, *a, s).is_file()] for s in seeds}
+        count = sum(map(len, todo.values()))
+        known = [
+            np.mean(measured[(module, a[0])]) for s in seeds for a in todo[s] if (module, a[0]) in measured
+        ]
+        hours = (
+            f"about {sum(known) / 3600:.1f} h for {len(known)} of them at the measured times"
+            if known
+            else "no arm of these kinds measured yet"
+        )
+        lines.append(f"{number}. {title}: {len(chosen) * len(seeds) - count} of {len(chosen) * len(seeds)} arms done"
+                     + (f"; {count} to run ({hours})" if count else ""))  # fmt: skip
+        for s in seeds:
+            if todo[s]:
+                names = " ".join(arm_label(*a) for a in todo[s])
+                lines.append(f"   {SCRIPT} run --module {module} --seeds {s} --arms {names}{flags}")
+
+    seeds_flag = " ".join(map(str, seeds))
+    arms_part("MPC module at 20% and 45%, every arm", "mpc", arms((0.2, 0.45)))
+    arms_part("decision module at 20% and 45%, every arm", "decision", arms((0.2, 0.45)))
+    mpc_ratios = sorted({m for _, m in CASCADE_PAIRS if m})
+    decision_ratios = sorted({d for d, _ in CASCADE_PAIRS if d})
+    arms_part("the cascade's MPC models", "mpc", arms(mpc_ratios, recipes_=(CASCADE_RECIPE,)))
+    arms_part("the cascade's decision models", "decision", arms(decision_ratios, recipes_=(CASCADE_RECIPE,)))
+    pairs = [
+        (d, m, s) for d, m in CASCADE_PAIRS for s in seeds if not cascade_result(study, d, m, s).is_file()
+    ]
+    number += 1
+    lines.append(f"{number}. the cascade: {len(CASCADE_PAIRS) * len(seeds) - len(pairs)} of "
+                 f"{len(CASCADE_PAIRS) * len(seeds)} pairs done"
+                 + (f"; {', '.join(sorted({pair_label(d, m) for d, m, _ in pairs}))} to run" if pairs else ""))  # fmt: skip
+    if pairs:
+        lines.append(f"   {SCRIPT} cascade --seeds {seeds_flag}{flags}")
+    rest = [a for a in arms((0.1, 0.3), with_dense=False) if a[0] != CASCADE_RECIPE]
+    arms_part("MPC module at 10% and 30%, the other arms", "mpc", rest)
+    number += 1
+    left = [m for m in MODULES if not deploy_result(study, m, seeds[0]).is_file()]
+    lines.append(f"{number}. deployment of the trained models (seed {seeds[0]}): "
+                 + (f"{', '.join(left)} to run" if left else "done"))  # fmt: skip
+    if left:
+        lines.append(f"   {SCRIPT} deploy --modules {' '.join(left)} --seed {seeds[0]}{flags}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------- the CLI
+
+
+def _override(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--set takes KEY=VALUE (a RunConfig key), got {text!r}")
+    return key, yaml.safe_load(value)
+
+
+def _parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--preset", default="cpu-study", choices=tuple(PRESETS))
+    common.add_argument("--model", default=EMBEDDED)
+    common.add_argument(
+        "--work", type=Path, default=Path("runs/study"), help="run folders (checkpoints, GGUF)"
+    )
+    common.add_argument("--results", type=Path, default=RESULTS_DIR, help="results JSONs (committed)")
+    common.add_argument(
+        "--decision-cases", type=int, default=DECISION_CASES, help="decision evaluation cases"
+    )
+    common.add_argument("--mlp-align", type=int, default=MLP_ALIGN, help="kept MLP widths a multiple of this")
+    common.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE",
+                        help="a RunConfig setting for every arm (repeatable)")  # fmt: skip
+    seeded = argparse.ArgumentParser(add_help=False)
+    seeded.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("action", choices=("run", "report"))
-    parser.add_argument(
-        "--arms", nargs="*", help="recipe@ratio (or dense), run in this order; default: all arms"
-    )
-    parser.add_argument("--ratios", type=float, nargs="+", default=[0.2, 0.45])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--model", default=EMBEDDED)
-    parser.add_argument("--preset", default="cpu-study", choices=tuple(PRESETS))
-    parser.add_argument("--work", type=Path, default=Path("runs/study"), help="run folders (checkpoints)")
-    parser.add_argument("--results", type=Path, default=RESULTS_DIR, help="finished arms' summaries")
-    parser.add_argument(
-        "--keep-checkpoints", action="store_true", help="keep finished arms' checkpoints (default: freed)"
-    )
-    parser.add_argument("--figure", type=Path, default=Path("docs/study_pareto.png"))
-    parser.add_argument("--efficiency-figure", type=Path, default=Path("docs/study_efficiency.png"))
-    args = parser.parse_args()
+    sub = parser.add_subparsers(dest="action", required=True)
+    train = sub.add_parser("run", parents=[common, seeded], help="train and evaluate arms (resumable)")
+    train.add_argument("--module", default="mpc", choices=MODULES)
+    train.add_argument("--arms", nargs="*", help="recipe@ratio (or dense), run in this order; default: all")
+    train.add_argument("--ratios", type=float, nargs="+", default=[0.2, 0.45])
+    train.add_argument("--keep-checkpoints", action="store_true", help="keep finished arms' checkpoints")
+    sub.add_parser("plan", parents=[common, seeded], help="what is not run yet, with its commands")
+    llama = argparse.ArgumentParser(add_help=False)
+    llama.add_argument("--threads", type=int, default=1, help="llama.cpp threads (1: stable on shared cores)")
+    cascade = sub.add_parser("cascade", parents=[common, seeded, llama], help="the decision -> MPC pairs")
+    cascade.add_argument("--pairs", nargs="+", metavar="D/M", help="decision/MPC ratios, e.g. 0.3/0.1; "
+                         "default: " + " ".join(f"{d:g}/{m:g}" for d, m in CASCADE_PAIRS))  # fmt: skip
+    cascade.add_argument("--align-mlp", type=int, default=0, help="export's MLP padding (0: none)")
+    cascade.add_argument("--latency-cases", type=int, default=20, help="cascade cases timed on llama.cpp")
+    cascade.add_argument("--n-ctx", type=int, default=4096, help="llama.cpp context of each stage")
+    deploy = sub.add_parser("deploy", parents=[common, llama], help="llama.cpp table of the trained models")
+    deploy.add_argument("--modules", nargs="+", default=list(MODULES), choices=MODULES)
+    deploy.add_argument("--seed", type=int, default=0, help="the seed whose trained models are measured")
+    deploy.add_argument("--ratios", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.45])
+    deploy.add_argument("--align-mlp", type=int, nargs="+", default=[0, 256], help="exports to compare")
+    deploy.add_argument("--n-prompt", type=int, default=128)
+    deploy.add_argument("--n-gen", type=int, default=64)
+    deploy.add_argument("--repetitions", type=int, default=7)
+    show = sub.add_parser("report", parents=[common], help="every table and figure from --results")
+    show.add_argument("--figures", type=Path, default=Path("docs"), help="folder of the figures")
+    return parser
+
+
+def _pairs(texts: list[str] | None, parser) -> list[tuple[float, float]]:
+    if not texts:
+        return list(CASCADE_PAIRS)
+    pairs = []
+    for text in texts:
+        try:
+            d, m = (float(v) for v in text.split("/"))
+        except ValueError:
+            d = m = -1.0
+        if not (0 <= d < 1 and 0 <= m < 1):
+            parser.error(f"pair {text!r}: expected decision/MPC ratios in [0, 1), e.g. 0.3/0.1")
+        pairs.append((d, m))
+    return pairs
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    study = Study(args.preset, args.model, args.work, args.results, args.decision_cases, args.mlp_align,
+                  dict(args.set), getattr(args, "keep_checkpoints", False))  # fmt: skip
     if args.action == "report":
-        print(report(sorted(args.results.glob("*.json")), args.figure, args.efficiency_figure))
+        print(report(study.results, args.figures))
         return
-    chosen = arms(args.ratios)
-    if args.arms:
-        chosen = [parse_arm(arm, parser) for arm in args.arms]
-    for seed in args.seeds:
-        for recipe, ratio in chosen:
-            print(run_arm(recipe, ratio, seed, args))
+    try:
+        study.config("mpc", "bpf-sft-rl", 0.2, 0)  # bad settings fail here, before any work
+    except ValueError as error:
+        parser.error(str(error))
+    if study.decision_cases < DECISION_CASES:
+        print(f"warning: {study.decision_cases} decision cases, fewer than the study's {DECISION_CASES}")
+    if args.action == "plan":
+        print(plan(study, args.seeds))
+    elif args.action == "run":
+        chosen = [parse_arm(arm, parser) for arm in args.arms] if args.arms else arms(args.ratios)
+        for seed in args.seeds:
+            for recipe, ratio in chosen:
+                print(run_arm(study, args.module, recipe, ratio, seed))
+    elif args.action == "cascade":
+        for seed in args.seeds:
+            for d, m in _pairs(args.pairs, parser):
+                run_pair(study, d, m, seed, args)
+    elif args.action == "deploy":
+        for module in args.modules:
+            run_deploy(study, module, args.seed, args)
 
 
 if __name__ == "__main__":

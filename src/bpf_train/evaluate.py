@@ -18,6 +18,7 @@ import math
 import time
 from collections import defaultdict
 from collections.abc import Callable
+from typing import NamedTuple
 
 import gymnasium
 import numpy as np
@@ -135,36 +136,51 @@ def _summary(rows: list[dict], tokens: list[int]) -> dict:
     }
 
 
+class EvalPrompts(NamedTuple):
+    """One evaluation episode's prompts: the MPC module's, the decision module's, and
+    ``with_decision(text)``, the MPC prompt with a decision module's answer in it (the cascade, the paper's
+    ``y_M = f(c, h_t, y_D, z_M)``)."""
+
+    command: str
+    mpc: str
+    decision: str
+    with_decision: Callable[[str], str]
+
+
+def evaluation_prompts(config: RunConfig) -> list[EvalPrompts]:
+    """The prompts of every evaluation episode of :func:`evaluate_mpc`, in its order."""
+    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track))
+    seconds = env.unwrapped.config.history_seconds
+    cases = []
+    for seed, command in _mpc_episodes(config):
+        observation, info = env.reset(seed=seed, options={"command": command})
+        history = observation["history"]
+
+        def with_decision(text: str, info=info, history=history) -> str:
+            return prompts.mpc_prompt(
+                info["command"], history, seconds, info["params"], text, style=config.prompt_style
+            )
+
+        decision = prompts.decision_prompt(info["command"], history, seconds, config.prompt_style)
+        cases.append(EvalPrompts(info["command"], observation["prompt"], decision, with_decision))
+    env.close()
+    return cases
+
+
 def evaluate_mpc(model, tokenizer, config: RunConfig, decision_model=None) -> dict:
     """AvgImprove of the MPC module on the evaluation commands (through the decision module if given)."""
-    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track))
-    episodes = _mpc_episodes(config)
-    observations = []
-    for seed, command in episodes:
-        observation, info = env.reset(seed=seed, options={"command": command})
-        observations.append((observation, info))
-    env.close()
+    cases = evaluation_prompts(config)
     started = time.perf_counter()
     stages = {}
     if decision_model is None:
-        mpc_prompts = [o["prompt"] for o, _ in observations]
+        mpc_prompts = [case.mpc for case in cases]
     else:
-        seconds = env.unwrapped.config.history_seconds
-        decision_prompts = [
-            prompts.decision_prompt(i["command"], o["history"], seconds, config.prompt_style)
-            for o, i in observations
-        ]
-        decisions = generate(decision_model, tokenizer, decision_prompts, config.completion_tokens)
+        decisions = generate(decision_model, tokenizer, [c.decision for c in cases], config.completion_tokens)
         stages["decision_tokens"] = float(np.mean([n for _, n in decisions]))
-        mpc_prompts = [
-            prompts.mpc_prompt(
-                i["command"], o["history"], seconds, i["params"], text, style=config.prompt_style
-            )
-            for (o, i), (text, _) in zip(observations, decisions, strict=True)
-        ]
+        mpc_prompts = [c.with_decision(text) for c, (text, _) in zip(cases, decisions, strict=True)]
     answers = generate(model, tokenizer, mpc_prompts, config.completion_tokens)
     generation_seconds = time.perf_counter() - started
-    rows = _drive(config, episodes, [text for text, _ in answers])
+    rows = _drive(config, _mpc_episodes(config), [text for text, _ in answers])
     summary = _summary(rows, [n for _, n in answers])
     return {**summary, **stages, "generation_seconds": generation_seconds, "episodes": rows}
 

@@ -61,12 +61,13 @@ def pareto(results_files: Iterable[Path], out: Path, title: str = "Control adapt
     """Parameters vs AvgImprove (MPC) or accuracy (decision) of runs, one marker style per recipe."""
     figure = Figure(figsize=(6.4, 4.4))
     axes = figure.add_subplot()
-    seen = set()
+    seen, decision = set(), False
     for path in results_files:
         results = json.loads(Path(path).read_text())
         colour, marker = RECIPE_STYLE.get(results["recipe"], ("grey", "x"))
         evaluation = results["eval"]
-        score = evaluation["avg_improve"] if "avg_improve" in evaluation else 100 * evaluation["accuracy"]
+        decision = "avg_improve" not in evaluation
+        score = 100 * evaluation["accuracy"] if decision else evaluation["avg_improve"]
         label = results["recipe"] if results["recipe"] not in seen else None
         seen.add(results["recipe"])
         # Open markers, each recipe its own size: recipes that land on the same point stay visible as rings.
@@ -85,7 +86,7 @@ def pareto(results_files: Iterable[Path], out: Path, title: str = "Control adapt
         )
     axes.margins(0.1)  # room for the largest rings
     axes.set_xlabel("parameters (M)")
-    axes.set_ylabel("AvgImprove (%)")
+    axes.set_ylabel("decision accuracy (%)" if decision else "AvgImprove (%)")
     axes.set_title(title)
     for handle in axes.legend(fontsize=8).legend_handles:
         handle.set_sizes([40])
@@ -108,3 +109,40 @@ def removed_per_lost_point(bars: list[tuple[str, str, float]], out: Path) -> Pat
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     return _save(figure, out)
+
+
+def cascade_pareto(points: list[dict], out: Path, title: str = "Decision -> MPC cascade") -> Path:
+    """The cascade's Pareto figure (the paper's Figs. 5-6): parameters of both modules vs end-to-end AvgImprove,
+    and end-to-end latency vs AvgImprove. One point per pruning pair: ``label``, ``params`` (millions),
+    ``latency`` (seconds), ``score`` and their ``*_sd`` over seeds; the non-dominated pairs are joined."""
+    figure = Figure(figsize=(10.0, 4.2))
+    for axes, key, xlabel in zip(
+        figure.subplots(1, 2, sharey=True),
+        ("params", "latency"),
+        ("parameters of both modules (M)", "end-to-end latency on llama.cpp (s)"),
+        strict=True,
+    ):
+        for p in points:
+            axes.errorbar(
+                p[key], p["score"], xerr=p.get(f"{key}_sd") or None, yerr=p.get("score_sd") or None,
+                fmt="D", color="tab:blue", capsize=3,
+            )  # fmt: skip
+            axes.annotate(
+                p["label"], (p[key], p["score"]), fontsize=8, xytext=(4, 4), textcoords="offset points"
+            )
+        front = sorted(
+            (p for p in points if not any(_dominates(q, p, key) for q in points)), key=lambda p: p[key]
+        )
+        axes.plot([p[key] for p in front], [p["score"] for p in front], color="tab:blue", alpha=0.4)
+        axes.set_xlabel(xlabel)
+        axes.grid(alpha=0.3)
+    figure.axes[0].set_ylabel("end-to-end AvgImprove (%)")
+    figure.suptitle(title)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return _save(figure, out)
+
+
+def _dominates(q: dict, p: dict, key: str) -> bool:
+    """``q`` is at least as small in ``key`` and as good in score as ``p``, and better in one."""
+    return q[key] <= p[key] and q["score"] >= p["score"] and (q[key] < p[key] or q["score"] > p["score"])

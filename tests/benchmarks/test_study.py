@@ -1,12 +1,18 @@
-"""The schedule study's report: arms grouped over seeds, the paper's efficiency measure, the figures."""
+"""The schedule study: report logic on synthetic results, the plan, and on the tiny model the shared SFT prefix
+(exact against an arm that trains alone), the cascade and the deployment table."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import math
+import sys
 from pathlib import Path
 
 import pytest
+import torch
+
+from bpf_prune import load_pruned
 
 SCRIPT = Path(__file__).parents[2] / "benchmarks" / "study.py"
 
@@ -15,42 +21,281 @@ SCRIPT = Path(__file__).parents[2] / "benchmarks" / "study.py"
 def study():
     spec = importlib.util.spec_from_file_location("study", SCRIPT)
     module = importlib.util.module_from_spec(spec)
+    sys.modules["study"] = module  # its dataclasses look their module up
     spec.loader.exec_module(module)
-    return module
+    yield module
+    del sys.modules["study"]
 
 
-def result(folder: Path, model: str, recipe: str, target: float, seed: int, params: float, score: float):
-    behavior = {"error": 0.5, "default_error": 1.0, "improvement": 0.5}
-    summary = {
-        "model": model, "recipe": recipe, "target": target, "seed": seed, "params": params,
-        "eval": {"avg_improve": score, "parse_rate": 1.0, "tokens_per_answer": 80.0,
-                 "per_behavior": dict.fromkeys(("centerline", "refvel", "reverse", "smooth"), behavior)},
-    }  # fmt: skip
-    path = folder / f"{model}-{recipe}-{target}-s{seed}.json"
+def arm(folder: Path, recipe: str, target: float, seed: int, score: float, *, module="mpc", model="big",
+        params=None, old=False, error=0.5):  # fmt: skip
+    """A synthetic arm summary; ``old``: as an earlier study wrote it (no kind, no module, no module in the name)."""
+    behavior = {"error": error, "default_error": 1.0, "improvement": 0.5}
+    evaluation = (
+        {"avg_improve": score, "parse_rate": 1.0, "tokens_per_answer": 80.0,
+         "per_behavior": dict.fromkeys(("centerline", "refvel", "reverse", "smooth"), behavior)}
+        if module == "mpc"
+        else {"accuracy": score / 100, "format_rate": 0.9, "tokens_per_answer": 30.0}
+    )  # fmt: skip
+    summary = {"kind": "arm", "module": module, "model": model, "recipe": recipe, "target": target,
+               "seed": seed, "params": params or (100e6 if recipe == "dense" else 80e6), "eval": evaluation,
+               "seconds": {"sft": 100.0, "rl": 200.0, "eval": 50.0},
+               "own_seconds": {"sft": 0.0 if recipe == "bpf-rl" else 100.0, "rl": 200.0, "eval": 50.0}}  # fmt: skip
+    if old:
+        del summary["kind"], summary["module"]
+    path = folder / f"{'' if old else module + '-'}{model}-{recipe}-{target:g}-s{seed}.json"
     path.write_text(json.dumps(summary))
     return path
 
 
-def test_report_averages_seeds_and_measures_removed_parameters_per_lost_point(tmp_path, study):
-    paths = [
-        result(tmp_path, "big", "dense", 0.0, 0, 100e6, 40.0),
-        result(tmp_path, "big", "ptp", 0.2, 0, 80e6, 28.0),
-        result(tmp_path, "big", "ptp", 0.2, 1, 80e6, 32.0),
-        result(tmp_path, "big", "bpf-rl", 0.2, 0, 80e6, 45.0),
-        result(tmp_path, "small", "dense", 0.0, 0, 50e6, 20.0),
-    ]
-    table = study.report(paths, tmp_path / "pareto.png", tmp_path / "efficiency.png")
-    rows = {tuple(cell.strip() for cell in line.split("|")[1:4]): line for line in table.splitlines()[2:]}
-    assert "| 30.0 ± 2.8 | 2.00 |" in rows[("big", "ptp", "0.2")]  # 20 M removed for 10 points lost
-    assert "| no loss |" in rows[("big", "bpf-rl", "0.2")]
-    assert "| 20.0 ± - | 2.50 |" in rows[("small", "dense", "0")]  # the pick-a-smaller-model baseline
-    assert "| 40.0 ± - | - |" in rows[("big", "dense", "0")]
-    assert next(iter(rows)) == ("big", "dense", "0")
-    assert (tmp_path / "pareto.png").is_file() and (tmp_path / "efficiency.png").is_file()
+def tables(text: str) -> dict[str, dict[str, str]]:
+    """Markdown section title -> {arm -> its table row}."""
+    found, title = {}, None
+    for line in text.splitlines():
+        if line.startswith("#"):
+            title = line.lstrip("# ")
+            found[title] = {}
+        elif line.startswith("| ") and title and not line.startswith("| model"):
+            found[title][line.split("|")[2].strip()] = line
+    return found
 
 
-def test_a_malformed_arm_is_refused_by_name(study, monkeypatch, capsys):
-    monkeypatch.setattr("sys.argv", ["study.py", "run", "--arms", "bpf-rl@1.5"])
-    with pytest.raises(SystemExit):
-        study.main()
-    assert "arm 'bpf-rl@1.5'" in capsys.readouterr().err
+def test_removed_parameters_per_lost_point_and_the_smaller_model_baseline(tmp_path, study):
+    arm(tmp_path, "dense", 0.0, 0, 40.0)
+    arm(tmp_path, "ptp", 0.2, 0, 28.0)
+    arm(tmp_path, "ptp", 0.2, 1, 32.0)
+    arm(tmp_path, "bpf-rl", 0.2, 0, 45.0)
+    arm(tmp_path, "dense", 0.0, 0, 20.0, model="small", params=50e6)
+    text = study.report(tmp_path, tmp_path / "figures")
+    rows = tables(text)
+    assert "| 30.0 ± 2.8 | 2.00 |" in rows["big, 20%"]["ptp"]  # 20 M removed for 10 points lost
+    assert "| no loss |" in rows["big, 20%"]["bpf-rl"]
+    assert "| 40.0 ± - | - |" in rows["big, 20%"]["dense"]
+    assert "| 20.0 ± - | 2.50 |" in rows["small"]["dense"]  # the pick-a-smaller-model baseline
+    assert list(rows)[1] == "big, 20%"  # the largest model first
+    for name in ("study_mpc_pareto.png", "study_mpc_efficiency.png"):
+        assert (tmp_path / "figures" / name).is_file()
+
+
+def test_paired_differences_decide_the_ordering_per_ratio(tmp_path, study):
+    # At 20% the paper's ordering holds on 3 seeds; at 45% bpf-rl's gain over ptp+r is within its spread.
+    at20 = {"ptp": [0, 1, 2], "ptp+r": [10, 11, 12], "sft-stage": [-5, -5, -6], "bpf-rl": [20, 22, 21],
+            "bpf-sft-rl": [29, 31, 33]}  # fmt: skip
+    at45 = {**at20, "bpf-rl": [30, 5, 10]}
+    for target, scores in ((0.2, at20), (0.45, at45)):
+        for recipe, values in scores.items():
+            for seed, value in enumerate(values):
+                arm(tmp_path, recipe, target, seed, float(value))
+    arm(tmp_path, "dense", 0.0, 0, 50.0)
+    text = study.report(tmp_path, tmp_path)
+    assert "- paired bpf-sft-rl - ptp+r: 20.0 ± 1.0 points (s0 +19.0, s1 +20.0, s2 +21.0)" in text
+    assert "- paired bpf-rl - ptp+r: 10.0 ± 1.0 points (s0 +10.0, s1 +11.0, s2 +9.0)" in text
+    assert (
+        "at 20%, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, sft-stage lowest) holds: " in text
+    )
+    assert "bpf-rl > ptp+r (+10.0 ± 1.0)" in text
+    # 45%: d = (20, -6, -2), mean 4.0 < sd 14.0: the strict link fails, and only it.
+    assert "at 45%, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, sft-stage lowest) does not hold: " \
+        "bpf-rl > ptp+r (+4.0 ± 14.0) fails." in text  # fmt: skip
+    assert "| 21.0 ± 1.0 |" in tables(text)["big, 20%"]["bpf-rl"]
+
+
+def test_the_ordering_is_undecided_without_paired_seeds_or_arms(tmp_path, study):
+    for recipe in ("ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl"):
+        arm(tmp_path, recipe, 0.2, 0, 10.0)
+    arm(tmp_path, "bpf-rl", 0.45, 0, 10.0)
+    text = study.report(tmp_path, tmp_path)
+    assert "at 20%, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, sft-stage lowest) cannot be " \
+        "decided yet: fewer than 2 seeds paired for some arms." in text  # fmt: skip
+    assert "cannot be decided yet: no ptp, ptp+r, sft-stage, bpf-sft-rl result" in text
+
+
+def test_the_link_rule(study):
+    def group(values):
+        return [{"seed": s, "module": "mpc", "eval": {"avg_improve": v}} for s, v in enumerate(values)]
+
+    zeros = group([0, 0, 0])
+    assert study.link(group([2, 2, 2]), zeros, strict=True)  # sd 0, mean 2 > 0
+    assert not study.link(zeros, zeros, strict=True) and study.link(zeros, zeros, strict=False)
+    assert not study.link(group([-3, -2, -4]), zeros, strict=False)  # clearly below
+    assert study.link(group([-1, 2, -3]), zeros, strict=False)  # below on average, within its spread
+    assert study.link(group([5]), zeros, strict=True) is None
+
+
+def test_decision_arms_report_accuracy_format_and_tokens_and_old_files_read_as_mpc(tmp_path, study):
+    for seed, accuracy in enumerate((80.0, 81.0, 79.0)):
+        arm(tmp_path, "bpf-rl", 0.2, seed, accuracy, module="decision")
+    arm(tmp_path, "dense", 0.0, 0, 90.0, module="decision")
+    arm(tmp_path, "bpf-rl", 0.2, 0, -30.0, old=True, error=float("nan"))
+    text = study.report(tmp_path, tmp_path)
+    decision = text[text.index("## Decision module") :]
+    row = tables(decision)["big, 20%"]["bpf-rl"]
+    assert "| 3 | 80.0 | 80.0 ± 1.0 | 2.00 | 90 | 30 |" in row  # 20 M removed for 10 points lost
+    mpc = tables(text[: text.index("## Decision module")])["big, 20%"]["bpf-rl"]
+    assert "| -30.0 ± - |" in mpc and "| - | - | - | - | 100 |" in mpc  # no parsed answer: no errors
+    assert (tmp_path / "study_decision_pareto.png").is_file()
+
+
+def test_cascade_and_deployment_tables(tmp_path, study):
+    for seed, (score, seconds) in enumerate(((40.0, 3.0), (44.0, 3.4))):
+        latency = {"seconds": seconds, "decision_tokens": 20.0, "mpc_tokens": 90.0, "decision_seconds": 0.5,
+                   "mpc_seconds": seconds - 0.5, "cases": []}  # fmt: skip
+        pair = {"kind": "cascade", "decision_target": 0.3, "mpc_target": 0.1, "seed": seed,
+                "params": {"decision": 100e6, "mpc": 120e6}, "eval": {"avg_improve": score},
+                "alone": {"mpc_avg_improve": 50.0, "decision_accuracy": 0.8}, "latency": latency,
+                "seconds": {"eval": 10.0}}  # fmt: skip
+        (tmp_path / f"cascade-d0.3-m0.1-s{seed}.json").write_text(json.dumps(pair))
+    bench = {"file_mib": 100.0, "weights_mib": 90.0, "rss_mib": 120.0, "n_params": 1, "prefill": [100.0],
+             "decode": [40.0], "decode_cpu": [42.0]}  # fmt: skip
+    rows = [{**bench, "name": "x.gguf", "recipe": "dense", "target": 0.0, "align_mlp": 0, "params": 134.5e6},
+            {**bench, "name": "y.gguf", "recipe": "bpf-sft-rl", "target": 0.2, "align_mlp": 0, "params": 117.5e6,
+             "weights_mib": 75.0, "decode_cpu": [50.4]}]  # fmt: skip
+    table = {"kind": "deploy", "module": "mpc", "seed": 0, "rows": rows, "load_average": [3.0, 4.0],
+             "settings": {"n_prompt": 128, "n_gen": 64, "repetitions": 7, "threads": 1}, "seconds": {}}  # fmt: skip
+    (tmp_path / "deploy-mpc-s0.json").write_text(json.dumps(table))
+    text = study.report(tmp_path, tmp_path)
+    assert (
+        "| 30%/10% | 2 | 220.0 | 42.0 ± 2.8 | 50.0 ± 0.0 | 80.0 ± 0.0 | 20 | 90 | 3.20 ± 0.28 | 0.50 | 2.70 |"
+        in text
+    )
+    assert (tmp_path / "study_cascade.png").is_file()
+    assert "| bpf-sft-rl 20% (117.5 M, align 0) | 100.0 | 75.0 | 120 | 100 | 40.0 | 50.4 | 1.200 |" in text
+
+
+def test_the_plan_lists_what_is_left_in_the_issues_order_with_its_commands(tmp_path, study):
+    results = tmp_path / "results"
+    results.mkdir()
+    plain = study.Study(results=results)
+    for recipe, ratio in study.arms((0.2, 0.45)):
+        study._write(plain.result("mpc", recipe, ratio, 0), {"kind": "arm", "module": "mpc", "model": plain.model,
+                     "recipe": recipe, "own_seconds": {"sft": 1800.0, "rl": 1800.0}})  # fmt: skip
+    text = study.plan(study.Study(results=results, overrides={"temperature": 0.7}), [0, 1])
+    lines = text.splitlines()
+    flags = f"--results {results} --set temperature=0.7"
+    everything = "dense ptp@0.2 ptp+r@0.2 sft-stage@0.2 bpf-rl@0.2 bpf-sft-rl@0.2 ptp@0.45 ptp+r@0.45 " \
+        "sft-stage@0.45 bpf-rl@0.45 bpf-sft-rl@0.45"  # fmt: skip
+    assert lines[0] == "1. MPC module at 20% and 45%, every arm: 11 of 22 arms done; 11 to run (about 11.0 h for " \
+        "11 of them at the measured times)"  # fmt: skip
+    assert lines[1] == f"   python benchmarks/study.py run --module mpc --seeds 1 --arms {everything} {flags}"
+    assert lines[2].startswith(
+        "2. decision module at 20% and 45%, every arm: 0 of 22 arms done; 22 to run (no"
+    )
+    assert (
+        lines[3]
+        == f"   python benchmarks/study.py run --module decision --seeds 0 --arms {everything} {flags}"
+    )
+    assert lines[5].startswith("3. the cascade's MPC models: 1 of 6 arms done")
+    assert lines[6].endswith("--seeds 0 --arms bpf-sft-rl@0.1 bpf-sft-rl@0.3 " + flags)
+    assert lines[8].startswith("4. the cascade's decision models: 0 of 8 arms done")
+    assert lines[11].startswith(
+        "5. the cascade: 0 of 12 pairs done; 0%/0%, 10%/10%, 10%/30%, 30%/10%, 30%/30%"
+    )
+    assert lines[12] == f"   python benchmarks/study.py cascade --seeds 0 1 {flags}"
+    assert lines[13].startswith("6. MPC module at 10% and 30%, the other arms: 0 of 16 arms done")
+    assert "--seeds 0 --arms ptp@0.1 ptp+r@0.1 sft-stage@0.1 bpf-rl@0.1 ptp@0.3" in lines[14]
+    assert lines[16] == "7. deployment of the trained models (seed 0): mpc, decision to run"
+    assert lines[17] == f"   python benchmarks/study.py deploy --modules mpc decision --seed 0 {flags}"
+
+
+def test_bad_arms_settings_and_pairs_are_refused_by_name(study, capsys):
+    for argv, message in (
+        (["run", "--arms", "bpf-rl@1.5"], "arm 'bpf-rl@1.5'"),
+        (["run", "--set", "temprature=0.7"], "unknown key 'temprature'; did you mean temperature"),
+        (["run", "--set", "temperature"], "--set takes KEY=VALUE"),
+        (["cascade", "--pairs", "0.3-0.1"], "pair '0.3-0.1'"),
+    ):
+        with pytest.raises(SystemExit):
+            study.main(argv)
+        assert message in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------- on the tiny model
+
+TINY = dict(
+    sft_steps=4, sft_batch_size=2, sft_examples=4, teacher_budget=0, rl_steps=3, rl_prompts_per_step=1,
+    num_generations=2, max_completion_length=8, micro_batch_size=2, reward_workers=1, reward_duration=1.0,
+    history_samples=2, prompt_style="minimal", eval_episodes=1, save_steps=2, calibration_samples=2,
+    prune_layers="all", recovery_steps=2, train_track="training_ring",
+)  # fmt: skip
+"""SFT 4 steps: sft-stage and bpf-sft-rl prune at SFT step 2 and share the dense arm's step 1."""
+
+
+def tiny_argv(action: str, work: Path, model: Path, *extra: str) -> list[str]:
+    sets = [item for key, value in TINY.items() for item in ("--set", f"{key}={value}")]
+    return [action, "--work", str(work), "--results", str(work / "results"), "--model", str(model),
+            "--mlp-align", "1", "--decision-cases", "4", *sets, *extra]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory, tiny_model_dir, study):
+    """Dense and BPF-SFT/RL 30% of both modules, seed 0, trained through the study (shared SFT prefix)."""
+    work = tmp_path_factory.mktemp("study")
+    for module in ("mpc", "decision"):
+        study.main(tiny_argv("run", work, tiny_model_dir, "--module", module, "--seeds", "0",
+                             "--arms", "dense", "bpf-sft-rl@0.3"))  # fmt: skip
+    return work
+
+
+def assert_same_model(actual_dir, expected_dir):
+    """Same (pruned) shapes and the same weights within 1e-5."""
+    expected, actual = load_pruned(expected_dir).state_dict(), load_pruned(actual_dir).state_dict()
+    assert {k: v.shape for k, v in actual.items()} == {k: v.shape for k, v in expected.items()}
+    for name, tensor in expected.items():
+        torch.testing.assert_close(actual[name], tensor, atol=1e-5, rtol=1e-5, msg=name)
+
+
+@pytest.mark.slow
+def test_sharing_the_dense_sft_prefix_is_exact(tiny_study, tiny_model_dir, study, tmp_path):
+    from bpf_train.config import resolve
+    from bpf_train.run import run
+
+    work = tiny_study
+    shared_dir, dense_dir = work / "mpc-bpf-sft-rl-0.3-s0", work / "mpc-dense-0-s0"
+    assert json.loads((shared_dir / "shared.json").read_text())["sft"]["steps"] == 1
+    assert (dense_dir / "sft" / "prefix-1" / "trainer_state.json").is_file()
+    # The same arm trained alone, in a folder of its own.
+    config = resolve(overrides={**json.loads((work / "results" / "mpc-bpf-sft-rl-0.3-s0.json").read_text())["config"],
+                                "run_dir": str(tmp_path / "alone")})  # fmt: skip
+    run(config)
+    for stage in ("sft", "rl"):
+        assert_same_model(shared_dir / stage / "final", tmp_path / "alone" / stage / "final")
+    shared_log = json.loads((shared_dir / "sft" / "log.json").read_text())
+    dense_log = json.loads((dense_dir / "sft" / "log.json").read_text())
+    alone_log = json.loads((tmp_path / "alone" / "sft" / "log.json").read_text())
+    # Step 1 is the dense arm's own log entry (shared, not recomputed); the event is at step 2, as alone.
+    assert shared_log[0] == dense_log[0] and shared_log[0]["step"] == 1
+    assert [e["step"] for e in shared_log if "prune/ratio" in e] == [2]
+    assert [e["step"] for e in alone_log if "prune/ratio" in e] == [2]
+    summary = json.loads((work / "results" / "mpc-bpf-sft-rl-0.3-s0.json").read_text())
+    assert summary["kind"] == "arm" and summary["module"] == "mpc"
+    assert 0 < summary["own_seconds"]["sft"] < summary["seconds"]["sft"]
+
+
+@pytest.mark.slow
+def test_cascade_and_deployment_of_the_trained_models(tiny_study, tiny_model_dir, study):
+    work = tiny_study
+    argv = tiny_argv("cascade", work, tiny_model_dir, "--pairs", "0/0", "0.3/0.3", "--seeds", "0",
+                     "--latency-cases", "2")  # fmt: skip
+    study.main(argv)
+    study.main(tiny_argv("deploy", work, tiny_model_dir, "--modules", "mpc", "--ratios", "0.3", "--align-mlp", "0",
+                         "--repetitions", "1", "--n-prompt", "8", "--n-gen", "4"))  # fmt: skip
+    pair = json.loads((work / "results" / "cascade-d0.3-m0.3-s0.json").read_text())
+    assert pair["runs"] == {"decision": "decision-bpf-sft-rl-0.3-s0", "mpc": "mpc-bpf-sft-rl-0.3-s0"}
+    assert math.isfinite(pair["eval"]["avg_improve"]) and pair["eval"]["decision_tokens"] > 0
+    assert len(pair["latency"]["cases"]) == 2 and pair["latency"]["seconds"] > 0
+    case = pair["latency"]["cases"][0]
+    assert case["mpc_prompt_tokens"] > 0 and case["seconds"] == pytest.approx(
+        case["decision_seconds"] + case["mpc_seconds"]
+    )
+    assert (
+        pair["params"]["mpc"]
+        < json.loads((work / "results" / "cascade-d0-m0-s0.json").read_text())["params"]["mpc"]
+    )
+    table = json.loads((work / "results" / "deploy-mpc-s0.json").read_text())
+    assert [(r["recipe"], r["target"]) for r in table["rows"]] == [("dense", 0.0), ("bpf-sft-rl", 0.3)]
+    assert table["rows"][1]["weights_mib"] < table["rows"][0]["weights_mib"]
+    text = study.report(work / "results", work / "figures")
+    assert "## The cascade" in text and "## Deployment of the trained models" in text
+    assert "| 30%/30% | 1 |" in text
+    # Done parts are skipped on a second call.
+    study.main(argv)
