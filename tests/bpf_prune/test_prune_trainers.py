@@ -246,12 +246,113 @@ def test_generation_boundaries_follow_grpo_buffering():
     assert at_generation_boundary(SimpleNamespace(gradient_accumulation_steps=3), 5)  # not GRPO: any step
 
 
-def test_a_resumed_run_skips_the_events_its_checkpoint_holds(tmp_path, small_model, calibration_loss):
+def test_a_resumed_run_skips_the_events_its_model_holds(tmp_path, small_model, calibration_loss):
     from transformers import TrainerControl, TrainerState, TrainingArguments
 
-    bpf = BPFCallback(
-        schedules.custom([("rl", 2, 0.1), ("rl", 4, 0.2)]), stage="rl", loss_fn=calibration_loss
+    from bpf_prune import Pruner
+
+    schedule = schedules.custom([("rl", 2, 0.1), ("rl", 3, 0.15), ("rl", 4, 0.2)])
+    args, state = TrainingArguments(tmp_path, **COMMON), TrainerState(global_step=3, max_steps=6)
+    Pruner(small_model, calibration_loss).prune_to(0.1)  # the checkpoint holds step 2's event, not step 3's
+    bpf = BPFCallback(schedule, stage="rl", loss_fn=calibration_loss)
+    bpf.on_train_begin(args, state, TrainerControl(), model=small_model)
+    assert [event.step for event in bpf.pending] == [3, 4]  # step 3 is due: it applies at the next boundary
+
+
+def grpo_trainer(folder, tokenizer, model, callbacks, max_steps=6, **overrides):
+    """A GRPO run whose rollouts are regenerated every 2 steps (so events wait for even steps)."""
+    from datasets import Dataset
+    from trl import GRPOConfig, GRPOTrainer
+
+    options = {**COMMON, "save_strategy": "steps", "save_steps": 1, **overrides}
+    args = GRPOConfig(
+        folder,
+        max_steps=max_steps,
+        per_device_train_batch_size=4,
+        num_generations=2,
+        max_completion_length=6,
+        num_iterations=2,
+        activation_checkpointing=False,
+        **options,
     )
-    state = TrainerState(global_step=3, max_steps=6)
-    bpf.on_train_begin(TrainingArguments(tmp_path, **COMMON), state, TrainerControl(), model=small_model)
-    assert [event.step for event in bpf.pending] == [4]
+
+    def reward(completions, **kwargs):
+        return [len(set(text)) / 10 for text in completions]
+
+    return GRPOTrainer(
+        model,
+        reward_funcs=reward,
+        args=args,
+        train_dataset=Dataset.from_dict({"prompt": TEXTS[:8]}),
+        processing_class=tokenizer,
+        callbacks=callbacks,
+    )
+
+
+def test_a_grpo_run_resumed_while_an_event_waits_for_its_boundary_still_applies_it(tmp_path, tokenizer):
+    from bpf_prune import count_parameters, load_pruned
+
+    schedule = schedules.custom([("rl", 2, 0.2), ("rl", 5, 0.4)], rl_steps=6)
+
+    def callback():
+        return BPFCallback(schedule, stage="rl", importance="magnitude", layers="all")
+
+    def model():
+        return tiny_model("qwen2", layers=2, vocab=len(tokenizer), tie_word_embeddings=True).train()
+
+    whole = callback()
+    grpo_trainer(tmp_path / "whole", tokenizer, model(), [whole]).train()
+    assert [report.target for report in whole.reports] == [0.2, 0.4]
+    # The event due at step 5 waits for the generation boundary at step 6: checkpoint-5 holds the model at 0.2.
+    checkpoint = tmp_path / "whole" / "checkpoint-5"
+    resumed = callback()
+    trainer = grpo_trainer(tmp_path / "whole", tokenizer, load_pruned(checkpoint).train(), [resumed])
+    trainer.train(resume_from_checkpoint=str(checkpoint))
+    assert [report.target for report in resumed.reports] == [0.4]
+    assert count_parameters(trainer.model) == count_parameters(whole.pruner.model)
+    assert [e["step"] for e in trainer.state.log_history if "prune/ratio" in e] == [2, 6]
+
+
+def test_the_readme_example_runs_as_written(tmp_path, monkeypatch, tokenizer):
+    from pathlib import Path
+
+    from datasets import Dataset
+
+    readme = (Path(__file__).parents[2] / "README.md").read_text()
+    section = readme[readme.index("## bpf_prune") :]
+    code = section[section.index("```python\n") + 10 : section.index("\n```\n")]
+    budget = "sft_steps, rl_steps = 200, 900"
+    assert budget in code
+    namespace = {
+        "model": tiny_model(
+            "qwen2", layers=2, vocab=len(tokenizer), tie_word_embeddings=True, max_position_embeddings=1024
+        ).train(),
+        "tokenizer": tokenizer,
+        "sft_data": Dataset.from_dict({"text": TEXTS * 5}),
+        "prompts": Dataset.from_dict({"prompt": TEXTS[:8]}),
+        "options": {**COMMON, "activation_checkpointing": False},
+    }
+    monkeypatch.chdir(tmp_path)
+    exec(code.replace(budget, "sft_steps, rl_steps = 4, 9"), namespace)  # the paper's budget, scaled down
+    assert [report.target for report in namespace["sft_cb"].reports] == [pytest.approx(0.15)]
+    assert [report.target for report in namespace["rl_cb"].reports] == pytest.approx([0.2, 0.25, 0.3])
+    assert namespace["rl_cb"].reports[-1].ratio == pytest.approx(0.3, abs=0.01)
+
+
+def test_grpo_with_a_kl_term_trains_a_per_layer_model_against_its_uniform_copy(tmp_path, tokenizer):
+    from bpf_prune import Pruner, load_pruned, save_uniform
+
+    model = tiny_model("qwen2", layers=2, vocab=len(tokenizer), tie_word_embeddings=True)
+    Pruner(model, importance="magnitude", layers=[1]).prune_to(0.3)
+    model.save_pretrained(tmp_path / "pruned")
+    model = load_pruned(tmp_path / "pruned").train()
+    with pytest.raises(RuntimeError, match="ignore_mismatched_sizes"):  # TRL loads the reference stock
+        grpo_trainer(tmp_path / "run", tokenizer, model, [], beta=0.1)
+    model.config.name_or_path = str(save_uniform(model, tmp_path / "reference"))  # README's recipe
+    trainer = grpo_trainer(tmp_path / "run", tokenizer, model, [], max_steps=2, beta=0.1, save_strategy="no")
+    tokens = torch.tensor([[5, 9, 3, 7]])
+    with torch.no_grad():
+        torch.testing.assert_close(trainer.ref_model(tokens).logits, model.eval()(tokens).logits)
+    trainer.train()
+    kl = [entry["kl"] for entry in trainer.state.log_history if "kl" in entry]
+    assert len(kl) == 2 and all(math.isfinite(value) for value in kl)

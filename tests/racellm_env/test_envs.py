@@ -154,6 +154,8 @@ def test_options_choose_command_track_and_start_parameters():
         ({"command": "Drive at 2", "behavior": "refvel"}, "target_speed'\\] is required for refvel"),
         ({"behavior": "fly"}, "unknown behaviour 'fly'"),
         ({"target_speed": 50}, r"target_speed must be a number in \[0.1, 10\] m/s, got 50"),
+        ({"command": behaviors.Command("Drive at 99", "refvel", 99.0)}, r"in \[0.1, 10\] m/s, got 99.0"),
+        ({"target_speed": 1e9, "behavior": "refvel"}, r"in \[0.1, 10\] m/s, got 1000000000.0"),
         ({"command": "Fahr schön", "behavior": "smooth"}, "outside the prompt charset"),
         ({"track": "monza"}, "unknown track 'monza'"),
         ({"params": {"qv": 1000}}, r"'qv' = 1000.0 is outside its range \[0.0, 100.0\]"),
