@@ -41,8 +41,9 @@ equal the source's in everything but the recipe and the target; otherwise it tra
 seconds of each stage:
 
 - ``<module>-<recipe>-<ratio>-s<seed>.json``: one arm (config, seed, sizes, pruning events, evaluation without
-  the per-episode answers, which stay in the run folder's ``results.json``). Files of an older study named
-  ``<recipe>-<ratio>-s<seed>.json`` are read as MPC arms.
+  the per-episode answers, which stay in the run folder's ``results.json``). The first study's files
+  (``benchmarks/results-v1/<recipe>-<ratio>-s<seed>.json``, no ``kind``; an older recipe) are read as MPC arms
+  under a "study v1" label: ``report --results benchmarks/results-v1 --figures docs/v1``.
 - ``cascade-d<decision ratio>-m<MPC ratio>-s<seed>.json``: one pair of the cascade (paper Figs. 5-6): the
   trained decision and MPC runs (``dense`` at 0, ``bpf-sft-rl`` otherwise) of that seed; end-to-end AvgImprove
   through the cascade (:func:`bpf_train.evaluate.evaluate_mpc` with its ``decision_model``) and end-to-end
@@ -169,7 +170,7 @@ class Study:
 
     @property
     def tag(self) -> str:
-        return "" if self.model == EMBEDDED else self.model.replace("/", "_") + "-"
+        return "" if self.model == EMBEDDED else _short(self.model) + "-"
 
     def name(self, module: str, recipe: str, ratio: float, seed: int) -> str:
         return f"{self.tag}{module}-{recipe}-{0 if recipe == 'dense' else ratio:g}-s{seed}"
@@ -553,15 +554,24 @@ def run_deploy(study: Study, module: str, seed: int, args) -> Path | None:
 # ------------------------------------------------------------------------------------------ the report
 
 
+V1_NOTE = (
+    "**Study v1** (results files without a 'kind', as in benchmarks/results-v1/): the first study, MPC module "
+    "only, trained with the recipe before issue 13's prompts, teachers and presets (its `cpu-study` then: SFT 12 "
+    "steps of 4 examples, compact prompts, teachers of budget 8, RL on training_ring at temperature 1, 20 "
+    "evaluation episodes). Not comparable with a later "
+    "study's results."
+)
+"""What the report says of results an earlier study.py wrote (arm files with no 'kind')."""
+
+
 def load_results(folder: Path) -> dict[str, list[dict]]:
-    """The results JSONs of ``folder`` by kind ('arm', 'cascade', 'deploy'); older arm files (no kind, no
-    module) are MPC arms."""
+    """The results JSONs of ``folder`` by kind ('arm', 'cascade', 'deploy'); an arm file with no kind is from
+    study v1 (:data:`V1_NOTE`, marked ``"v1": True``), an MPC arm."""
     found: dict[str, list[dict]] = {"arm": [], "cascade": [], "deploy": []}
     for path in sorted(Path(folder).glob("*.json")):
         result = json.loads(path.read_text())
-        result.setdefault("kind", "arm")
-        if result["kind"] == "arm":
-            result.setdefault("module", "mpc")
+        if "kind" not in result:
+            result.update(kind="arm", v1=True, module=result.get("module", "mpc"))
         result["path"] = path
         found[result["kind"]].append(result)
     return found
@@ -778,7 +788,7 @@ def time_report(found: dict[str, list[dict]]) -> str:
 def report(results_dir: Path, figures: Path) -> str:
     """Every table (markdown) and figure of the study from the results JSONs in ``results_dir``."""
     found = load_results(results_dir)
-    sections = []
+    sections = [V1_NOTE] if any(r.get("v1") for r in found["arm"]) else []
     for module in MODULES:
         results = [r for r in found["arm"] if r["module"] == module]
         if results:

@@ -12,3 +12,4 @@ _fixtures = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_fixtures)
 
 tiny_model_dir = _fixtures.tiny_model_dir
+empty_teacher_cache = _fixtures.empty_teacher_cache
