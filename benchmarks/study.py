@@ -258,11 +258,12 @@ class KeepPrefix(TrainerCallback):
             _copy(folder / f"checkpoint-{state.global_step}", folder / f"{PREFIX}{state.global_step}")
 
 
-def _copy(source: Path, target: Path, ignore=None) -> None:
-    """Copy a folder; the target appears complete or not at all."""
+def _copy(source: Path, target: Path, into: str | None = None, ignore=None) -> None:
+    """Copy the folder ``source`` to ``target`` (or to ``target/into``); ``target`` appears complete or not at
+    all, so a copy cut off is redone rather than taken for a stage or checkpoint."""
     partial = target.with_name(target.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
-    shutil.copytree(source, partial, ignore=ignore)
+    shutil.copytree(source, partial / into if into else partial, ignore=ignore)
     partial.rename(target)
 
 
@@ -312,13 +313,13 @@ def share(study: Study, config: RunConfig) -> dict:
             step = sft_event_step(config, recipe) - 1
             prefix = dense / "sft" / f"{PREFIX}{step}"
             if (prefix / "trainer_state.json").is_file() and _same_training(dense, config):
-                _copy(prefix, folder / "sft" / f"checkpoint-{step}")
+                _copy(prefix, folder / "sft", into=f"checkpoint-{step}")
                 shared["sft"] = {"from": dense.name, "steps": step, "seconds": _checkpoint_seconds(prefix)}
     if not (folder / "rl").exists():
         if recipe == "ptp" and (dense / "rl" / FINAL).is_dir() and _same_training(dense, config):
             checkpoint = last_checkpoint(dense / "rl")
             if checkpoint is not None and (checkpoint / ROLLOUTS).is_file():
-                _copy(checkpoint, folder / "rl" / checkpoint.name)
+                _copy(checkpoint, folder / "rl", into=checkpoint.name)
                 shared["rl"] = {"from": dense.name, "steps": int(checkpoint.name.split("-")[1]),
                                 "seconds": _checkpoint_seconds(checkpoint)}  # fmt: skip
         ptp = study.folder(module, "ptp", config.target, seed)
@@ -677,6 +678,9 @@ def module_report(module: str, results: list[dict], figures: Path) -> str:
 
     order = {recipe: i for i, recipe in enumerate(RECIPES)}
     lines = [f"## {'MPC' if module == 'mpc' else 'Decision'} module ({what})"]
+    if module == "decision":
+        cases = sorted({r["config"]["eval_decision_cases"] for r in results})
+        lines.append(f"\nAccuracy on {' or '.join(map(str, cases))} held-out decision cases per run.")
     bars = []
     for model in sorted({arm[0] for arm in groups}, key=lambda m: -params.get(dense.get(m), 0)):
         mine = sorted((a for a in groups if a[0] == model), key=lambda a: (a[2], order[a[1]]))

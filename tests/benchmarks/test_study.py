@@ -1,5 +1,6 @@
-"""The schedule study: report logic on synthetic results, the plan, and on the tiny model the shared SFT prefix
-(exact against an arm that trains alone), the cascade and the deployment table."""
+"""The schedule study: the report's tables and the plan on synthetic results; on the tiny model an arm's results
+file and resume, the steps shared between arms (the SFT prefix exact against an arm that trains alone), the
+cascade and the deployment table."""
 
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ def arm(folder: Path, recipe: str, target: float, seed: int, score: float, *, mo
     )  # fmt: skip
     summary = {"kind": "arm", "module": module, "model": model, "recipe": recipe, "target": target,
                "seed": seed, "params": params or (100e6 if recipe == "dense" else 80e6), "eval": evaluation,
+               "config": {"eval_decision_cases": 200},
                "seconds": {"sft": 100.0, "rl": 200.0, "eval": 50.0},
                "own_seconds": {"sft": 0.0 if recipe == "bpf-rl" else 100.0, "rl": 200.0, "eval": 50.0}}  # fmt: skip
     if old:
@@ -88,6 +90,7 @@ def test_paired_differences_decide_the_ordering_per_ratio(tmp_path, study):
                 arm(tmp_path, recipe, target, seed, float(value))
     arm(tmp_path, "dense", 0.0, 0, 50.0)
     text = study.report(tmp_path, tmp_path)
+    assert text.startswith("## MPC module")  # no study v1 label
     assert "- paired bpf-sft-rl - ptp+r: 20.0 ± 1.0 points (s0 +19.0, s1 +20.0, s2 +21.0)" in text
     assert "- paired bpf-rl - ptp+r: 10.0 ± 1.0 points (s0 +10.0, s1 +11.0, s2 +9.0)" in text
     assert (
@@ -128,7 +131,9 @@ def test_decision_arms_report_accuracy_format_and_tokens_and_old_files_read_as_m
     arm(tmp_path, "dense", 0.0, 0, 90.0, module="decision")
     arm(tmp_path, "bpf-rl", 0.2, 0, -30.0, old=True, error=float("nan"))
     text = study.report(tmp_path, tmp_path)
+    assert text.startswith("**Study v1** (results files without a 'kind'")  # the old file is labelled
     decision = text[text.index("## Decision module") :]
+    assert "Accuracy on 200 held-out decision cases per run." in decision
     row = tables(decision)["big, 20%"]["bpf-rl"]
     assert "| 3 | 80.0 | 80.0 ± 1.0 | 2.00 | 90 | 30 |" in row  # 20 M removed for 10 points lost
     mpc = tables(text[: text.index("## Decision module")])["big, 20%"]["bpf-rl"]
@@ -226,14 +231,91 @@ def tiny_argv(action: str, work: Path, model: Path, *extra: str) -> list[str]:
             "--mlp-align", "1", "--decision-cases", "4", *sets, *extra]  # fmt: skip
 
 
+def tiny_study(study, work: Path, model: Path):
+    """The :class:`Study` that :func:`tiny_argv` gives."""
+    return study.Study(model=str(model), work=work, results=work / "results", decision_cases=4, mlp_align=1,
+                       overrides=dict(TINY))  # fmt: skip
+
+
+def run_arms(study, work: Path, model: Path, module: str, *arms: str) -> None:
+    study.main(tiny_argv("run", work, model, "--module", module, "--seeds", "0", "--arms", *arms))
+
+
 @pytest.fixture(scope="module")
-def tiny_study(tmp_path_factory, tiny_model_dir, study):
-    """Dense and BPF-SFT/RL 30% of both modules, seed 0, trained through the study (shared SFT prefix)."""
+def tiny(tmp_path_factory, tiny_model_dir, study):
+    """A study folder with the dense decision arm of seed 0, trained through the study (so it keeps its SFT
+    prefix and last RL checkpoint for the arms that share them)."""
     work = tmp_path_factory.mktemp("study")
-    for module in ("mpc", "decision"):
-        study.main(tiny_argv("run", work, tiny_model_dir, "--module", module, "--seeds", "0",
-                             "--arms", "dense", "bpf-sft-rl@0.3"))  # fmt: skip
+    run_arms(study, work, tiny_model_dir, "decision", "dense")
     return work
+
+
+def steps(folder: Path) -> dict[int, dict]:
+    """A stage's training-step log entries by step."""
+    return {e["step"]: e for e in json.loads((folder / "log.json").read_text()) if "loss" in e}
+
+
+def test_an_arm_is_summarised_once_with_what_reproduces_it(tiny, tiny_model_dir, study, capsys):
+    plain = tiny_study(study, tiny, tiny_model_dir)
+    path = plain.result("decision", "dense", 0.0, 0)
+    summary = json.loads(path.read_text())
+    assert (summary["kind"], summary["module"], summary["recipe"], summary["seed"]) == (
+        "arm",
+        "decision",
+        "dense",
+        0,
+    )
+    config = plain.config("decision", "dense", 0.0, 0)
+    assert summary["config"] == json.loads(json.dumps(config.to_dict(), default=str))
+    assert summary["config"]["preset"] == "cpu-study" and summary["config"]["eval_decision_cases"] == 4
+    assert set(summary["seconds"]) == {"sft", "rl", "eval"} and min(summary["seconds"].values()) > 0
+    assert summary["own_seconds"] == summary["seconds"] and summary["shared"] == {}
+    assert summary["versions"]["torch"] and summary["command"]
+    assert {"accuracy", "format_rate", "tokens_per_answer"} <= set(summary["eval"])
+    assert "cases" not in summary["eval"]  # the answers stay in the run folder
+    folder = config.folder
+    assert not list(folder.glob("sft/checkpoint-*")) and [p.name for p in folder.glob("rl/checkpoint-*")] == [
+        "checkpoint-3"
+    ]  # checkpoints freed, but for the one ptp resumes from
+    # A finished arm is found done; a lost summary is rebuilt from the run folder, without training again.
+    before = path.read_text()
+    run_arms(study, tiny, tiny_model_dir, "decision", "dense")
+    assert f"{path.name}: done" in capsys.readouterr().out
+    path.unlink()
+    run_arms(study, tiny, tiny_model_dir, "decision", "dense")
+    assert path.read_text() == before
+
+
+def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_and_ptp_r_from_ptp_after_a_stop(
+    tiny, tiny_model_dir, study
+):
+    from bpf_train.run import prepare_folder, run
+
+    plain = tiny_study(study, tiny, tiny_model_dir)
+    dense, ptp = plain.folder("decision", "dense", 0.0, 0), plain.folder("decision", "ptp", 0.3, 0)
+    run_arms(study, tiny, tiny_model_dir, "decision", "ptp@0.3")
+    summary = json.loads(plain.result("decision", "ptp", 0.3, 0).read_text())
+    assert {stage: (s["from"], s["steps"]) for stage, s in summary["shared"].items()} == {
+        "sft": (dense.name, 4),
+        "rl": (dense.name, 3),
+    }
+    assert summary["own_seconds"]["sft"] == 0 and summary["own_seconds"]["rl"] < summary["seconds"]["rl"]
+    assert steps(ptp / "rl") == steps(dense / "rl")  # every RL step taken, none recomputed
+    assert [e["prune/target"] for e in json.loads((ptp / "rl" / "log.json").read_text()) if "prune/target" in e] \
+        == [0.3]  # fmt: skip
+    assert summary["params"] < json.loads(plain.result("decision", "dense", 0.0, 0).read_text())["params"]
+
+    # ptp+r stopped after its RL stage (copied from ptp's): the study goes on with the recovery.
+    config = plain.config("decision", "ptp+r", 0.3, 0)
+    prepare_folder(config)
+    study.share(plain, config)
+    run(config, until="rl")
+    assert not (config.folder / "recovery").exists()
+    run_arms(study, tiny, tiny_model_dir, "decision", "ptp+r@0.3")
+    summary = json.loads(plain.result("decision", "ptp+r", 0.3, 0).read_text())
+    assert summary["shared"]["rl"]["from"] == ptp.name and summary["shared"]["sft"]["from"] == dense.name
+    assert summary["own_seconds"]["sft"] == summary["own_seconds"]["rl"] == 0
+    assert summary["own_seconds"]["recovery"] > 0 and sorted(steps(config.folder / "recovery")) == [1, 2]
 
 
 def assert_same_model(actual_dir, expected_dir):
@@ -244,43 +326,47 @@ def assert_same_model(actual_dir, expected_dir):
         torch.testing.assert_close(actual[name], tensor, atol=1e-5, rtol=1e-5, msg=name)
 
 
-@pytest.mark.slow
-def test_sharing_the_dense_sft_prefix_is_exact(tiny_study, tiny_model_dir, study, tmp_path):
+def test_sharing_the_dense_sft_prefix_is_exact(tiny, tiny_model_dir, study, tmp_path):
     from bpf_train.config import resolve
-    from bpf_train.run import run
+    from bpf_train.run import prepare_folder, run
 
-    work = tiny_study
-    shared_dir, dense_dir = work / "mpc-bpf-sft-rl-0.3-s0", work / "mpc-dense-0-s0"
-    assert json.loads((shared_dir / "shared.json").read_text())["sft"]["steps"] == 1
-    assert (dense_dir / "sft" / "prefix-1" / "trainer_state.json").is_file()
-    # The same arm trained alone, in a folder of its own.
-    config = resolve(overrides={**json.loads((work / "results" / "mpc-bpf-sft-rl-0.3-s0.json").read_text())["config"],
-                                "run_dir": str(tmp_path / "alone")})  # fmt: skip
-    run(config)
-    for stage in ("sft", "rl"):
-        assert_same_model(shared_dir / stage / "final", tmp_path / "alone" / stage / "final")
-    shared_log = json.loads((shared_dir / "sft" / "log.json").read_text())
-    dense_log = json.loads((dense_dir / "sft" / "log.json").read_text())
-    alone_log = json.loads((tmp_path / "alone" / "sft" / "log.json").read_text())
-    # Step 1 is the dense arm's own log entry (shared, not recomputed); the event is at step 2, as alone.
-    assert shared_log[0] == dense_log[0] and shared_log[0]["step"] == 1
-    assert [e["step"] for e in shared_log if "prune/ratio" in e] == [2]
-    assert [e["step"] for e in alone_log if "prune/ratio" in e] == [2]
-    summary = json.loads((work / "results" / "mpc-bpf-sft-rl-0.3-s0.json").read_text())
-    assert summary["kind"] == "arm" and summary["module"] == "mpc"
-    assert 0 < summary["own_seconds"]["sft"] < summary["seconds"]["sft"]
+    plain = tiny_study(study, tiny, tiny_model_dir)
+    dense = plain.folder("decision", "dense", 0.0, 0)
+    assert (dense / "sft" / "prefix-1" / "trainer_state.json").is_file()
+    config = plain.config("decision", "sft-stage", 0.3, 0)
+    prepare_folder(config)
+    assert study.share(plain, config)["sft"]["steps"] == 1
+    run(config, until="sft")
+    alone = resolve(
+        overrides={**config.to_dict(), "run_dir": str(tmp_path / "alone")}
+    )  # in a folder of its own
+    run(alone, until="sft")
+    assert_same_model(config.folder / "sft" / "final", tmp_path / "alone" / "sft" / "final")
+    shared, alone_log = steps(config.folder / "sft"), steps(tmp_path / "alone" / "sft")
+    # Step 1 is the dense arm's own log entry (taken, not recomputed); the event is at step 2, as alone.
+    assert shared[1] == steps(dense / "sft")[1]
+    events = [[e["step"] for e in json.loads((f / "sft" / "log.json").read_text()) if "prune/ratio" in e]
+              for f in (config.folder, tmp_path / "alone")]  # fmt: skip
+    assert events == [[2], [2]]
+    assert {k: shared[4][k] for k in ("loss", "num_tokens")} == {
+        k: alone_log[4][k] for k in ("loss", "num_tokens")
+    }
 
 
 @pytest.mark.slow
-def test_cascade_and_deployment_of_the_trained_models(tiny_study, tiny_model_dir, study):
-    work = tiny_study
-    argv = tiny_argv("cascade", work, tiny_model_dir, "--pairs", "0/0", "0.3/0.3", "--seeds", "0",
+def test_cascade_and_deployment_of_the_trained_models(tiny, tiny_model_dir, study):
+    work = tiny
+    run_arms(study, work, tiny_model_dir, "decision", "bpf-sft-rl@0.3")
+    run_arms(study, work, tiny_model_dir, "mpc", "dense")
+    plain = tiny_study(study, work, tiny_model_dir)
+    argv = tiny_argv("cascade", work, tiny_model_dir, "--pairs", "0/0", "0.3/0", "--seeds", "0",
                      "--latency-cases", "2")  # fmt: skip
     study.main(argv)
-    study.main(tiny_argv("deploy", work, tiny_model_dir, "--modules", "mpc", "--ratios", "0.3", "--align-mlp", "0",
-                         "--repetitions", "1", "--n-prompt", "8", "--n-gen", "4"))  # fmt: skip
-    pair = json.loads((work / "results" / "cascade-d0.3-m0.3-s0.json").read_text())
-    assert pair["runs"] == {"decision": "decision-bpf-sft-rl-0.3-s0", "mpc": "mpc-bpf-sft-rl-0.3-s0"}
+    study.main(tiny_argv("deploy", work, tiny_model_dir, "--modules", "decision", "--ratios", "0.3",
+                         "--align-mlp", "0", "--repetitions", "1", "--n-prompt", "8", "--n-gen", "4"))  # fmt: skip
+    pair = json.loads(study.cascade_result(plain, 0.3, 0.0, 0).read_text())
+    assert pair["runs"] == {"decision": plain.folder("decision", "bpf-sft-rl", 0.3, 0).name,
+                            "mpc": plain.folder("mpc", "dense", 0.0, 0).name}  # fmt: skip
     assert math.isfinite(pair["eval"]["avg_improve"]) and pair["eval"]["decision_tokens"] > 0
     assert len(pair["latency"]["cases"]) == 2 and pair["latency"]["seconds"] > 0
     case = pair["latency"]["cases"][0]
@@ -288,14 +374,16 @@ def test_cascade_and_deployment_of_the_trained_models(tiny_study, tiny_model_dir
         case["decision_seconds"] + case["mpc_seconds"]
     )
     assert (
-        pair["params"]["mpc"]
-        < json.loads((work / "results" / "cascade-d0-m0-s0.json").read_text())["params"]["mpc"]
+        pair["params"]["decision"]
+        < json.loads(study.cascade_result(plain, 0, 0, 0).read_text())["params"]["decision"]
     )
-    table = json.loads((work / "results" / "deploy-mpc-s0.json").read_text())
+    table = json.loads(study.deploy_result(plain, "decision", 0).read_text())
     assert [(r["recipe"], r["target"]) for r in table["rows"]] == [("dense", 0.0), ("bpf-sft-rl", 0.3)]
     assert table["rows"][1]["weights_mib"] < table["rows"][0]["weights_mib"]
     text = study.report(work / "results", work / "figures")
     assert "## The cascade" in text and "## Deployment of the trained models" in text
-    assert "| 30%/30% | 1 |" in text
+    assert "| 30%/0% | 1 |" in text
     # Done parts are skipped on a second call.
+    before = study.cascade_result(plain, 0.3, 0.0, 0).read_text()
     study.main(argv)
+    assert study.cascade_result(plain, 0.3, 0.0, 0).read_text() == before
