@@ -24,18 +24,13 @@ spent on it (``seconds`` less ``shared[stage]["seconds"]``). Before an arm share
 equal the source's in everything but the recipe and the target; otherwise it trains on its own.
 
 - ``ptp``, ``ptp+r`` and ``bpf-rl`` do not prune during SFT: they copy the dense arm's finished SFT stage.
-- ``ptp`` resumes from the dense arm's last RL checkpoint (which holds the rollouts the post-training prune
-  scores with), so its RL stage only prunes; ``ptp+r`` copies the ``ptp`` arm's RL stage and adds the recovery.
-- ``sft-stage`` and ``bpf-sft-rl`` prune at SFT step ``k`` (the same ``k`` for both; 6 of 12 in ``cpu-study``).
-  Their first ``k - 1`` SFT steps are the dense arm's (same seed, data, learning-rate schedule): the dense arm
-  saves a checkpoint after step ``k - 1`` and keeps a copy of it as ``sft/prefix-<k-1>`` (out of the trainer's
-  rotation), and these arms resume from that copy. Resuming *before* the event step rather than at it makes
-  this independent of how a resumed ``BPFCallback`` decides which events are still due: the event at step
-  ``k`` lies ahead of the checkpoint under either rule (by step or by the ratio the model already has), and is
-  applied by the same ``on_step_end`` as in an arm that trains alone. It costs one SFT step per arm. A
-  prefix is ~1.6 GB for SmolLM2 (weights and AdamW moments) per module and seed, and is kept for the ratios
-  still to come; delete ``<work>/*dense*/sft/prefix-*`` when the study is done. Arms whose dense arm ran
-  without a prefix (an older study) train their SFT alone.
+- ``ptp`` resumes from the dense arm's last RL checkpoint (saved at its last step, with the rollouts the
+  post-training prune scores with), so its RL stage only prunes; ``ptp+r`` copies the ``ptp`` arm's RL stage
+  and adds the recovery.
+- ``sft-stage`` and ``bpf-sft-rl`` train their own SFT (they prune during it). Sharing the dense arm's steps
+  before their SFT event would save ~5 SFT steps per arm but keep a full checkpoint (weights and AdamW
+  moments, 1.6 GB for SmolLM2) per module and seed for the ratios still to come, which this machine's disk
+  cannot spare.
 
 **Results** (``--results``, default ``benchmarks/results/``; committed), each with the command, versions and
 seconds of each stage:
@@ -53,10 +48,16 @@ seconds of each stage:
   every ratio, exported to Q5_K_M once per ``--align-mlp`` (0: as pruned; 256: zero-padded for k-quants),
   benchmarked side by side like ``benchmarks/bench_deploy.py`` (size, memory, prefill and decode tok/s).
 
-Run folders (checkpoints, the exported GGUF files under ``<work>/gguf``) live in ``--work`` (not committed); a
-finished arm keeps its final models and logs and frees its checkpoints unless ``--keep-checkpoints`` (the
-dense arm keeps its last RL checkpoint for ``ptp`` and its SFT prefix). Give each preset its own ``--work``
-and ``--results``.
+Run folders (checkpoints, models, the exported GGUF files under ``<work>/gguf``) live in ``--work`` (not
+committed). Once an arm's results are written it keeps, unless ``--keep-all``, only what a later part reads
+(its logs, config and ``results.json`` with every answer stay): the dense arm its SFT and RL models and its last
+RL checkpoint without the optimizer state (``ptp`` takes no step after it), ``ptp`` its model until ``ptp+r``
+has copied it, ``bpf-sft-rl`` its model (the cascade and the deployment table use dense and ``bpf-sft-rl``);
+every other checkpoint and model is deleted. With SmolLM2 (a model is ~0.5 GB, a checkpoint 1.6 GB) that is
+~1.6 GB per module and seed for the dense arm, ~0.45 GB per ``bpf-sft-rl`` model, and ~4 GB while an arm
+trains: about 20 GB at the end of the whole study, and ~2.5 GB of GGUF files; ``plan`` shows what ``--work``
+holds and the free disk.
+Give each preset its own ``--work`` and ``--results``.
 
 **Deployment and** ``--mlp-align``. llama.cpp's k-quants need rows that are multiples of 256, and SmolLM2's
 hidden size (576) is not one, so attention and gate/up are stored as Q5_1 whatever is pruned; only ffn_down's
@@ -79,11 +80,11 @@ the ordering holds when every link holds, and is undecided with fewer than 2 pai
 Then the cascade table and its Pareto figure, the deployment table, and the measured time of every part.
 
 **How long each part takes on 2 cores.** With ``S``, ``R``, ``V``, ``E`` the seconds of an SFT stage, an RL
-stage, a ``ptp+r`` recovery and an evaluation, ``P`` a post-training prune, and ``k`` the SFT event step of
-``N`` SFT steps, one seed of one module at ``n`` ratios costs::
+stage, a ``ptp+r`` recovery and an evaluation, and ``P`` a post-training prune, one seed of one module at ``n``
+ratios costs::
 
-    T = (S + R + E)  +  n * (5 E + 3 R + V + P + 2 S (N - k + 1) / N)
-        dense           ptp (P+E), ptp+r (V+E), bpf-rl (R+E), sft-stage and bpf-sft-rl (S (N-k+1)/N + R + E each)
+    T = (S + R + E)  +  n * (5 E + 3 R + V + P + 2 S)
+        dense           ptp (P+E), ptp+r (V+E), bpf-rl (R+E), sft-stage and bpf-sft-rl (S + R + E each)
 
 so the MPC or decision part (n = 2, 3 seeds) is ``3 T``; 10% and 30% add ``3 n (...)`` without the dense
 arm. A cascade pair costs its cascade evaluation (``E`` plus the decision stage's generation), the llama.cpp
@@ -119,7 +120,6 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from transformers import TrainerCallback
 
 from bpf_train import recipes
 from bpf_train.config import PRESETS, RECIPES, RunConfig, resolve
@@ -138,18 +138,22 @@ BEHAVIORS = ("centerline", "refvel", "reverse", "smooth")
 ERRORS = ("E_c", "E_v", "E_r", "E_s")
 SHARED_SFT = ("ptp", "ptp+r", "bpf-rl")
 """Arms whose SFT stage does not prune: they copy the dense arm's."""
-SHARED_PREFIX = ("sft-stage", "bpf-sft-rl")
-"""Arms that prune during SFT: they resume from the dense arm's SFT checkpoint just before their event."""
-PREFIX = "prefix-"
 SHARED = "shared.json"
 """What a run folder took from other arms' (stage -> source run, steps, seconds)."""
 CASCADE_RECIPE = "bpf-sft-rl"
 CASCADE_PAIRS = ((0.0, 0.0), (0.1, 0.1), (0.3, 0.1), (0.1, 0.3), (0.3, 0.3), (0.45, 0.1))
 """(decision ratio, MPC ratio) of the paper's cascade (Figs. 5-6); 0 is the dense arm."""
+RATIOS = (0.2, 0.45)
+"""The ratios of the MPC and decision parts; the MPC module then at :data:`LATER_RATIOS`, as time allows."""
+LATER_RATIOS = (0.1, 0.3)
 DECISION_CASES = 200
 MLP_ALIGN = 32
 QUANT = "Q5_K_M"
-CHECKPOINTS = shutil.ignore_patterns("checkpoint-*", f"{PREFIX}*")
+CHECKPOINTS = shutil.ignore_patterns("checkpoint-*")
+KEPT_MODELS = {"dense": ("sft", "rl"), "ptp": ("rl",), CASCADE_RECIPE: ("rl",)}
+"""The stage models a finished arm keeps, as later parts read them: the dense arm's SFT (ptp, ptp+r and bpf-rl
+copy it) and RL (ptp, the cascade, the deployment table), ptp's (ptp+r copies it; freed once it has),
+bpf-sft-rl's (the cascade, the deployment table). Every other model goes once its results are written."""
 
 
 # --------------------------------------------------------------------------------------------- settings
@@ -166,7 +170,7 @@ class Study:
     decision_cases: int = DECISION_CASES
     mlp_align: int = MLP_ALIGN
     overrides: dict = field(default_factory=dict)
-    keep_checkpoints: bool = False
+    keep_all: bool = False
 
     @property
     def tag(self) -> str:
@@ -240,24 +244,6 @@ def arm_label(recipe: str, ratio: float) -> str:
 # ------------------------------------------------------------------------------------------ the arms
 
 
-class KeepPrefix(TrainerCallback):
-    """Saves a checkpoint after each of ``steps`` optimizer steps and keeps a copy of it as ``prefix-<step>``
-    next to the checkpoints, out of the trainer's rotation (``save_total_limit``), for arms that share the
-    steps before it."""
-
-    def __init__(self, steps: set[int]):
-        self.steps = steps
-
-    def on_step_end(self, args, state, control, **kwargs):
-        if state.global_step in self.steps:
-            control.should_save = True
-
-    def on_save(self, args, state, control, **kwargs):
-        folder = Path(args.output_dir)
-        if state.global_step in self.steps and state.is_world_process_zero:
-            _copy(folder / f"checkpoint-{state.global_step}", folder / f"{PREFIX}{state.global_step}")
-
-
 def _copy(source: Path, target: Path, into: str | None = None, ignore=None) -> None:
     """Copy the folder ``source`` to ``target`` (or to ``target/into``); ``target`` appears complete or not at
     all, so a copy cut off is redone rather than taken for a stage or checkpoint."""
@@ -265,12 +251,6 @@ def _copy(source: Path, target: Path, into: str | None = None, ignore=None) -> N
     shutil.rmtree(partial, ignore_errors=True)
     shutil.copytree(source, partial / into if into else partial, ignore=ignore)
     partial.rename(target)
-
-
-def sft_event_step(config: RunConfig, recipe: str) -> int:
-    """The SFT step at which ``recipe`` prunes with ``config``'s step budgets."""
-    schedule = recipes.schedule(dataclasses.replace(config, recipe=recipe, target=0.5))
-    return schedule.for_stage("sft")[0].step
 
 
 def _same_training(source: Path, config: RunConfig) -> bool:
@@ -304,17 +284,11 @@ def share(study: Study, config: RunConfig) -> dict:
     record = folder / SHARED
     shared = json.loads(record.read_text()) if record.is_file() else {}
     dense = study.folder(module, "dense", 0.0, seed)
-    if not (folder / "sft").exists():
-        if recipe in SHARED_SFT and (dense / "sft" / FINAL).is_dir() and _same_training(dense, config):
-            _copy(dense / "sft", folder / "sft", ignore=CHECKPOINTS)
-            shared["sft"] = {"from": dense.name, "steps": config.sft_steps,
-                             "seconds": _stage_log_seconds(dense / "sft")}  # fmt: skip
-        elif recipe in SHARED_PREFIX:
-            step = sft_event_step(config, recipe) - 1
-            prefix = dense / "sft" / f"{PREFIX}{step}"
-            if (prefix / "trainer_state.json").is_file() and _same_training(dense, config):
-                _copy(prefix, folder / "sft", into=f"checkpoint-{step}")
-                shared["sft"] = {"from": dense.name, "steps": step, "seconds": _checkpoint_seconds(prefix)}
+    sft_done = (dense / "sft" / FINAL).is_dir()
+    if not (folder / "sft").exists() and recipe in SHARED_SFT and sft_done and _same_training(dense, config):
+        _copy(dense / "sft", folder / "sft", ignore=CHECKPOINTS)
+        shared["sft"] = {"from": dense.name, "steps": config.sft_steps,
+                         "seconds": _stage_log_seconds(dense / "sft")}  # fmt: skip
     if not (folder / "rl").exists():
         if recipe == "ptp" and (dense / "rl" / FINAL).is_dir() and _same_training(dense, config):
             checkpoint = last_checkpoint(dense / "rl")
@@ -331,21 +305,24 @@ def share(study: Study, config: RunConfig) -> dict:
     return shared
 
 
-def _prefix_callbacks(config: RunConfig) -> dict:
-    """The dense arm keeps its SFT checkpoints just before the SFT events of the arms that share them."""
-    if config.recipe != "dense":
-        return {}
-    steps = {sft_event_step(config, recipe) - 1 for recipe in SHARED_PREFIX} - {0}
-    return {"sft": [KeepPrefix(steps)]} if steps else {}
-
-
-def _drop_checkpoints(folder: Path, keep_last_rl: bool) -> None:
-    """Free a finished arm's checkpoints (about 1.5 GB each for SmolLM2 with AdamW state); the final models,
-    logs, results and SFT prefixes stay. The dense arm keeps its last RL checkpoint, which ``ptp`` resumes from."""
-    keep = last_checkpoint(folder / "rl") if keep_last_rl else None
+def free(study: Study, config: RunConfig) -> None:
+    """Delete from a finished arm's folder what no later part reads (see :data:`KEPT_MODELS`): its checkpoints
+    (the dense arm keeps its last RL checkpoint, which ptp resumes from, without the optimizer state when ptp
+    takes no step after it) and its stage models but the kept ones; ptp+r frees the ptp model it copied."""
+    folder = config.folder
+    keep = last_checkpoint(folder / "rl") if config.recipe == "dense" else None
     for checkpoint in folder.glob("*/checkpoint-*"):
         if checkpoint != keep:
             shutil.rmtree(checkpoint)
+    if keep is not None and keep.name == f"checkpoint-{config.rl_steps}":
+        (keep / "optimizer.pt").unlink(missing_ok=True)
+    for stage in recipes.stages(config):
+        if stage not in KEPT_MODELS.get(config.recipe, ()):
+            shutil.rmtree(folder / stage / FINAL, ignore_errors=True)
+    if config.recipe == "ptp+r" and (folder / SHARED).is_file():
+        source = json.loads((folder / SHARED).read_text()).get("rl", {}).get("from")
+        if source:
+            shutil.rmtree(study.work / source / "rl" / FINAL, ignore_errors=True)
 
 
 def _without_lists(mapping: dict) -> dict:
@@ -363,9 +340,9 @@ def run_arm(study: Study, module: str, recipe: str, ratio: float, seed: int) -> 
     if not (folder / RESULTS).is_file():
         prepare_folder(config)
         share(study, config)
-        run(config, callbacks=_prefix_callbacks(config))
-    if not study.keep_checkpoints:
-        _drop_checkpoints(folder, keep_last_rl=recipe == "dense")
+        run(config)
+    if not study.keep_all:
+        free(study, config)
     results = json.loads((folder / RESULTS).read_text())
     shared = json.loads((folder / SHARED).read_text()) if (folder / SHARED).is_file() else {}
     keys = ("module", "recipe", "target", "seed", "model", "params", "params_dense", "pruning", "seconds",
@@ -841,12 +818,12 @@ def plan(study: Study, seeds: list[int]) -> str:
                 lines.append(f"   {SCRIPT} run --module {module} --seeds {s} --arms {names}{flags}")
 
     seeds_flag = " ".join(map(str, seeds))
-    arms_part("MPC module at 20% and 45%, every arm", "mpc", arms((0.2, 0.45)))
-    arms_part("decision module at 20% and 45%, every arm", "decision", arms((0.2, 0.45)))
-    mpc_ratios = sorted({m for _, m in CASCADE_PAIRS if m})
-    decision_ratios = sorted({d for d, _ in CASCADE_PAIRS if d})
-    arms_part("the cascade's MPC models", "mpc", arms(mpc_ratios, recipes_=(CASCADE_RECIPE,)))
-    arms_part("the cascade's decision models", "decision", arms(decision_ratios, recipes_=(CASCADE_RECIPE,)))
+    arms_part("MPC module at 20% and 45%, every arm", "mpc", arms(RATIOS))
+    arms_part("decision module at 20% and 45%, every arm", "decision", arms(RATIOS))
+    for module, index in (("mpc", 1), ("decision", 0)):
+        ratios = sorted({pair[index] for pair in CASCADE_PAIRS} - {0.0, *RATIOS})
+        arms_part(f"the cascade's other {module} models", module,
+                  arms(ratios, with_dense=False, recipes_=(CASCADE_RECIPE,)))  # fmt: skip
     pairs = [
         (d, m, s) for d, m in CASCADE_PAIRS for s in seeds if not cascade_result(study, d, m, s).is_file()
     ]
@@ -856,7 +833,7 @@ def plan(study: Study, seeds: list[int]) -> str:
                  + (f"; {', '.join(sorted({pair_label(d, m) for d, m, _ in pairs}))} to run" if pairs else ""))  # fmt: skip
     if pairs:
         lines.append(f"   {SCRIPT} cascade --seeds {seeds_flag}{flags}")
-    rest = [a for a in arms((0.1, 0.3), with_dense=False) if a[0] != CASCADE_RECIPE]
+    rest = [a for a in arms(LATER_RATIOS, with_dense=False) if a[0] != CASCADE_RECIPE]
     arms_part("MPC module at 10% and 30%, the other arms", "mpc", rest)
     number += 1
     left = [m for m in MODULES if not deploy_result(study, m, seeds[0]).is_file()]
@@ -864,6 +841,10 @@ def plan(study: Study, seeds: list[int]) -> str:
                  + (f"{', '.join(left)} to run" if left else "done"))  # fmt: skip
     if left:
         lines.append(f"   {SCRIPT} deploy --modules {' '.join(left)} --seed {seeds[0]}{flags}")
+    held = sum(f.stat().st_size for f in study.work.rglob("*") if f.is_file()) if study.work.is_dir() else 0
+    disk = next(p for p in (study.work, *study.work.absolute().parents) if p.exists())
+    lines.append(f"{study.work} holds {held / 1e9:.1f} GB; {shutil.disk_usage(disk).free / 1e9:.1f} GB free on its disk "
+                 "(the whole study ends near 23 GB: see the docstring)")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -900,8 +881,10 @@ def _parser() -> argparse.ArgumentParser:
     train = sub.add_parser("run", parents=[common, seeded], help="train and evaluate arms (resumable)")
     train.add_argument("--module", default="mpc", choices=MODULES)
     train.add_argument("--arms", nargs="*", help="recipe@ratio (or dense), run in this order; default: all")
-    train.add_argument("--ratios", type=float, nargs="+", default=[0.2, 0.45])
-    train.add_argument("--keep-checkpoints", action="store_true", help="keep finished arms' checkpoints")
+    train.add_argument("--ratios", type=float, nargs="+", default=list(RATIOS))
+    train.add_argument(
+        "--keep-all", action="store_true", help="keep every checkpoint and model of finished arms"
+    )
     sub.add_parser("plan", parents=[common, seeded], help="what is not run yet, with its commands")
     llama = argparse.ArgumentParser(add_help=False)
     llama.add_argument("--threads", type=int, default=1, help="llama.cpp threads (1: stable on shared cores)")
@@ -914,7 +897,7 @@ def _parser() -> argparse.ArgumentParser:
     deploy = sub.add_parser("deploy", parents=[common, llama], help="llama.cpp table of the trained models")
     deploy.add_argument("--modules", nargs="+", default=list(MODULES), choices=MODULES)
     deploy.add_argument("--seed", type=int, default=0, help="the seed whose trained models are measured")
-    deploy.add_argument("--ratios", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.45])
+    deploy.add_argument("--ratios", type=float, nargs="+", default=sorted((*RATIOS, *LATER_RATIOS)))
     deploy.add_argument("--align-mlp", type=int, nargs="+", default=[0, 256], help="exports to compare")
     deploy.add_argument("--n-prompt", type=int, default=128)
     deploy.add_argument("--n-gen", type=int, default=64)
@@ -943,7 +926,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = _parser()
     args = parser.parse_args(argv)
     study = Study(args.preset, args.model, args.work, args.results, args.decision_cases, args.mlp_align,
-                  dict(args.set), getattr(args, "keep_checkpoints", False))  # fmt: skip
+                  dict(args.set), getattr(args, "keep_all", False))  # fmt: skip
     if args.action == "report":
         print(report(study.results, args.figures))
         return

@@ -20,11 +20,9 @@ import json
 import shutil
 import sys
 import time
-from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from accelerate import PartialState
-from transformers import TrainerCallback
 
 from bpf_prune import count_parameters
 from bpf_train import data, recipes
@@ -79,12 +77,8 @@ def _versions() -> dict[str, str]:
     return found
 
 
-def run(
-    config: RunConfig, until: str = "eval", callbacks: Mapping[str, Sequence[TrainerCallback]] | None = None
-) -> dict | None:
-    """Run (or resume) ``config`` up to and including stage ``until`` ('sft', 'rl', 'recovery', 'eval').
-
-    ``callbacks`` adds trainer callbacks to the stages it names (e.g. ``{"sft": [...]}``)."""
+def run(config: RunConfig, until: str = "eval") -> dict | None:
+    """Run (or resume) ``config`` up to and including stage ``until`` ('sft', 'rl', 'recovery', 'eval')."""
     if until not in STAGE_ORDER:
         raise ValueError(f"until={until!r}: choose one of {', '.join(STAGE_ORDER)}")
     state = PartialState()  # one process, or one of the ranks of `accelerate launch`
@@ -103,8 +97,7 @@ def run(
             logs[stage] = json.loads((stage_dir / "log.json").read_text())
         else:
             console.rule(f"[bold]{stage}")
-            extra = (callbacks or {}).get(stage, ())
-            model, logs[stage] = _train(stage, model, tokenizer, config, schedule, stage_dir, state, extra)
+            model, logs[stage] = _train(stage, model, tokenizer, config, schedule, stage_dir, state)
             if state.is_main_process:
                 (stage_dir / "log.json").write_text(json.dumps(logs[stage], indent=1))
         seconds[stage] = stage_seconds(logs[stage]) or time.perf_counter() - started
@@ -148,9 +141,7 @@ def run(
     return results
 
 
-def _train(
-    stage: str, model, tokenizer, config: RunConfig, schedule, folder: Path, state: PartialState, extra=()
-):
+def _train(stage: str, model, tokenizer, config: RunConfig, schedule, folder: Path, state: PartialState):
     folder.mkdir(parents=True, exist_ok=True)
     # Every rank builds the same (seeded) data; the main process first, so it alone fills the teacher cache.
     with state.main_process_first():
@@ -173,7 +164,7 @@ def _train(
                 progress=track,
             )
     if stage == "sft":
-        return run_sft(model, tokenizer, config, examples, schedule, folder, RichProgress("SFT"), *extra)
+        return run_sft(model, tokenizer, config, examples, schedule, folder, RichProgress("SFT"))
     return run_rl(
         model,
         tokenizer,
@@ -183,5 +174,4 @@ def _train(
         folder,
         steps,
         RichProgress(stage.upper()),
-        *extra,
     )

@@ -168,38 +168,47 @@ def test_cascade_and_deployment_tables(tmp_path, study):
 
 
 def test_the_plan_lists_what_is_left_in_the_issues_order_with_its_commands(tmp_path, study):
-    results = tmp_path / "results"
+    results, work = tmp_path / "results", tmp_path / "work"
     results.mkdir()
-    plain = study.Study(results=results)
+    plain = study.Study(results=results, work=work)
     for recipe, ratio in study.arms((0.2, 0.45)):
         study._write(plain.result("mpc", recipe, ratio, 0), {"kind": "arm", "module": "mpc", "model": plain.model,
                      "recipe": recipe, "own_seconds": {"sft": 1800.0, "rl": 1800.0}})  # fmt: skip
-    text = study.plan(study.Study(results=results, overrides={"temperature": 0.7}), [0, 1])
+    (work / "mpc-dense-0-s0").mkdir(parents=True)
+    (work / "mpc-dense-0-s0" / "model.safetensors").write_bytes(bytes(3 * 10**8))
+    text = study.plan(study.Study(results=results, work=work, overrides={"temperature": 0.7}), [0, 1])
     lines = text.splitlines()
-    flags = f"--results {results} --set temperature=0.7"
+    flags = f"--work {work} --results {results} --set temperature=0.7"
+    run = "   python benchmarks/study.py run"
     everything = "dense ptp@0.2 ptp+r@0.2 sft-stage@0.2 bpf-rl@0.2 bpf-sft-rl@0.2 ptp@0.45 ptp+r@0.45 " \
         "sft-stage@0.45 bpf-rl@0.45 bpf-sft-rl@0.45"  # fmt: skip
-    assert lines[0] == "1. MPC module at 20% and 45%, every arm: 11 of 22 arms done; 11 to run (about 11.0 h for " \
-        "11 of them at the measured times)"  # fmt: skip
-    assert lines[1] == f"   python benchmarks/study.py run --module mpc --seeds 1 --arms {everything} {flags}"
-    assert lines[2].startswith(
-        "2. decision module at 20% and 45%, every arm: 0 of 22 arms done; 22 to run (no"
-    )
+    assert lines[:5] == [
+        "1. MPC module at 20% and 45%, every arm: 11 of 22 arms done; 11 to run (about 11.0 h for 11 of them at "
+        "the measured times)",
+        f"{run} --module mpc --seeds 1 --arms {everything} {flags}",
+        "2. decision module at 20% and 45%, every arm: 0 of 22 arms done; 22 to run (no arm of these kinds "
+        "measured yet)",
+        f"{run} --module decision --seeds 0 --arms {everything} {flags}",
+        f"{run} --module decision --seeds 1 --arms {everything} {flags}",
+    ]
+    # The cascade's models not trained above: bpf-sft-rl at 10% and 30% of both modules (45% is in part 2).
+    assert lines[5] == "3. the cascade's other mpc models: 0 of 4 arms done; 4 to run (about 4.0 h for 4 of them " \
+        "at the measured times)"  # fmt: skip
+    assert lines[6] == f"{run} --module mpc --seeds 0 --arms bpf-sft-rl@0.1 bpf-sft-rl@0.3 {flags}"
+    assert lines[8].startswith("4. the cascade's other decision models: 0 of 4 arms done")
     assert (
-        lines[3]
-        == f"   python benchmarks/study.py run --module decision --seeds 0 --arms {everything} {flags}"
-    )
-    assert lines[5].startswith("3. the cascade's MPC models: 1 of 6 arms done")
-    assert lines[6].endswith("--seeds 0 --arms bpf-sft-rl@0.1 bpf-sft-rl@0.3 " + flags)
-    assert lines[8].startswith("4. the cascade's decision models: 0 of 8 arms done")
-    assert lines[11].startswith(
-        "5. the cascade: 0 of 12 pairs done; 0%/0%, 10%/10%, 10%/30%, 30%/10%, 30%/30%"
+        lines[11]
+        == "5. the cascade: 0 of 12 pairs done; 0%/0%, 10%/10%, 10%/30%, 30%/10%, 30%/30%, 45%/10% to run"
     )
     assert lines[12] == f"   python benchmarks/study.py cascade --seeds 0 1 {flags}"
-    assert lines[13].startswith("6. MPC module at 10% and 30%, the other arms: 0 of 16 arms done")
-    assert "--seeds 0 --arms ptp@0.1 ptp+r@0.1 sft-stage@0.1 bpf-rl@0.1 ptp@0.3" in lines[14]
+    assert lines[13] == "6. MPC module at 10% and 30%, the other arms: 0 of 16 arms done; 16 to run (about 16.0 h " \
+        "for 16 of them at the measured times)"  # fmt: skip
+    assert lines[14] == f"{run} --module mpc --seeds 0 --arms ptp@0.1 ptp+r@0.1 sft-stage@0.1 bpf-rl@0.1 ptp@0.3 " \
+        f"ptp+r@0.3 sft-stage@0.3 bpf-rl@0.3 {flags}"  # fmt: skip
     assert lines[16] == "7. deployment of the trained models (seed 0): mpc, decision to run"
     assert lines[17] == f"   python benchmarks/study.py deploy --modules mpc decision --seed 0 {flags}"
+    assert lines[18].startswith(f"{work} holds 0.3 GB; ") and " GB free on its disk" in lines[18]
+    assert len(lines) == 19
 
 
 def test_bad_arms_settings_and_pairs_are_refused_by_name(study, capsys):
@@ -335,7 +344,13 @@ def test_sharing_the_dense_sft_prefix_is_exact(tiny, tiny_model_dir, study, tmp_
     assert (dense / "sft" / "prefix-1" / "trainer_state.json").is_file()
     config = plain.config("decision", "sft-stage", 0.3, 0)
     prepare_folder(config)
+    cut_off = config.folder / "sft.partial" / "checkpoint-1"  # a copy that was stopped half-way
+    cut_off.mkdir(parents=True)
+    (cut_off / "optimizer.pt").write_bytes(b"half")
     assert study.share(plain, config)["sft"]["steps"] == 1
+    assert not (config.folder / "sft.partial").exists()
+    assert sorted(p.name for p in (config.folder / "sft").iterdir()) == ["checkpoint-1"]
+    assert (config.folder / "sft" / "checkpoint-1" / "optimizer.pt").stat().st_size > 4
     run(config, until="sft")
     alone = resolve(
         overrides={**config.to_dict(), "run_dir": str(tmp_path / "alone")}
@@ -348,9 +363,8 @@ def test_sharing_the_dense_sft_prefix_is_exact(tiny, tiny_model_dir, study, tmp_
     events = [[e["step"] for e in json.loads((f / "sft" / "log.json").read_text()) if "prune/ratio" in e]
               for f in (config.folder, tmp_path / "alone")]  # fmt: skip
     assert events == [[2], [2]]
-    assert {k: shared[4][k] for k in ("loss", "num_tokens")} == {
-        k: alone_log[4][k] for k in ("loss", "num_tokens")
-    }
+    same = ("loss", "grad_norm", "entropy", "mean_token_accuracy")  # (TRL's num_tokens restarts on a resume)
+    assert {k: shared[4][k] for k in same} == {k: alone_log[4][k] for k in same}
 
 
 @pytest.mark.slow
