@@ -1,6 +1,6 @@
 """The schedule study: the report's tables and the plan on synthetic results; on the tiny model an arm's results
-file and resume, the steps shared between arms (the SFT prefix exact against an arm that trains alone), the
-cascade and the deployment table."""
+file and resume, the steps shared between arms (exact against an arm that trains alone) and what a finished
+arm frees, the cascade and the deployment table."""
 
 from __future__ import annotations
 
@@ -231,7 +231,6 @@ TINY = dict(
     history_samples=2, prompt_style="minimal", eval_episodes=1, save_steps=2, calibration_samples=2,
     prune_layers="all", recovery_steps=2, train_track="training_ring",
 )  # fmt: skip
-"""SFT 4 steps: sft-stage and bpf-sft-rl prune at SFT step 2 and share the dense arm's step 1."""
 
 
 def tiny_argv(action: str, work: Path, model: Path, *extra: str) -> list[str]:
@@ -252,8 +251,7 @@ def run_arms(study, work: Path, model: Path, module: str, *arms: str) -> None:
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory, tiny_model_dir, study):
-    """A study folder with the dense decision arm of seed 0, trained through the study (so it keeps its SFT
-    prefix and last RL checkpoint for the arms that share them)."""
+    """A study folder with the dense decision arm of seed 0, trained through the study."""
     work = tmp_path_factory.mktemp("study")
     run_arms(study, work, tiny_model_dir, "decision", "dense")
     return work
@@ -282,10 +280,12 @@ def test_an_arm_is_summarised_once_with_what_reproduces_it(tiny, tiny_model_dir,
     assert summary["versions"]["torch"] and summary["command"]
     assert {"accuracy", "format_rate", "tokens_per_answer"} <= set(summary["eval"])
     assert "cases" not in summary["eval"]  # the answers stay in the run folder
+    # Freed but for what later arms read: both models, and the last RL checkpoint (for ptp) without the optimizer.
     folder = config.folder
-    assert not list(folder.glob("sft/checkpoint-*")) and [p.name for p in folder.glob("rl/checkpoint-*")] == [
-        "checkpoint-3"
-    ]  # checkpoints freed, but for the one ptp resumes from
+    assert sorted(str(p.relative_to(folder)) for p in folder.glob("*/*") if p.is_dir()) == [
+        "rl/checkpoint-3", "rl/final", "sft/final"]  # fmt: skip
+    assert not (folder / "rl" / "checkpoint-3" / "optimizer.pt").exists()
+    assert (folder / "rl" / "checkpoint-3" / "rollouts.json").is_file()
     # A finished arm is found done; a lost summary is rebuilt from the run folder, without training again.
     before = path.read_text()
     run_arms(study, tiny, tiny_model_dir, "decision", "dense")
@@ -295,14 +295,22 @@ def test_an_arm_is_summarised_once_with_what_reproduces_it(tiny, tiny_model_dir,
     assert path.read_text() == before
 
 
-def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_and_ptp_r_from_ptp_after_a_stop(
-    tiny, tiny_model_dir, study
+def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_exactly_and_ptp_r_from_ptp_after_a_stop(
+    tiny, tiny_model_dir, study, tmp_path
 ):
+    from bpf_train.config import resolve
     from bpf_train.run import prepare_folder, run
 
     plain = tiny_study(study, tiny, tiny_model_dir)
-    dense, ptp = plain.folder("decision", "dense", 0.0, 0), plain.folder("decision", "ptp", 0.3, 0)
+    dense = plain.folder("decision", "dense", 0.0, 0)
+    config = plain.config("decision", "ptp", 0.3, 0)
+    ptp = config.folder
+    prepare_folder(config)
+    cut_off = ptp / "rl.partial" / "checkpoint-3"  # a copy that was stopped half-way
+    cut_off.mkdir(parents=True)
+    (cut_off / "model.safetensors").write_bytes(b"half")
     run_arms(study, tiny, tiny_model_dir, "decision", "ptp@0.3")
+    assert not (ptp / "rl.partial").exists()
     summary = json.loads(plain.result("decision", "ptp", 0.3, 0).read_text())
     assert {stage: (s["from"], s["steps"]) for stage, s in summary["shared"].items()} == {
         "sft": (dense.name, 4),
@@ -313,6 +321,11 @@ def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_and_ptp_r_from_ptp_after_
     assert [e["prune/target"] for e in json.loads((ptp / "rl" / "log.json").read_text()) if "prune/target" in e] \
         == [0.3]  # fmt: skip
     assert summary["params"] < json.loads(plain.result("decision", "dense", 0.0, 0).read_text())["params"]
+    assert not (ptp / "sft" / "final").exists() and (ptp / "rl" / "final").is_dir()  # ptp+r reads it
+    # The same arm trained alone, in a folder of its own, ends with the same pruned model.
+    alone = resolve(overrides={**config.to_dict(), "run_dir": str(tmp_path / "alone")})
+    run(alone, until="rl")
+    assert_same_model(ptp / "rl" / "final", tmp_path / "alone" / "rl" / "final")
 
     # ptp+r stopped after its RL stage (copied from ptp's): the study goes on with the recovery.
     config = plain.config("decision", "ptp+r", 0.3, 0)
@@ -325,6 +338,9 @@ def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_and_ptp_r_from_ptp_after_
     assert summary["shared"]["rl"]["from"] == ptp.name and summary["shared"]["sft"]["from"] == dense.name
     assert summary["own_seconds"]["sft"] == summary["own_seconds"]["rl"] == 0
     assert summary["own_seconds"]["recovery"] > 0 and sorted(steps(config.folder / "recovery")) == [1, 2]
+    # Nothing reads ptp+r's models, nor (now) ptp's: freed; the answers stay in results.json.
+    assert not list(config.folder.glob("*/final")) and not (ptp / "rl" / "final").exists()
+    assert len(json.loads((config.folder / "results.json").read_text())["eval"]["cases"]) == 4
 
 
 def assert_same_model(actual_dir, expected_dir):
@@ -333,38 +349,6 @@ def assert_same_model(actual_dir, expected_dir):
     assert {k: v.shape for k, v in actual.items()} == {k: v.shape for k, v in expected.items()}
     for name, tensor in expected.items():
         torch.testing.assert_close(actual[name], tensor, atol=1e-5, rtol=1e-5, msg=name)
-
-
-def test_sharing_the_dense_sft_prefix_is_exact(tiny, tiny_model_dir, study, tmp_path):
-    from bpf_train.config import resolve
-    from bpf_train.run import prepare_folder, run
-
-    plain = tiny_study(study, tiny, tiny_model_dir)
-    dense = plain.folder("decision", "dense", 0.0, 0)
-    assert (dense / "sft" / "prefix-1" / "trainer_state.json").is_file()
-    config = plain.config("decision", "sft-stage", 0.3, 0)
-    prepare_folder(config)
-    cut_off = config.folder / "sft.partial" / "checkpoint-1"  # a copy that was stopped half-way
-    cut_off.mkdir(parents=True)
-    (cut_off / "optimizer.pt").write_bytes(b"half")
-    assert study.share(plain, config)["sft"]["steps"] == 1
-    assert not (config.folder / "sft.partial").exists()
-    assert sorted(p.name for p in (config.folder / "sft").iterdir()) == ["checkpoint-1"]
-    assert (config.folder / "sft" / "checkpoint-1" / "optimizer.pt").stat().st_size > 4
-    run(config, until="sft")
-    alone = resolve(
-        overrides={**config.to_dict(), "run_dir": str(tmp_path / "alone")}
-    )  # in a folder of its own
-    run(alone, until="sft")
-    assert_same_model(config.folder / "sft" / "final", tmp_path / "alone" / "sft" / "final")
-    shared, alone_log = steps(config.folder / "sft"), steps(tmp_path / "alone" / "sft")
-    # Step 1 is the dense arm's own log entry (taken, not recomputed); the event is at step 2, as alone.
-    assert shared[1] == steps(dense / "sft")[1]
-    events = [[e["step"] for e in json.loads((f / "sft" / "log.json").read_text()) if "prune/ratio" in e]
-              for f in (config.folder, tmp_path / "alone")]  # fmt: skip
-    assert events == [[2], [2]]
-    same = ("loss", "grad_norm", "entropy", "mean_token_accuracy")  # (TRL's num_tokens restarts on a resume)
-    assert {k: shared[4][k] for k in same} == {k: alone_log[4][k] for k in same}
 
 
 @pytest.mark.slow
