@@ -1,12 +1,16 @@
-"""Evaluation summaries: AvgImprove with its standard error, the collapse detector, the group spread."""
+"""Evaluation summaries: AvgImprove with its standard error, the collapse detector, the group spread; the
+evaluation episodes' prompts, with and without a decision module's answer (the cascade)."""
 
 import math
 
+import gymnasium
 import numpy as np
 import pytest
 
-from bpf_train.evaluate import _summary
+from bpf_train.config import resolve
+from bpf_train.evaluate import _mpc_episodes, _summary, evaluation_prompts
 from bpf_train.rewards import _spread
+from racellm_env import prompts
 
 
 def rows(behavior, gains, answers):
@@ -41,3 +45,23 @@ def test_group_spread_is_the_within_group_deviation_of_each_term():
         {"reward": 2.5, "terms": {"driving": 0.5, "format": 0.0}},
     ]
     assert _spread(group, ("driving", "format")) == {"driving": 0.0, "format": 0.5, "reward": 0.5}
+
+
+def test_evaluation_prompts_are_the_mpc_episodes_and_take_each_its_own_decision():
+    config = resolve("cpu-quick", overrides={"eval_episodes": 1})
+    cases, episodes = evaluation_prompts(config), _mpc_episodes(config)
+    assert len(cases) == len(episodes) == 20
+    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track))
+    for index in (0, 17):
+        seed, command = episodes[index]
+        observation, info = env.reset(seed=seed, options={"command": command})
+        case = cases[index]
+        assert (case.command, case.mpc) == (info["command"], observation["prompt"])
+        seconds = env.unwrapped.config.history_seconds
+        assert case.decision == prompts.decision_prompt(
+            info["command"], observation["history"], seconds, "minimal"
+        )
+        cascade = case.with_decision("The speed\n  matches.")
+        assert "Decision module: The speed matches." in cascade and f"Command: {info['command']}" in cascade
+        assert cascade.replace("Decision module: The speed matches.\n", "") == case.mpc
+    env.close()
