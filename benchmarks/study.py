@@ -29,8 +29,8 @@ equal the source's in everything but the recipe and the target; otherwise it tra
   and adds the recovery.
 - ``sft-stage`` and ``bpf-sft-rl`` train their own SFT (they prune during it). Sharing the dense arm's steps
   before their SFT event would save ~5 SFT steps per arm but keep a full checkpoint (weights and AdamW
-  moments, 1.6 GB for SmolLM2) per module and seed for the ratios still to come, which this machine's disk
-  cannot spare.
+  moments, 1.6 GB for SmolLM2) per module and seed for the ratios still to come: ~10 GB over the study,
+  on a disk that has already filled up here.
 
 **Results** (``--results``, default ``benchmarks/results/``; committed), each with the command, versions and
 seconds of each stage:
