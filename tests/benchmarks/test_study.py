@@ -1,12 +1,19 @@
-"""The schedule study's report: arms grouped over seeds, the paper's efficiency measure, the figures."""
+"""The schedule study: the report's tables and the plan on synthetic results; on the tiny model an arm's results
+file and resume, the steps shared between arms (exact against an arm that trains alone) and what a finished
+arm frees, the cascade and the deployment table."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import math
+import sys
 from pathlib import Path
 
 import pytest
+import torch
+
+from bpf_prune import load_pruned
 
 SCRIPT = Path(__file__).parents[2] / "benchmarks" / "study.py"
 
@@ -15,42 +22,366 @@ SCRIPT = Path(__file__).parents[2] / "benchmarks" / "study.py"
 def study():
     spec = importlib.util.spec_from_file_location("study", SCRIPT)
     module = importlib.util.module_from_spec(spec)
+    sys.modules["study"] = module  # its dataclasses look their module up
     spec.loader.exec_module(module)
-    return module
+    yield module
+    del sys.modules["study"]
 
 
-def result(folder: Path, model: str, recipe: str, target: float, seed: int, params: float, score: float):
-    behavior = {"error": 0.5, "default_error": 1.0, "improvement": 0.5}
-    summary = {
-        "model": model, "recipe": recipe, "target": target, "seed": seed, "params": params,
-        "eval": {"avg_improve": score, "parse_rate": 1.0, "tokens_per_answer": 80.0,
-                 "per_behavior": dict.fromkeys(("centerline", "refvel", "reverse", "smooth"), behavior)},
-    }  # fmt: skip
-    path = folder / f"{model}-{recipe}-{target}-s{seed}.json"
+def arm(folder: Path, recipe: str, target: float, seed: int, score: float, *, module="mpc", model="big",
+        params=None, old=False, error=0.5):  # fmt: skip
+    """A synthetic arm summary; ``old``: as an earlier study wrote it (no kind, no module, no module in the name)."""
+    behavior = {"error": error, "default_error": 1.0, "improvement": 0.5}
+    evaluation = (
+        {"avg_improve": score, "parse_rate": 1.0, "tokens_per_answer": 80.0,
+         "per_behavior": dict.fromkeys(("centerline", "refvel", "reverse", "smooth"), behavior)}
+        if module == "mpc"
+        else {"accuracy": score / 100, "format_rate": 0.9, "tokens_per_answer": 30.0}
+    )  # fmt: skip
+    summary = {"kind": "arm", "module": module, "model": model, "recipe": recipe, "target": target,
+               "seed": seed, "params": params or (100e6 if recipe == "dense" else 80e6), "eval": evaluation,
+               "config": {"eval_decision_cases": 200},
+               "seconds": {"sft": 100.0, "rl": 200.0, "eval": 50.0},
+               "own_seconds": {"sft": 0.0 if recipe == "bpf-rl" else 100.0, "rl": 200.0, "eval": 50.0}}  # fmt: skip
+    if old:
+        del summary["kind"], summary["module"]
+    path = folder / f"{'' if old else module + '-'}{model}-{recipe}-{target:g}-s{seed}.json"
     path.write_text(json.dumps(summary))
     return path
 
 
-def test_report_averages_seeds_and_measures_removed_parameters_per_lost_point(tmp_path, study):
-    paths = [
-        result(tmp_path, "big", "dense", 0.0, 0, 100e6, 40.0),
-        result(tmp_path, "big", "ptp", 0.2, 0, 80e6, 28.0),
-        result(tmp_path, "big", "ptp", 0.2, 1, 80e6, 32.0),
-        result(tmp_path, "big", "bpf-rl", 0.2, 0, 80e6, 45.0),
-        result(tmp_path, "small", "dense", 0.0, 0, 50e6, 20.0),
+def tables(text: str) -> dict[str, dict[str, str]]:
+    """Markdown section title -> {arm -> its table row}."""
+    found, title = {}, None
+    for line in text.splitlines():
+        if line.startswith("#"):
+            title = line.lstrip("# ")
+            found[title] = {}
+        elif line.startswith("| ") and title and not line.startswith("| model"):
+            found[title][line.split("|")[2].strip()] = line
+    return found
+
+
+def test_removed_parameters_per_lost_point_and_the_smaller_model_baseline(tmp_path, study):
+    arm(tmp_path, "dense", 0.0, 0, 40.0)
+    arm(tmp_path, "ptp", 0.2, 0, 28.0)
+    arm(tmp_path, "ptp", 0.2, 1, 32.0)
+    arm(tmp_path, "bpf-rl", 0.2, 0, 45.0)
+    arm(tmp_path, "dense", 0.0, 0, 20.0, model="small", params=50e6)
+    text = study.report(tmp_path, tmp_path / "figures")
+    rows = tables(text)
+    assert "| 30.0 ± 2.8 | 2.00 |" in rows["big, 20%"]["ptp"]  # 20 M removed for 10 points lost
+    assert "| no loss |" in rows["big, 20%"]["bpf-rl"]
+    assert "| 40.0 ± - | - |" in rows["big, 20%"]["dense"]
+    assert "| 20.0 ± - | 2.50 |" in rows["small"]["dense"]  # the pick-a-smaller-model baseline
+    assert list(rows)[1] == "big, 20%"  # the largest model first
+    for name in ("study_mpc_pareto.png", "study_mpc_efficiency.png"):
+        assert (tmp_path / "figures" / name).is_file()
+
+
+def test_paired_differences_decide_the_ordering_per_ratio(tmp_path, study):
+    # At 20% the paper's ordering holds on 3 seeds; at 45% bpf-rl's gain over ptp+r is within its spread.
+    at20 = {"ptp": [0, 1, 2], "ptp+r": [10, 11, 12], "sft-stage": [-5, -5, -6], "bpf-rl": [20, 22, 21],
+            "bpf-sft-rl": [29, 31, 33]}  # fmt: skip
+    at45 = {**at20, "bpf-rl": [30, 5, 10]}
+    for target, scores in ((0.2, at20), (0.45, at45)):
+        for recipe, values in scores.items():
+            for seed, value in enumerate(values):
+                arm(tmp_path, recipe, target, seed, float(value))
+    arm(tmp_path, "dense", 0.0, 0, 50.0)
+    text = study.report(tmp_path, tmp_path)
+    assert text.startswith("## MPC module")  # no study v1 label
+    assert "- paired bpf-sft-rl - ptp+r: 20.0 ± 1.0 points (s0 +19.0, s1 +20.0, s2 +21.0)" in text
+    assert "- paired bpf-rl - ptp+r: 10.0 ± 1.0 points (s0 +10.0, s1 +11.0, s2 +9.0)" in text
+    assert (
+        "at 20%, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, sft-stage lowest) holds: " in text
+    )
+    assert "bpf-rl > ptp+r (+10.0 ± 1.0)" in text
+    # 45%: d = (20, -6, -2), mean 4.0 < sd 14.0: the strict link fails, and only it.
+    assert "at 45%, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, sft-stage lowest) does not hold: " \
+        "bpf-rl > ptp+r (+4.0 ± 14.0) fails." in text  # fmt: skip
+    assert "| 21.0 ± 1.0 |" in tables(text)["big, 20%"]["bpf-rl"]
+
+
+def test_the_ordering_is_undecided_without_paired_seeds_or_arms(tmp_path, study):
+    for recipe in ("ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl"):
+        arm(tmp_path, recipe, 0.2, 0, 10.0)
+    arm(tmp_path, "bpf-rl", 0.45, 0, 10.0)
+    text = study.report(tmp_path, tmp_path)
+    assert "at 20%, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, sft-stage lowest) cannot be " \
+        "decided yet: fewer than 2 seeds paired for some arms." in text  # fmt: skip
+    assert "cannot be decided yet: no ptp, ptp+r, sft-stage, bpf-sft-rl result" in text
+
+
+def test_the_link_rule(study):
+    def group(values):
+        return [{"seed": s, "module": "mpc", "eval": {"avg_improve": v}} for s, v in enumerate(values)]
+
+    zeros = group([0, 0, 0])
+    assert study.link(group([2, 2, 2]), zeros, strict=True)  # sd 0, mean 2 > 0
+    assert not study.link(zeros, zeros, strict=True) and study.link(zeros, zeros, strict=False)
+    assert not study.link(group([-3, -2, -4]), zeros, strict=False)  # clearly below
+    assert study.link(group([-1, 2, -3]), zeros, strict=False)  # below on average, within its spread
+    assert study.link(group([5]), zeros, strict=True) is None
+
+
+def test_decision_arms_report_accuracy_format_and_tokens_and_old_files_read_as_mpc(tmp_path, study):
+    for seed, accuracy in enumerate((80.0, 81.0, 79.0)):
+        arm(tmp_path, "bpf-rl", 0.2, seed, accuracy, module="decision")
+    arm(tmp_path, "dense", 0.0, 0, 90.0, module="decision")
+    arm(tmp_path, "bpf-rl", 0.2, 0, -30.0, old=True, error=float("nan"))
+    text = study.report(tmp_path, tmp_path)
+    assert text.startswith("**Study v1** (results files without a 'kind'")  # the old file is labelled
+    decision = text[text.index("## Decision module") :]
+    assert "Accuracy on 200 held-out decision cases per run." in decision
+    row = tables(decision)["big, 20%"]["bpf-rl"]
+    assert "| 3 | 80.0 | 80.0 ± 1.0 | 2.00 | 90 | 30 |" in row  # 20 M removed for 10 points lost
+    mpc = tables(text[: text.index("## Decision module")])["big, 20%"]["bpf-rl"]
+    assert "| -30.0 ± - |" in mpc and "| - | - | - | - | 100 |" in mpc  # no parsed answer: no errors
+    assert (tmp_path / "study_decision_pareto.png").is_file()
+
+
+def test_cascade_and_deployment_tables(tmp_path, study):
+    for seed, (score, seconds) in enumerate(((40.0, 3.0), (44.0, 3.4))):
+        latency = {"seconds": seconds, "decision_tokens": 20.0, "mpc_tokens": 90.0, "decision_seconds": 0.5,
+                   "mpc_seconds": seconds - 0.5, "cases": []}  # fmt: skip
+        pair = {"kind": "cascade", "decision_target": 0.3, "mpc_target": 0.1, "seed": seed,
+                "params": {"decision": 100e6, "mpc": 120e6}, "eval": {"avg_improve": score},
+                "alone": {"mpc_avg_improve": 50.0, "decision_accuracy": 0.8}, "latency": latency,
+                "seconds": {"eval": 10.0}}  # fmt: skip
+        (tmp_path / f"cascade-d0.3-m0.1-s{seed}.json").write_text(json.dumps(pair))
+    bench = {"file_mib": 100.0, "weights_mib": 90.0, "rss_mib": 120.0, "n_params": 1, "prefill": [100.0],
+             "decode": [40.0], "decode_cpu": [42.0]}  # fmt: skip
+    rows = [{**bench, "name": "x.gguf", "recipe": "dense", "target": 0.0, "align_mlp": 0, "params": 134.5e6},
+            {**bench, "name": "y.gguf", "recipe": "bpf-sft-rl", "target": 0.2, "align_mlp": 0, "params": 117.5e6,
+             "weights_mib": 75.0, "decode_cpu": [50.4]}]  # fmt: skip
+    table = {"kind": "deploy", "module": "mpc", "seed": 0, "rows": rows, "load_average": [3.0, 4.0],
+             "settings": {"n_prompt": 128, "n_gen": 64, "repetitions": 7, "threads": 1}, "seconds": {}}  # fmt: skip
+    (tmp_path / "deploy-mpc-s0.json").write_text(json.dumps(table))
+    text = study.report(tmp_path, tmp_path)
+    assert (
+        "| 30%/10% | 2 | 220.0 | 42.0 ± 2.8 | 50.0 ± 0.0 | 80.0 ± 0.0 | 20 | 90 | 3.20 ± 0.28 | 0.50 | 2.70 |"
+        in text
+    )
+    assert (tmp_path / "study_cascade.png").is_file()
+    assert "| bpf-sft-rl 20% (117.5 M, align 0) | 100.0 | 75.0 | 120 | 100 | 40.0 | 50.4 | 1.200 |" in text
+
+
+def test_the_plan_lists_what_is_left_in_the_issues_order_with_its_commands(tmp_path, study):
+    results, work = tmp_path / "results", tmp_path / "work"
+    results.mkdir()
+    plain = study.Study(results=results, work=work)
+    for recipe, ratio in study.arms((0.2, 0.45)):
+        study._write(plain.result("mpc", recipe, ratio, 0), {"kind": "arm", "module": "mpc", "model": plain.model,
+                     "recipe": recipe, "own_seconds": {"sft": 1800.0, "rl": 1800.0}})  # fmt: skip
+    (work / "mpc-dense-0-s0").mkdir(parents=True)
+    (work / "mpc-dense-0-s0" / "model.safetensors").write_bytes(bytes(3 * 10**8))
+    text = study.plan(study.Study(results=results, work=work, overrides={"temperature": 0.7}), [0, 1])
+    lines = text.splitlines()
+    flags = f"--work {work} --results {results} --set temperature=0.7"
+    run = "   python benchmarks/study.py run"
+    everything = "dense ptp@0.2 ptp+r@0.2 sft-stage@0.2 bpf-rl@0.2 bpf-sft-rl@0.2 ptp@0.45 ptp+r@0.45 " \
+        "sft-stage@0.45 bpf-rl@0.45 bpf-sft-rl@0.45"  # fmt: skip
+    assert lines[:5] == [
+        "1. MPC module at 20% and 45%, every arm: 11 of 22 arms done; 11 to run (about 11.0 h for 11 of them at "
+        "the measured times)",
+        f"{run} --module mpc --seeds 1 --arms {everything} {flags}",
+        "2. decision module at 20% and 45%, every arm: 0 of 22 arms done; 22 to run (no arm of these kinds "
+        "measured yet)",
+        f"{run} --module decision --seeds 0 --arms {everything} {flags}",
+        f"{run} --module decision --seeds 1 --arms {everything} {flags}",
     ]
-    table = study.report(paths, tmp_path / "pareto.png", tmp_path / "efficiency.png")
-    rows = {tuple(cell.strip() for cell in line.split("|")[1:4]): line for line in table.splitlines()[2:]}
-    assert "| 30.0 ± 2.8 | 2.00 |" in rows[("big", "ptp", "0.2")]  # 20 M removed for 10 points lost
-    assert "| no loss |" in rows[("big", "bpf-rl", "0.2")]
-    assert "| 20.0 ± - | 2.50 |" in rows[("small", "dense", "0")]  # the pick-a-smaller-model baseline
-    assert "| 40.0 ± - | - |" in rows[("big", "dense", "0")]
-    assert next(iter(rows)) == ("big", "dense", "0")
-    assert (tmp_path / "pareto.png").is_file() and (tmp_path / "efficiency.png").is_file()
+    # The cascade's models not trained above: bpf-sft-rl at 10% and 30% of both modules (45% is in part 2).
+    assert lines[5] == "3. the cascade's other mpc models: 0 of 4 arms done; 4 to run (about 4.0 h for 4 of them " \
+        "at the measured times)"  # fmt: skip
+    assert lines[6] == f"{run} --module mpc --seeds 0 --arms bpf-sft-rl@0.1 bpf-sft-rl@0.3 {flags}"
+    assert lines[8].startswith("4. the cascade's other decision models: 0 of 4 arms done")
+    assert (
+        lines[11]
+        == "5. the cascade: 0 of 12 pairs done; 0%/0%, 10%/10%, 10%/30%, 30%/10%, 30%/30%, 45%/10% to run"
+    )
+    assert lines[12] == f"   python benchmarks/study.py cascade --seeds 0 1 {flags}"
+    assert lines[13] == "6. MPC module at 10% and 30%, the other arms: 0 of 16 arms done; 16 to run (about 16.0 h " \
+        "for 16 of them at the measured times)"  # fmt: skip
+    assert lines[14] == f"{run} --module mpc --seeds 0 --arms ptp@0.1 ptp+r@0.1 sft-stage@0.1 bpf-rl@0.1 ptp@0.3 " \
+        f"ptp+r@0.3 sft-stage@0.3 bpf-rl@0.3 {flags}"  # fmt: skip
+    assert lines[16] == "7. deployment of the trained models (seed 0): mpc, decision to run"
+    assert lines[17] == f"   python benchmarks/study.py deploy --modules mpc decision --seed 0 {flags}"
+    assert lines[18].startswith(f"{work} holds 0.3 GB; ") and " GB free on its disk" in lines[18]
+    assert len(lines) == 19
 
 
-def test_a_malformed_arm_is_refused_by_name(study, monkeypatch, capsys):
-    monkeypatch.setattr("sys.argv", ["study.py", "run", "--arms", "bpf-rl@1.5"])
-    with pytest.raises(SystemExit):
-        study.main()
-    assert "arm 'bpf-rl@1.5'" in capsys.readouterr().err
+def test_bad_arms_settings_and_pairs_are_refused_by_name(study, capsys):
+    for argv, message in (
+        (["run", "--arms", "bpf-rl@1.5"], "arm 'bpf-rl@1.5'"),
+        (["run", "--set", "temprature=0.7"], "unknown key 'temprature'; did you mean temperature"),
+        (["run", "--set", "temperature"], "--set takes KEY=VALUE"),
+        (["cascade", "--pairs", "0.3-0.1"], "pair '0.3-0.1'"),
+    ):
+        with pytest.raises(SystemExit):
+            study.main(argv)
+        assert message in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------- on the tiny model
+
+TINY = dict(
+    sft_steps=4, sft_batch_size=2, sft_examples=4, teacher_budget=0, rl_steps=3, rl_prompts_per_step=1,
+    num_generations=2, max_completion_length=8, micro_batch_size=2, reward_workers=1, reward_duration=1.0,
+    history_samples=2, prompt_style="minimal", eval_episodes=1, save_steps=2, calibration_samples=2,
+    prune_layers="all", recovery_steps=2, train_track="training_ring",
+)  # fmt: skip
+
+
+def tiny_argv(action: str, work: Path, model: Path, *extra: str) -> list[str]:
+    sets = [item for key, value in TINY.items() for item in ("--set", f"{key}={value}")]
+    return [action, "--work", str(work), "--results", str(work / "results"), "--model", str(model),
+            "--mlp-align", "1", "--decision-cases", "4", *sets, *extra]  # fmt: skip
+
+
+def tiny_study(study, work: Path, model: Path):
+    """The :class:`Study` that :func:`tiny_argv` gives."""
+    return study.Study(model=str(model), work=work, results=work / "results", decision_cases=4, mlp_align=1,
+                       overrides=dict(TINY))  # fmt: skip
+
+
+def run_arms(study, work: Path, model: Path, module: str, *arms: str) -> None:
+    study.main(tiny_argv("run", work, model, "--module", module, "--seeds", "0", "--arms", *arms))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory, tiny_model_dir, study):
+    """A study folder with the dense decision arm of seed 0, trained through the study."""
+    work = tmp_path_factory.mktemp("study")
+    run_arms(study, work, tiny_model_dir, "decision", "dense")
+    return work
+
+
+def steps(folder: Path) -> dict[int, dict]:
+    """A stage's training-step log entries by step."""
+    return {e["step"]: e for e in json.loads((folder / "log.json").read_text()) if "loss" in e}
+
+
+def test_an_arm_is_summarised_once_with_what_reproduces_it(tiny, tiny_model_dir, study, capsys):
+    plain = tiny_study(study, tiny, tiny_model_dir)
+    path = plain.result("decision", "dense", 0.0, 0)
+    summary = json.loads(path.read_text())
+    assert (summary["kind"], summary["module"], summary["recipe"], summary["seed"]) == (
+        "arm",
+        "decision",
+        "dense",
+        0,
+    )
+    config = plain.config("decision", "dense", 0.0, 0)
+    assert summary["config"] == json.loads(json.dumps(config.to_dict(), default=str))
+    assert summary["config"]["preset"] == "cpu-study" and summary["config"]["eval_decision_cases"] == 4
+    assert set(summary["seconds"]) == {"sft", "rl", "eval"} and min(summary["seconds"].values()) > 0
+    assert summary["own_seconds"] == summary["seconds"] and summary["shared"] == {}
+    assert summary["versions"]["torch"] and summary["command"]
+    assert {"accuracy", "format_rate", "tokens_per_answer"} <= set(summary["eval"])
+    assert "cases" not in summary["eval"]  # the answers stay in the run folder
+    # Freed but for what later arms read: both models, and the last RL checkpoint (for ptp) without the optimizer.
+    folder = config.folder
+    assert sorted(str(p.relative_to(folder)) for p in folder.glob("*/*") if p.is_dir()) == [
+        "rl/checkpoint-3", "rl/final", "sft/final"]  # fmt: skip
+    assert not (folder / "rl" / "checkpoint-3" / "optimizer.pt").exists()
+    assert (folder / "rl" / "checkpoint-3" / "rollouts.json").is_file()
+    # A finished arm is found done; a lost summary is rebuilt from the run folder, without training again.
+    before = path.read_text()
+    run_arms(study, tiny, tiny_model_dir, "decision", "dense")
+    assert f"{path.name}: done" in capsys.readouterr().out
+    path.unlink()
+    run_arms(study, tiny, tiny_model_dir, "decision", "dense")
+    assert path.read_text() == before
+
+
+def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_exactly_and_ptp_r_from_ptp_after_a_stop(
+    tiny, tiny_model_dir, study, tmp_path
+):
+    from bpf_train.config import resolve
+    from bpf_train.run import prepare_folder, run
+
+    plain = tiny_study(study, tiny, tiny_model_dir)
+    dense = plain.folder("decision", "dense", 0.0, 0)
+    config = plain.config("decision", "ptp", 0.3, 0)
+    ptp = config.folder
+    prepare_folder(config)
+    cut_off = ptp / "rl.partial" / "checkpoint-3"  # a copy that was stopped half-way
+    cut_off.mkdir(parents=True)
+    (cut_off / "model.safetensors").write_bytes(b"half")
+    run_arms(study, tiny, tiny_model_dir, "decision", "ptp@0.3")
+    assert not (ptp / "rl.partial").exists()
+    summary = json.loads(plain.result("decision", "ptp", 0.3, 0).read_text())
+    assert {stage: (s["from"], s["steps"]) for stage, s in summary["shared"].items()} == {
+        "sft": (dense.name, 4),
+        "rl": (dense.name, 3),
+    }
+    assert summary["own_seconds"]["sft"] == 0 and summary["own_seconds"]["rl"] < summary["seconds"]["rl"]
+    assert steps(ptp / "rl") == steps(dense / "rl")  # every RL step taken, none recomputed
+    assert [e["prune/target"] for e in json.loads((ptp / "rl" / "log.json").read_text()) if "prune/target" in e] \
+        == [0.3]  # fmt: skip
+    assert summary["params"] < json.loads(plain.result("decision", "dense", 0.0, 0).read_text())["params"]
+    assert not (ptp / "sft" / "final").exists() and (ptp / "rl" / "final").is_dir()  # ptp+r reads it
+    # The same arm trained alone, in a folder of its own, ends with the same pruned model.
+    alone = resolve(overrides={**config.to_dict(), "run_dir": str(tmp_path / "alone")})
+    run(alone, until="rl")
+    assert_same_model(ptp / "rl" / "final", tmp_path / "alone" / "rl" / "final")
+
+    # ptp+r stopped after its RL stage (copied from ptp's): the study goes on with the recovery.
+    config = plain.config("decision", "ptp+r", 0.3, 0)
+    prepare_folder(config)
+    study.share(plain, config)
+    run(config, until="rl")
+    assert not (config.folder / "recovery").exists()
+    run_arms(study, tiny, tiny_model_dir, "decision", "ptp+r@0.3")
+    summary = json.loads(plain.result("decision", "ptp+r", 0.3, 0).read_text())
+    assert summary["shared"]["rl"]["from"] == ptp.name and summary["shared"]["sft"]["from"] == dense.name
+    assert summary["own_seconds"]["sft"] == summary["own_seconds"]["rl"] == 0
+    assert summary["own_seconds"]["recovery"] > 0 and sorted(steps(config.folder / "recovery")) == [1, 2]
+    # Nothing reads ptp+r's models, nor (now) ptp's: freed; the answers stay in results.json.
+    assert not list(config.folder.glob("*/final")) and not (ptp / "rl" / "final").exists()
+    assert len(json.loads((config.folder / "results.json").read_text())["eval"]["cases"]) == 4
+
+
+def assert_same_model(actual_dir, expected_dir):
+    """Same (pruned) shapes and the same weights within 1e-5."""
+    expected, actual = load_pruned(expected_dir).state_dict(), load_pruned(actual_dir).state_dict()
+    assert {k: v.shape for k, v in actual.items()} == {k: v.shape for k, v in expected.items()}
+    for name, tensor in expected.items():
+        torch.testing.assert_close(actual[name], tensor, atol=1e-5, rtol=1e-5, msg=name)
+
+
+@pytest.mark.slow
+def test_cascade_and_deployment_of_the_trained_models(tiny, tiny_model_dir, study):
+    work = tiny
+    run_arms(study, work, tiny_model_dir, "decision", "bpf-sft-rl@0.3")
+    run_arms(study, work, tiny_model_dir, "mpc", "dense")
+    plain = tiny_study(study, work, tiny_model_dir)
+    argv = tiny_argv("cascade", work, tiny_model_dir, "--pairs", "0/0", "0.3/0", "--seeds", "0",
+                     "--latency-cases", "2")  # fmt: skip
+    study.main(argv)
+    study.main(tiny_argv("deploy", work, tiny_model_dir, "--modules", "decision", "--ratios", "0.3",
+                         "--align-mlp", "0", "--repetitions", "1", "--n-prompt", "8", "--n-gen", "4"))  # fmt: skip
+    pair = json.loads(study.cascade_result(plain, 0.3, 0.0, 0).read_text())
+    assert pair["runs"] == {"decision": plain.folder("decision", "bpf-sft-rl", 0.3, 0).name,
+                            "mpc": plain.folder("mpc", "dense", 0.0, 0).name}  # fmt: skip
+    assert math.isfinite(pair["eval"]["avg_improve"]) and pair["eval"]["decision_tokens"] > 0
+    assert len(pair["latency"]["cases"]) == 2 and pair["latency"]["seconds"] > 0
+    case = pair["latency"]["cases"][0]
+    assert case["mpc_prompt_tokens"] > 0 and case["seconds"] == pytest.approx(
+        case["decision_seconds"] + case["mpc_seconds"]
+    )
+    assert (
+        pair["params"]["decision"]
+        < json.loads(study.cascade_result(plain, 0, 0, 0).read_text())["params"]["decision"]
+    )
+    table = json.loads(study.deploy_result(plain, "decision", 0).read_text())
+    assert [(r["recipe"], r["target"]) for r in table["rows"]] == [("dense", 0.0), ("bpf-sft-rl", 0.3)]
+    assert table["rows"][1]["weights_mib"] < table["rows"][0]["weights_mib"]
+    text = study.report(work / "results", work / "figures")
+    assert "## The cascade" in text and "## Deployment of the trained models" in text
+    assert "| 30%/0% | 1 |" in text
+    # Done parts are skipped on a second call.
+    before = study.cascade_result(plain, 0.3, 0.0, 0).read_text()
+    study.main(argv)
+    assert study.cascade_result(plain, 0.3, 0.0, 0).read_text() == before
