@@ -70,7 +70,9 @@ def test_carried_step_equals_original_step_on_kept_entries(make, attention, batc
     zero_removed(reference, report.removed)  # same function as the pruned model: same grads on kept entries
     ref_params = dict(reference.named_parameters())
     for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq", "momentum_buffer"):  # the carried state, exactly
-        moments = {n: ref_optimizer.state[p][key] for n, p in ref_params.items() if key in ref_optimizer.state[p]}
+        moments = {
+            n: ref_optimizer.state[p][key] for n, p in ref_params.items() if key in ref_optimizer.state[p]
+        }
         if moments:
             views = kept_view(reference, report, moments)
             for name, param in model.named_parameters():
