@@ -36,23 +36,18 @@ def figure(trajectory: Trajectory, title: str | None = None, size: tuple[int, in
     for boundary in track.boundaries():
         closed = np.vstack([boundary, boundary[:1]])
         ax.plot(closed[:, 0], closed[:, 1], color="black", linewidth=1.2)
-    centre, line = track.centreline, track.racing_line.path
-    ax.plot(
-        np.append(centre.x, centre.x[0]),
-        np.append(centre.y, centre.y[0]),
-        ":",
-        color="0.6",
-        linewidth=0.8,
-        label="centreline",
-    )
-    ax.plot(
-        np.append(line.x, line.x[0]),
-        np.append(line.y, line.y[0]),
-        "--",
-        color="tab:blue",
-        linewidth=0.8,
-        label="racing line",
-    )
+    for path, style, colour, label in (
+        (track.centreline, ":", "0.6", "centreline"),
+        (track.racing_line.path, "--", "tab:blue", "racing line"),
+    ):  # closed loops: back to the first point
+        ax.plot(
+            np.append(path.x, path.x[0]),
+            np.append(path.y, path.y[0]),
+            style,
+            color=colour,
+            linewidth=0.8,
+            label=label,
+        )
     points = np.column_stack([trajectory.x, trajectory.y])
     if len(points) > 1:
         segments = np.stack([points[:-1], points[1:]], axis=1)

@@ -142,37 +142,43 @@ def test_sft_trainer_prunes_the_bpf_sft_share(tmp_path, tokenizer, small_model, 
     assert bpf.reports[0].target == pytest.approx(0.2)
 
 
-def test_grpo_trainer_prunes_only_at_generation_boundaries(tmp_path, tokenizer, small_model):
+def grpo_trainer(folder, tokenizer, model, callbacks, max_steps=6, **overrides):
+    """A GRPO run whose rollouts are regenerated every 2 steps (so events wait for even steps)."""
     from datasets import Dataset
     from trl import GRPOConfig, GRPOTrainer
 
-    prompts = tokenizer(TEXTS[:4], return_tensors="pt", padding=True)
-    rollout_loss = next_token_loss(dict(prompts))  # stands in for the NLL of recent high-reward rollouts
-    schedule = schedules.custom([("rl", 1, 0.2), ("rl", 3, 0.4)], rl_steps=6)
-    bpf = BPFCallback(schedule, stage="rl", loss_fn=rollout_loss, layers="all")
-    probe = Probe()
+    options = {**COMMON, "save_strategy": "steps", "save_steps": 1, **overrides}
     args = GRPOConfig(
-        tmp_path,
-        max_steps=6,
+        folder,
+        max_steps=max_steps,
         per_device_train_batch_size=4,
         num_generations=2,
         max_completion_length=6,
         num_iterations=2,
         activation_checkpointing=False,
-        **COMMON,
+        **options,
     )
 
     def reward(completions, **kwargs):
         return [len(set(text)) / 10 for text in completions]
 
-    trainer = GRPOTrainer(
-        small_model,
+    return GRPOTrainer(
+        model,
         reward_funcs=reward,
         args=args,
         train_dataset=Dataset.from_dict({"prompt": TEXTS[:8]}),
         processing_class=tokenizer,
-        callbacks=[bpf, probe],
+        callbacks=callbacks,
     )
+
+
+def test_grpo_trainer_prunes_only_at_generation_boundaries(tmp_path, tokenizer, small_model):
+    prompts = tokenizer(TEXTS[:4], return_tensors="pt", padding=True)
+    rollout_loss = next_token_loss(dict(prompts))  # stands in for the NLL of recent high-reward rollouts
+    schedule = schedules.custom([("rl", 1, 0.2), ("rl", 3, 0.4)], rl_steps=6)
+    bpf = BPFCallback(schedule, stage="rl", loss_fn=rollout_loss, layers="all")
+    probe = Probe()
+    trainer = grpo_trainer(tmp_path, tokenizer, small_model, [bpf, probe], save_strategy="no")
     # num_iterations=2: rollouts are regenerated every 2 steps, so events at 1 and 3 wait for 2 and 4
     check_run(trainer, bpf, probe, [2, 4])
 
@@ -257,36 +263,6 @@ def test_a_resumed_run_skips_the_events_its_model_holds(tmp_path, small_model, c
     bpf = BPFCallback(schedule, stage="rl", loss_fn=calibration_loss)
     bpf.on_train_begin(args, state, TrainerControl(), model=small_model)
     assert [event.step for event in bpf.pending] == [3, 4]  # step 3 is due: it applies at the next boundary
-
-
-def grpo_trainer(folder, tokenizer, model, callbacks, max_steps=6, **overrides):
-    """A GRPO run whose rollouts are regenerated every 2 steps (so events wait for even steps)."""
-    from datasets import Dataset
-    from trl import GRPOConfig, GRPOTrainer
-
-    options = {**COMMON, "save_strategy": "steps", "save_steps": 1, **overrides}
-    args = GRPOConfig(
-        folder,
-        max_steps=max_steps,
-        per_device_train_batch_size=4,
-        num_generations=2,
-        max_completion_length=6,
-        num_iterations=2,
-        activation_checkpointing=False,
-        **options,
-    )
-
-    def reward(completions, **kwargs):
-        return [len(set(text)) / 10 for text in completions]
-
-    return GRPOTrainer(
-        model,
-        reward_funcs=reward,
-        args=args,
-        train_dataset=Dataset.from_dict({"prompt": TEXTS[:8]}),
-        processing_class=tokenizer,
-        callbacks=callbacks,
-    )
 
 
 def test_a_grpo_run_resumed_while_an_event_waits_for_its_boundary_still_applies_it(tmp_path, tokenizer):
