@@ -5,9 +5,10 @@
     python benchmarks/bench_learning.py report                                        # table + docs/learning.png
 
 Each point is a dense SFT run of the preset (``cpu-study`` by default) on ``N`` distinct training examples,
-one epoch (``sft_steps = N / sft_batch_size``; N = 0 is the untrained model), evaluated on the 20
-evaluation commands with ``eval_episodes`` (at least 2) each: AvgImprove with its standard error over the
-episodes, the parse rate and the distinct answers per behaviour (1 everywhere: collapsed onto one answer).
+``--epochs`` passes over them (``sft_steps = epochs * N / sft_batch_size``; N = 0 is the untrained model),
+evaluated on the 20 evaluation commands with ``eval_episodes`` (at least 2) each: AvgImprove with its
+standard error over the episodes, the parse rate and the distinct answers per behaviour (1 everywhere:
+collapsed onto one answer).
 ``--rl`` goes on with the preset's GRPO from that SFT and evaluates again, and keeps the within-group
 reward spread of every term over the GRPO steps (``spread/<term>``: where the learning signal came from).
 The reference-parameters rule (:func:`racellm_env.behaviors.reference_params`) and the SFT teacher's
@@ -54,14 +55,14 @@ def point_name(examples: int, seed: int, tag: str) -> str:
 
 
 def point_config(args, examples: int, seed: int):
-    """The preset with ``--set`` overrides, one epoch over ``examples`` SFT examples."""
+    """The preset with ``--set`` overrides, ``--epochs`` epochs over ``examples`` SFT examples."""
     base = resolve(args.preset, overrides=args.set)
     overrides = {
         **args.set,
         "recipe": "dense",
         "seed": seed,
         "sft_examples": max(examples, 1),
-        "sft_steps": max(1, examples // base.sft_batch_size),
+        "sft_steps": max(1, args.epochs * examples // base.sft_batch_size),
         "eval_episodes": args.eval_episodes,
         "run_dir": str(args.work / point_name(examples, seed, args.tag)),
     }
@@ -212,7 +213,7 @@ def _figure(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) 
     ax.set_xscale("symlog", linthresh=max(1, min(x for x in xs if x > 0) if any(xs) else 1))
     ax.set_xticks(xs, [str(x) for x in xs])
     ax.set_ylim(max(-110, ax.get_ylim()[0]), 100)
-    ax.set_xlabel("SFT examples seen (one epoch)")
+    ax.set_xlabel("distinct SFT examples (variants name their batch size and epochs)")
     ax.set_ylabel("AvgImprove % (eval commands, ± SE)")
     ax.set_title("Dense SmolLM2-135M: what SFT teaches, and what GRPO keeps")
     ax.legend(loc="lower right", fontsize=8)
@@ -234,6 +235,7 @@ def main() -> None:
         "--rl", action="store_true", help="go on with the preset's GRPO and evaluate again"
     )
     run_parser.add_argument("--eval-episodes", type=int, default=2)
+    run_parser.add_argument("--epochs", type=int, default=1, help="SFT passes over the examples")
     run_parser.add_argument(
         "--set", type=_setting, action="append", default=[], metavar="KEY=VALUE",
         help="override a RunConfig field of the preset (YAML value), e.g. --set sft_learning_rate=2e-4",
@@ -249,6 +251,8 @@ def main() -> None:
         report(args)
         return
     args.set = dict(args.set)
+    if args.epochs < 1:
+        parser.error("--epochs must be at least 1")
     if args.eval_episodes < 2:
         parser.error("--eval-episodes must be at least 2 (a standard error needs two)")
     run_lines(args)

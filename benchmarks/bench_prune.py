@@ -134,6 +134,12 @@ def torch_pruning_prune(model, loss_fn, batch, setting: str, ratio: float) -> di
     """
     import torch_pruning as tp
 
+    # transformers' rotary embedding concatenates on dim -1, which autograd saves as 2**64 - 1; Torch-Pruning
+    # 1.6 takes any saved dim >= MAX_VALID_DIM (100) for a channel concat, shifts the indices by the other
+    # input's width on every lap around q/k -> rotate_half -> cat, and never leaves the dependency walk
+    # (VainF/Torch-Pruning#532). A bound above every saved dim makes it read the cat as the non-channel
+    # concat it is.
+    tp.dependency.constants.MAX_VALID_DIM = 1 << 64
     config = model.config
     dim, hidden = head_dim(config), config.hidden_size
     heads, kv, width = config.num_attention_heads, config.num_key_value_heads, config.intermediate_size

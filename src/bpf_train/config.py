@@ -37,8 +37,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the paper prunes like LLM-Pruner: whole KV groups and MLP channels, the same fraction in every layer
     "paper": {"prune_attention": "kv_groups", "prune_allocation": "uniform"},
     "cpu-quick": {
-        "sft_steps": 16,
-        "sft_batch_size": 8,
+        "sft_steps": 32,
+        "sft_batch_size": 4,
         "sft_learning_rate": 1e-4,
         "sft_examples": 128,
         "rl_steps": 8,
@@ -61,8 +61,6 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 PRESETS["cpu-study"] = {
     **PRESETS["cpu-quick"],
-    "sft_steps": 12,
-    "sft_examples": 96,
     "rl_steps": 18,
     "recovery_steps": 6,
     "save_steps": 6,
