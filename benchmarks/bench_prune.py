@@ -159,13 +159,21 @@ def torch_pruning_prune(model, loss_fn, batch, setting: str, ratio: float) -> di
             ignored += [attention.q_proj, attention.k_proj, attention.v_proj]
     norms = [(p, 0) for name, p in model.named_parameters() if "norm" in name]  # hidden size: never pruned
     start = time.perf_counter()
+    # Trace with eager attention. Under SDPA, transformers passes the 3 KV heads to sdpa with enable_gqa=True,
+    # which Torch-Pruning reads as an element-wise op tying q's out channels 1:1 to k/v's; v_proj comes first
+    # in its graph, so the attention group is rooted at v_proj with KV-width (3 x head_dim) indices and
+    # `imp.view(num_attention_heads, -1)` fails. Eager's repeat_kv (expand + reshape) keeps k/v in groups of
+    # their own and gives q_proj/o_proj a full-width group, in which the GQA branch removes query heads per KV
+    # group and leaves k/v alone. The importance backward below runs with the model's own implementation.
+    attn_implementation = config._attn_implementation
+    model.set_attn_implementation("eager")
     pruner = tp.pruner.MetaPruner(
         model,
         example_inputs=batch["input_ids"][:1],
         output_transform=lambda output: output.logits,
         importance=tp.importance.GroupTaylorImportance(),
         global_pruning=setting == "mlp-global",
-        pruning_ratio=(channels + 0.5) / width,  # Torch-Pruning keeps int(width * (1 - ratio)) channels
+        pruning_ratio=(channels - 0.5) / width,  # Torch-Pruning keeps int(width * (1 - ratio)) channels
         ignored_layers=ignored,
         num_heads=num_heads,
         prune_num_heads=setting == "uniform",
@@ -173,6 +181,7 @@ def torch_pruning_prune(model, loss_fn, batch, setting: str, ratio: float) -> di
         head_pruning_ratio=query_removed / heads if setting == "uniform" else 0.0,
         unwrapped_parameters=norms,
     )
+    model.set_attn_implementation(attn_implementation)
     loss_fn(model).mean().backward()
     pruner.step()
     seconds = time.perf_counter() - start
