@@ -49,6 +49,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "rl_learning_rate": 1e-5,
         "reward_duration": 6.0,
         "calibration_samples": 4,
+        "sft_share": 0.9,
         "history_samples": 3,
         "prompt_style": "minimal",
         "graded_form": True,
@@ -61,16 +62,20 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 PRESETS["cpu-study"] = {
     **PRESETS["cpu-quick"],
+    "sft_share": 0.5,
     "rl_steps": 18,
     "recovery_steps": 6,
     "save_steps": 6,
 }
 """Named bundles of settings. ``paper`` is the seed paper's setup (SFT 200 steps, RL 900, its pruning
 steps, LLM-Pruner's whole KV groups + MLP channels spread uniformly); ``cpu-quick`` runs end to end on a
-2-core CPU with the embedded model, with the same event structure scaled down; ``cpu-study`` is the
-schedule study's (benchmarks/study.py): a little longer, so that the RL events are two steps apart, and each
-arm fits in 30 minutes. The CPU presets prune with :class:`bpf_prune.PruneConfig`'s defaults (see the
-README's bpf_prune section for the measurements behind them)."""
+2-core CPU with the embedded model, with the same event structure scaled down but for BPF-SFT/RL's split:
+90% of the target during SFT, the last 10% over the RL events (at the 30% target, 1% of the prunable
+parameters per event: one or two GRPO steps of one prompt rebuild a 1% cut, not a 2.5% one; see the
+README); ``cpu-study`` is the schedule study's (benchmarks/study.py): a little longer, so that the RL events
+are two steps apart, each arm fits in 30 minutes, and BPF-SFT/RL splits its target half and half as the
+paper does. The CPU presets prune with :class:`bpf_prune.PruneConfig`'s defaults (see the README's
+bpf_prune section for the measurements behind them)."""
 
 
 def _help(text: str, choices: tuple | None = None) -> dict:
@@ -195,7 +200,9 @@ class RunConfig:
         ),
     )
     rl_prune_events: int = field(default=3, metadata=_help("Pruning events during RL (BPF-RL, BPF-SFT/RL)."))
-    sft_share: float = field(default=0.5, metadata=_help("BPF-SFT/RL: part of the target pruned during SFT."))
+    sft_share: float = field(
+        default=0.5, metadata=_help("BPF-SFT/RL: part of the target pruned during SFT (the paper: 0.5).")
+    )
 
     lora: bool = field(
         default=False, metadata=_help("Train LoRA adapters instead of all weights (pruning slices them too).")
