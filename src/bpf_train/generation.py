@@ -1,11 +1,14 @@
-"""GRPO generation that reads each prompt once: the shared prompt of a group is prefilled once, not once
-per completion.
+"""GRPO that reads each prompt once: in generation, and in the policy's forward and backward pass.
 
-TRL's ``GRPOTrainer`` repeats every prompt ``num_generations`` times and hands the batch to the model's
-``generate``, which runs the prompt through the model for every copy. :func:`share_prompt_prefill` wraps
-``generate``: identical rows of the batch are run through the model once, the key/value cache of their
-prompt (all but its last token) is copied to every row, and generation continues from it. What is
-sampled is unchanged; the prefill costs one forward pass per distinct prompt instead of one per completion.
+TRL's ``GRPOTrainer`` repeats every prompt ``num_generations`` times, hands the batch to the model's
+``generate``, which runs the prompt through the model for every copy, and then trains on the same batch,
+prompt rows and all. :func:`share_prompt_prefill` wraps ``generate``: identical rows of the batch are run
+through the model once, the key/value cache of their prompt (all but its last token) is copied to every row,
+and generation continues from it. :func:`share_prompt_forward` does the same for the training pass: a
+batch whose rows begin alike (a group's prompt) runs that prefix once and the rest of every row on top of
+its cache, so the gradient of the prompt's part is computed once instead of once per completion. Both are
+exact: what is sampled is unchanged, and the log-probabilities and gradients agree with the plain pass to
+float rounding (tests/bpf_train/test_generation.py).
 """
 
 from __future__ import annotations
@@ -46,3 +49,56 @@ def share_prompt_prefill(model: torch.nn.Module, generate: Callable) -> Callable
         return generate(**kwargs, **{name: out[name]})
 
     return wrapper
+
+
+def share_prompt_forward(backbone: torch.nn.Module) -> Callable[[], None]:
+    """Make ``backbone`` (the decoder under the LM head: ``model.base_model``) run the prefix that every row
+    of a training batch shares once; returns the function that undoes it.
+
+    Applies while gradients are on, to calls of ``backbone(input_ids=..., attention_mask=...)`` without a
+    cache (TRL's GRPO loss); anything else, and a batch whose rows share fewer than two tokens, goes straight
+    through. The prefix runs for one row with a cache, the cache is copied to every row (a differentiable
+    index), and the rest of the rows run on top of it with the positions the plain pass gives them.
+    """
+    forward, previous = backbone.forward, vars(backbone).get("forward")
+
+    @functools.wraps(forward)
+    def wrapper(*args, input_ids=None, attention_mask=None, **kwargs):
+        given = {key for key, value in kwargs.items() if value is not None}
+        plain = (
+            args
+            or not torch.is_grad_enabled()
+            or input_ids is None
+            or attention_mask is None
+            or len(input_ids) < 2
+            or kwargs.get("use_cache")
+            or not given <= {"use_cache", "return_dict"}
+            or getattr(backbone, "gradient_checkpointing", False)
+        )
+        shared = 0
+        if not plain:
+            same = ((input_ids == input_ids[:1]) & (attention_mask == attention_mask[:1])).all(0)
+            shared = int(same.long().cumprod(0).sum()) if input_ids.shape[1] > 1 else 0
+            shared = min(shared, input_ids.shape[1] - 1)  # at least one token of every row runs on its own
+        if shared < 2:
+            return forward(*args, input_ids=input_ids, attention_mask=attention_mask, **kwargs)
+        head = forward(
+            input_ids=input_ids[:1, :shared], attention_mask=attention_mask[:1, :shared], use_cache=True
+        )
+        name = "cache" if "cache" in head else "past_key_values"  # transformers 5 / 4
+        cache = head[name]
+        cache.batch_select_indices(torch.zeros(len(input_ids), dtype=torch.long, device=input_ids.device))
+        tail = forward(
+            input_ids=input_ids[:, shared:], attention_mask=attention_mask, use_cache=True, **{name: cache}
+        )
+        hidden = torch.cat([head.last_hidden_state.expand(len(input_ids), -1, -1), tail.last_hidden_state], 1)
+        return type(tail)(last_hidden_state=hidden)
+
+    def undo() -> None:
+        if previous is None:
+            vars(backbone).pop("forward", None)
+        else:
+            backbone.forward = previous
+
+    backbone.forward = wrapper
+    return undo

@@ -23,7 +23,7 @@ from transformers import TrainerCallback
 
 from bpf_prune import BPFCallback, Schedule, load_pruned, save_uniform
 from bpf_train.config import RunConfig
-from bpf_train.generation import share_prompt_prefill
+from bpf_train.generation import share_prompt_forward, share_prompt_prefill
 from bpf_train.rewards import EnvRewards
 
 FINAL = "final"
@@ -230,6 +230,7 @@ def run_rl(
         model.config.name_or_path = str(reference)  # where TRL loads its reference model from
     times = StepTimes()
     model.generate = times.timed(share_prompt_prefill(model, model.generate), "generation")
+    unshare_forward = share_prompt_forward(model.base_model)
     rewards.score = times.timed(rewards.score, "rewards")
     group = config.group_size
     generation = config.rl_prompts_per_step * group
@@ -270,6 +271,7 @@ def run_rl(
     finally:
         rewards.close()
         vars(model).pop("generate", None)  # the timing wrapper
+        unshare_forward()
 
 
 def _kl_reference(model, config: RunConfig, folder: Path) -> Path | None:

@@ -4,7 +4,7 @@ import pytest
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
-from bpf_train.generation import share_prompt_prefill
+from bpf_train.generation import share_prompt_forward, share_prompt_prefill
 
 
 @pytest.fixture(scope="module")
@@ -52,3 +52,72 @@ def test_batches_without_repeats_and_other_calls_go_straight_through(model_and_b
     distinct = {key: value[::3] for key, value in batch.items()}
     assert wrapped(**distinct) == "plain" and seen[-1] == ((), ["attention_mask", "input_ids"])
     assert wrapped(batch["input_ids"]) == "plain" and seen[-1][1] == []
+
+
+def _group_batch(tokenizer, completions: list[str]):
+    """One GRPO group as TRL trains on it: the prompt, left-padded, then each completion, right-padded."""
+    prompt = tokenizer.apply_chat_template(
+        [{"role": "user", "content": "Drive at 3.5 m/s"}], tokenize=False, add_generation_prompt=True
+    )
+    prompt_ids = tokenizer(prompt, add_special_tokens=False)["input_ids"]
+    rows = [tokenizer(text, add_special_tokens=False)["input_ids"] for text in completions]
+    width = max(map(len, rows))
+    pad = tokenizer.pad_token_id
+    ids = torch.tensor([[pad] * 2 + prompt_ids + row + [pad] * (width - len(row)) for row in rows])
+    mask = torch.tensor(
+        [[0] * 2 + [1] * len(prompt_ids) + [1] * len(row) + [0] * (width - len(row)) for row in rows]
+    )
+    return ids, mask, width
+
+
+def _completion_logps_and_grads(model, ids, mask, width):
+    model.zero_grad()
+    logits = model(input_ids=ids, attention_mask=mask).logits[:, -width - 1 : -1]
+    logps = torch.log_softmax(logits, -1).gather(-1, ids[:, -width:, None]).squeeze(-1) * mask[:, -width:]
+    (logps.sum(1) * torch.tensor([1.0, -0.5, 2.0])).sum().backward()
+    return logps.detach(), {
+        name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None
+    }
+
+
+def test_shared_prompt_forward_gives_the_plain_log_probabilities_and_gradients(model_and_batch):
+    model, tokenizer, _ = model_and_batch
+    ids, mask, width = _group_batch(
+        tokenizer, ["new_mpc_params = {'v_max': 3.5}", "I think", "new_mpc_params"]
+    )
+    model.train()
+    plain_logps, plain_grads = _completion_logps_and_grads(model, ids, mask, width)
+    calls = []
+    inner = model.model.forward
+    model.model.forward = lambda *a, **k: calls.append(k["input_ids"].shape) or inner(*a, **k)
+    undo = share_prompt_forward(model.model)
+    try:
+        shared_logps, shared_grads = _completion_logps_and_grads(model, ids, mask, width)
+    finally:
+        undo()
+        del model.model.forward
+        model.eval()
+    prompt = ids.shape[1] - width  # padding and prompt; the completions differ from their first token
+    assert calls == [(1, prompt), (3, width)]  # the prompt once, then every completion on its cache
+    torch.testing.assert_close(shared_logps, plain_logps, atol=1e-5, rtol=1e-5)
+    assert shared_grads.keys() == plain_grads.keys()
+    for name, grad in plain_grads.items():
+        torch.testing.assert_close(shared_grads[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+
+
+def test_shared_prompt_forward_leaves_other_calls_alone(model_and_batch):
+    model, tokenizer, _ = model_and_batch
+    ids, mask, _ = _group_batch(tokenizer, ["a b", "a c"])
+    calls = []
+    inner = model.model.forward
+    model.model.forward = lambda *a, **k: calls.append(k["input_ids"].shape) or inner(*a, **k)
+    undo = share_prompt_forward(model.model)
+    try:
+        with torch.no_grad():
+            model(input_ids=ids, attention_mask=mask)  # generation and scoring: no gradient, no sharing
+        model(input_ids=ids, attention_mask=mask, use_cache=True)  # a cache asked for
+        model(input_ids=ids[:1], attention_mask=mask[:1])  # one row
+    finally:
+        undo()
+        del model.model.forward
+    assert calls == [ids.shape, ids.shape, (1, ids.shape[1])]
