@@ -72,14 +72,14 @@ def share_prompt_forward(backbone: torch.nn.Module) -> Callable[[], None]:
             or attention_mask is None
             or len(input_ids) < 2
             or kwargs.get("use_cache")
-            or not given <= {"use_cache", "return_dict"}
+            or not given <= {"use_cache"}
             or getattr(backbone, "gradient_checkpointing", False)
         )
         shared = 0
         if not plain:
             same = ((input_ids == input_ids[:1]) & (attention_mask == attention_mask[:1])).all(0)
-            shared = int(same.long().cumprod(0).sum()) if input_ids.shape[1] > 1 else 0
-            shared = min(shared, input_ids.shape[1] - 1)  # at least one token of every row runs on its own
+            # at least one token of every row runs on its own
+            shared = min(int(same.long().cumprod(0).sum()), input_ids.shape[1] - 1)
         if shared < 2:
             return forward(*args, input_ids=input_ids, attention_mask=attention_mask, **kwargs)
         head = forward(
