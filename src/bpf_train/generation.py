@@ -19,6 +19,11 @@ from collections.abc import Callable
 import torch
 
 
+def _cache_key(output) -> str:
+    """The name of a model output's key/value cache: ``cache`` in transformers 5, ``past_key_values`` in 4."""
+    return "cache" if "cache" in output else "past_key_values"
+
+
 def share_prompt_prefill(model: torch.nn.Module, generate: Callable) -> Callable:
     """``generate`` (``model``'s generate, or a wrapper of it) made to prefill each distinct prompt once.
 
@@ -44,7 +49,7 @@ def share_prompt_prefill(model: torch.nn.Module, generate: Callable) -> Callable
         positions = (prefix_mask.long().cumsum(-1) - 1).clamp(min=0)
         with torch.no_grad():
             out = model(input_ids=prefix, attention_mask=prefix_mask, position_ids=positions, use_cache=True)
-        name = "cache" if "cache" in out else "past_key_values"  # transformers 5 / 4
+        name = _cache_key(out)
         out[name].batch_select_indices(index)
         return generate(**kwargs, **{name: out[name]})
 
@@ -85,7 +90,7 @@ def share_prompt_forward(backbone: torch.nn.Module) -> Callable[[], None]:
         head = forward(
             input_ids=input_ids[:1, :shared], attention_mask=attention_mask[:1, :shared], use_cache=True
         )
-        name = "cache" if "cache" in head else "past_key_values"  # transformers 5 / 4
+        name = _cache_key(head)
         cache = head[name]
         cache.batch_select_indices(torch.zeros(len(input_ids), dtype=torch.long, device=input_ids.device))
         tail = forward(

@@ -1,5 +1,7 @@
 """Generation that prefills each distinct prompt once gives exactly what plain generation gives."""
 
+import contextlib
+
 import pytest
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer
@@ -80,6 +82,20 @@ def _completion_logps_and_grads(model, ids, mask, width):
     }
 
 
+@contextlib.contextmanager
+def _sharing(backbone):
+    """``share_prompt_forward`` on ``backbone``, yielding the input shapes of its underlying calls."""
+    calls = []
+    inner = backbone.forward
+    backbone.forward = lambda *a, **k: calls.append(k["input_ids"].shape) or inner(*a, **k)
+    undo = share_prompt_forward(backbone)
+    try:
+        yield calls
+    finally:
+        undo()
+        del backbone.forward
+
+
 def test_shared_prompt_forward_gives_the_plain_log_probabilities_and_gradients(model_and_batch):
     model, tokenizer, _ = model_and_batch
     ids, mask, width = _group_batch(
@@ -87,15 +103,10 @@ def test_shared_prompt_forward_gives_the_plain_log_probabilities_and_gradients(m
     )
     model.train()
     plain_logps, plain_grads = _completion_logps_and_grads(model, ids, mask, width)
-    calls = []
-    inner = model.model.forward
-    model.model.forward = lambda *a, **k: calls.append(k["input_ids"].shape) or inner(*a, **k)
-    undo = share_prompt_forward(model.model)
     try:
-        shared_logps, shared_grads = _completion_logps_and_grads(model, ids, mask, width)
+        with _sharing(model.model) as calls:
+            shared_logps, shared_grads = _completion_logps_and_grads(model, ids, mask, width)
     finally:
-        undo()
-        del model.model.forward
         model.eval()
     prompt = ids.shape[1] - width  # padding and prompt; the completions differ from their first token
     assert calls == [(1, prompt), (3, width)]  # the prompt once, then every completion on its cache
@@ -108,16 +119,9 @@ def test_shared_prompt_forward_gives_the_plain_log_probabilities_and_gradients(m
 def test_shared_prompt_forward_leaves_other_calls_alone(model_and_batch):
     model, tokenizer, _ = model_and_batch
     ids, mask, _ = _group_batch(tokenizer, ["a b", "a c"])
-    calls = []
-    inner = model.model.forward
-    model.model.forward = lambda *a, **k: calls.append(k["input_ids"].shape) or inner(*a, **k)
-    undo = share_prompt_forward(model.model)
-    try:
+    with _sharing(model.model) as calls:
         with torch.no_grad():
             model(input_ids=ids, attention_mask=mask)  # generation and scoring: no gradient, no sharing
         model(input_ids=ids, attention_mask=mask, use_cache=True)  # a cache asked for
         model(input_ids=ids[:1], attention_mask=mask[:1])  # one row
-    finally:
-        undo()
-        del model.model.forward
     assert calls == [ids.shape, ids.shape, (1, ids.shape[1])]
