@@ -26,6 +26,7 @@ import torch
 
 import racellm_env  # noqa: F401  (registers the envs)
 from bpf_train.config import RunConfig
+from bpf_train.decoding import fast_decoding
 from bpf_train.progress import track
 from racellm_env import behaviors, prompts
 
@@ -52,7 +53,7 @@ def generate(
             for p in chunk
         ]
         batch = tokenizer(texts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
-        generated = model.generate(
+        generated = fast_decoding(model, model.generate)(
             **batch,
             max_new_tokens=max_new_tokens,
             do_sample=False,

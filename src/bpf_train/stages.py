@@ -23,6 +23,7 @@ from transformers import TrainerCallback
 
 from bpf_prune import BPFCallback, Schedule, load_pruned, save_uniform
 from bpf_train.config import RunConfig
+from bpf_train.decoding import fast_decoding
 from bpf_train.generation import share_prompt_forward, share_prompt_prefill
 from bpf_train.rewards import EnvRewards
 
@@ -229,7 +230,8 @@ def run_rl(
     if reference is not None:
         model.config.name_or_path = str(reference)  # where TRL loads its reference model from
     times = StepTimes()
-    model.generate = times.timed(share_prompt_prefill(model, model.generate), "generation")
+    generate = share_prompt_prefill(model, fast_decoding(model, model.generate))
+    model.generate = times.timed(generate, "generation")
     unshare_forward = share_prompt_forward(model.base_model)
     rewards.score = times.timed(rewards.score, "rewards")
     group = config.group_size
