@@ -34,8 +34,8 @@ class GrowingLayer(DynamicLayer):
     (``crop``, ``batch_select_indices``, ...) works as before; the next append moves them to new buffers."""
 
     def update(self, key_states: torch.Tensor, value_states: torch.Tensor, *args, **kwargs):
-        if not self.is_initialized:
-            self.lazy_initialization(key_states, value_states)
+        if not self.is_initialized:  # the first states, kept as a DynamicLayer keeps them
+            return super().update(key_states, value_states, *args, **kwargs)
         length = self.get_seq_length()
         needed = length + key_states.shape[-2]
         buffers = vars(self).get("buffers")

@@ -40,8 +40,10 @@ def test_growing_layer_holds_what_a_dynamic_layer_holds_and_appends_in_place():
         before = growing.keys.data_ptr() if step else None
         got = growing.update(keys, values)
         assert all(torch.equal(a, b) for a, b in zip(expected, got, strict=True))
-        if step in (1, 2, 3):  # room for 10 tokens after the first 5: no new buffer until then
+        if step in (2, 3, 4, 5):  # the first append made room for 12 tokens: none moves until the 13th
             assert got[0].data_ptr() == before
+        elif step:
+            assert got[0].data_ptr() != before
     assert growing.keys.shape[-2] == 13 and growing.buffers[0].shape[-2] >= 13
     for layer in (plain, growing):  # what replaces the tensors still works, then appends again
         layer.crop(-2)
