@@ -24,8 +24,8 @@ from transformers import DynamicCache
 from transformers.cache_utils import DynamicLayer
 
 SKINNY_ROWS = 16
-"""Largest number of rows (tokens of a batch) an ``nn.Linear`` computes as ``(W @ x.T).T`` while decoding;
-from 32 rows on, the plain product is as fast (``benchmarks/bench_decode.py``)."""
+"""Largest number of rows (tokens of a batch) an ``nn.Linear`` computes as ``(W @ x.T).T`` while decoding:
+every decoding step of a few rows; a prompt's prefill (hundreds of rows) keeps the plain product."""
 
 
 class GrowingLayer(DynamicLayer):
