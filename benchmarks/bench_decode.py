@@ -7,8 +7,8 @@ First ``x @ W.T`` (``nn.Linear``) against ``(W @ x.T).T`` for the model's MLP up
 row counts (60 copies of the weight, so that it is read from memory as in a forward pass); then one GRPO
 group's generation, ``--rows`` copies of a training prompt sampled for ``--tokens`` tokens: plain
 ``generate``, with the shared prompt prefill (``bpf_train.generation``), and with fast decoding on top.
-Each variant runs ``--repeats`` times from the same seed (the tokens must be the same); figures are the best
-time per decoded token, prefill included.
+Each variant runs ``--repeats`` times from the same seed (the tokens must be the same); figures are the lower
+quartile of the repeats' times (the best of 3), and that per decoded token, prefill included.
 """
 
 from __future__ import annotations
