@@ -26,6 +26,7 @@ from bpf_train import data
 from bpf_train.config import RunConfig
 from bpf_train.models import load_tokenizer
 from bpf_train.rewards import ENV_IDS
+from bpf_train.run import grpo_rows
 from bpf_train.stages import FINAL, load_model
 
 DICT = re.compile(r"\{.*\}", re.S)
@@ -69,12 +70,7 @@ def main() -> None:
     config = RunConfig.load(args.run / "config.yaml")
     model = load_model(args.run / args.stage / FINAL, config).eval()
     tokenizer = load_tokenizer(config.model)
-    rows = data.rl_prompts(
-        config.module,
-        config.rl_steps * config.rl_prompts_per_step,
-        config.env_kwargs("train"),
-        seed=config.seed + 1,
-    )
+    rows = grpo_rows(config)
     env = gymnasium.make(ENV_IDS[config.module], **config.env_kwargs("train"))
     torch.manual_seed(args.seed)
     print(f"{args.run}/{args.stage}: {len(rows)} GRPO prompts, {args.group} completions each")

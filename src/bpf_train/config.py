@@ -273,6 +273,10 @@ class RunConfig:
         """RL steps of the ptp+r recovery run."""
         return self.recovery_steps or max(1, self.rl_steps // 3)
 
+    def grpo_steps(self, stage: str) -> int:
+        """GRPO steps of the ``rl`` or ``recovery`` stage."""
+        return self.rl_steps if stage == "rl" else self.recovery
+
     @property
     def folder(self) -> Path:
         """The run folder."""

@@ -42,6 +42,7 @@ def generate(
     model.eval()
     tokenizer.padding_side = "left"
     device = next(model.parameters()).device
+    decode = fast_decoding(model, model.generate)
     out = []
     starts = range(0, len(prompts_), batch_size)
     for start in track(starts, len(starts), f"generating {len(prompts_)} answers"):
@@ -53,7 +54,7 @@ def generate(
             for p in chunk
         ]
         batch = tokenizer(texts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
-        generated = fast_decoding(model, model.generate)(
+        generated = decode(
             **batch,
             max_new_tokens=max_new_tokens,
             do_sample=False,

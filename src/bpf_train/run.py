@@ -155,14 +155,7 @@ def _train(stage: str, model, tokenizer, config: RunConfig, schedule, folder: Pa
                 progress=track,
             )
         else:
-            steps = config.rl_steps if stage == "rl" else config.recovery
-            rows = data.rl_prompts(
-                config.module,
-                steps * config.rl_prompts_per_step * state.num_processes,
-                config.env_kwargs("train"),
-                seed=config.seed + (1 if stage == "rl" else 2),
-                progress=track,
-            )
+            rows = grpo_rows(config, stage, state.num_processes, progress=track)
     if stage == "sft":
         return run_sft(model, tokenizer, config, examples, schedule, folder, RichProgress("SFT"))
     return run_rl(
@@ -172,6 +165,18 @@ def _train(stage: str, model, tokenizer, config: RunConfig, schedule, folder: Pa
         rows,
         schedule if stage == "rl" else None,
         folder,
-        steps,
+        config.grpo_steps(stage),
         RichProgress(stage.upper()),
+    )
+
+
+def grpo_rows(config: RunConfig, stage: str = "rl", processes: int = 1, progress=None) -> list[dict]:
+    """The prompts a GRPO stage ('rl' or 'recovery') trains on, ``processes`` ranks' worth: seeded apart from
+    the SFT examples and from each other."""
+    return data.rl_prompts(
+        config.module,
+        config.grpo_steps(stage) * config.rl_prompts_per_step * processes,
+        config.env_kwargs("train"),
+        seed=config.seed + (1 if stage == "rl" else 2),
+        progress=progress,
     )
