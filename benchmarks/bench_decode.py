@@ -3,10 +3,11 @@
     python benchmarks/bench_decode.py                           # the embedded SmolLM2-135M, 2 threads
     python benchmarks/bench_decode.py --model runs/x/sft/final  # a (pruned) run's model
 
-First ``x @ W.T`` (``nn.Linear``) against ``(W @ x.T).T`` for the model's MLP up-projection shape at several
-row counts (60 copies of the weight, so that it is read from memory as in a forward pass); then one GRPO
-group's generation, ``--rows`` copies of a training prompt sampled for ``--tokens`` tokens: plain
-``generate``, with the shared prompt prefill (``bpf_train.generation``), and with fast decoding on top.
+First ``x @ W.T`` (``nn.Linear``) against ``(W @ x.T).T`` (and the same with ``x`` stored transposed, as the
+output of a previous such product is) for the model's MLP up-projection shape at several row counts (60
+copies of the weight, so that it is read from memory as in a forward pass); then one GRPO group's generation,
+``--rows`` copies of a training prompt sampled for ``--tokens`` tokens: plain ``generate``, with the shared
+prompt prefill (``bpf_train.generation``), and with fast decoding on top.
 Each variant runs ``--repeats`` times from the same seed (the tokens must be the same); figures are the lower
 quartile of the repeats' times (the best of 3), and that per decoded token, prefill included.
 """
@@ -40,12 +41,16 @@ def _seconds(fn, repeats: int) -> float:
 def gemm_table(out_features: int, in_features: int) -> None:
     weights = [torch.randn(out_features, in_features) for _ in range(60)]
     print(f"\n{out_features} x {in_features} weight, microseconds per product")
-    print(f"{'rows':>5} {'x @ W.T':>9} {'(W @ x.T).T':>12} {'ratio':>6}")
+    print(f"{'rows':>5} {'x @ W.T':>9} {'(W @ x.T).T':>12} {'ratio':>6} {'x stored transposed':>20}")
     for rows in (1, 4, 8, 16, 32, 64):
         x = torch.randn(rows, in_features)
+        stored_transposed = x.t().contiguous().t()
         plain = _seconds(lambda x=x: [F.linear(x, w) for w in weights], 20) / 60
         skinny = _seconds(lambda x=x: [torch.mm(w, x.t()).t() for w in weights], 20) / 60
-        print(f"{rows:>5} {plain * 1e6:>9.0f} {skinny * 1e6:>12.0f} {plain / skinny:>6.2f}")
+        slow = _seconds(lambda x=stored_transposed: [torch.mm(w, x.t()).t() for w in weights], 20) / 60
+        print(
+            f"{rows:>5} {plain * 1e6:>9.0f} {skinny * 1e6:>12.0f} {plain / skinny:>6.2f} {slow * 1e6:>20.0f}"
+        )
 
 
 def main() -> None:

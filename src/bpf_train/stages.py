@@ -25,6 +25,7 @@ from bpf_prune import BPFCallback, Schedule, load_pruned, save_uniform
 from bpf_train.config import RunConfig
 from bpf_train.decoding import fast_decoding
 from bpf_train.generation import share_prompt_forward, share_prompt_prefill
+from bpf_train.lm_head import labelled_positions_only
 from bpf_train.rewards import EnvRewards
 
 FINAL = "final"
@@ -312,11 +313,13 @@ def _fit(trainer, prune: list[BPFCallback], resume: Path | None, tokenizer, fold
     """Train (resuming from ``resume``), then save the final model from the main process only (a save cut
     off, e.g. by a full disk, leaves no ``final`` folder, so the stage resumes from its last checkpoint).
 
-    Pruning callbacks are attached to the trainer: under DDP they re-build the wrapper after each event.
+    Pruning callbacks are attached to the trainer: under DDP they re-build the wrapper after each event. TRL's
+    fused LM head projects only the answers' positions (:mod:`bpf_train.lm_head`).
     """
     for callback in prune:
         callback.attach(trainer)
-    trainer.train(resume_from_checkpoint=str(resume) if resume else None)
+    with labelled_positions_only():
+        trainer.train(resume_from_checkpoint=str(resume) if resume else None)
     model = trainer.model
     if hasattr(model, "merge_and_unload"):
         model = model.merge_and_unload()
