@@ -1,0 +1,109 @@
+"""What projecting only the labelled positions saves (``bpf_train.lm_head``): a training pass, both ways.
+
+    python benchmarks/bench_lm_head.py                           # the embedded SmolLM2-135M, 2 threads
+    python benchmarks/bench_lm_head.py --model runs/x/sft/final  # a (pruned) run's model
+
+Two batches, as the CPU presets train on them, each run forward and backward through TRL's fused LM head
+(``add_fused_lm_head``, what TRL's SFT and GRPO trainers call): one GRPO group (``--rows`` copies of a
+training prompt, each with a ``--tokens``-token answer, the prompt read once as in training:
+``bpf_train.generation.share_prompt_forward``) and one SFT micro-batch (``--rows`` different prompts with
+their answers, right-padded). Only the answers are labelled. Each batch runs with the head projecting every
+position (TRL's default on a CPU) and only the labelled ones, alternately, ``--repeats`` times; figures are
+the lower quartile of each one's times (the best of 3) and the largest difference of the log-probabilities.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import time
+
+import gymnasium
+import torch
+from trl.trainer.utils import add_fused_lm_head
+
+import racellm_env  # noqa: F401  (registers the envs)
+from bpf_prune import load_pruned
+from bpf_train.generation import share_prompt_forward
+from bpf_train.lm_head import labelled_positions_only
+from bpf_train.models import EMBEDDED, load_model_and_tokenizer, load_tokenizer
+
+
+def _prompt_ids(tokenizer, seed: int) -> list[int]:
+    env = gymnasium.make("RaceLLM-v0", track="grand_tour", history_samples=3, prompt_style="minimal")
+    observation, _ = env.reset(seed=seed)
+    text = tokenizer.apply_chat_template(
+        [{"role": "user", "content": observation["prompt"]}], tokenize=False, add_generation_prompt=True
+    )
+    return tokenizer(text, add_special_tokens=False)["input_ids"]
+
+
+def _batch(prompts: list[list[int]], tokens: int, pad: int) -> dict[str, torch.Tensor]:
+    """Each prompt followed by ``tokens`` answer tokens (fixed, arbitrary ids), right-padded; answers labelled."""
+    width = max(map(len, prompts)) + tokens
+    ids = torch.full((len(prompts), width), pad)
+    mask = torch.zeros_like(ids)
+    labels = torch.full_like(ids, -100)
+    answer = torch.arange(1000, 1000 + tokens)
+    for row, prompt in enumerate(prompts):
+        length = len(prompt) + tokens
+        ids[row, :length] = torch.cat([torch.tensor(prompt), answer])
+        mask[row, :length] = 1
+        labels[row, len(prompt) : length] = answer
+    return {"input_ids": ids, "attention_mask": mask, "labels": labels}
+
+
+def _pass(model, batch) -> torch.Tensor:
+    model.zero_grad(set_to_none=True)
+    out = model(**batch, fused_lm_head=True)
+    (-out.log_probs.sum() - 0.01 * out.entropy.sum()).backward()
+    return out.log_probs.detach()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--model", default=EMBEDDED, help="a model spec, or a folder saved by bpf_prune / a run"
+    )
+    parser.add_argument("--rows", type=int, default=4, help="rows per batch (GRPO's group, SFT's micro-batch)")
+    parser.add_argument("--tokens", type=int, default=82, help="answer tokens per row")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.model.startswith("embedded:"):
+        model, tokenizer = load_model_and_tokenizer(args.model)
+    else:
+        model, tokenizer = load_pruned(args.model), load_tokenizer(EMBEDDED)
+    model.train()
+    add_fused_lm_head(model, temperature=0.7, outputs=("log_probs", "entropy"))
+    pad = tokenizer.pad_token_id
+    group = _batch([_prompt_ids(tokenizer, 0)] * args.rows, args.tokens, pad)
+    micro_batch = _batch([_prompt_ids(tokenizer, seed) for seed in range(args.rows)], args.tokens, pad)
+    print(
+        f"{args.model}: {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, "
+        f"{args.threads} threads; {args.rows} rows x {group['input_ids'].shape[1]} tokens, "
+        f"{args.tokens} of each labelled"
+    )
+    print(f"\n{'batch':>16} {'every position':>15} {'labelled only':>14} {'ratio':>6} {'max |dlogp|':>12}")
+    unshare = share_prompt_forward(model.base_model)
+    for name, batch, shared in (("GRPO group", group, True), ("SFT micro-batch", micro_batch, False)):
+        if not shared:
+            unshare()
+        times = {False: [], True: []}
+        log_probs = {}
+        for _ in range(args.repeats):
+            for compact in (False, True):
+                with labelled_positions_only() if compact else contextlib.nullcontext():
+                    start = time.perf_counter()
+                    log_probs[compact] = _pass(model, batch)
+                    times[compact].append(time.perf_counter() - start)
+        every, labelled = (sorted(times[c])[len(times[c]) // 4] for c in (False, True))
+        difference = (log_probs[True] - log_probs[False]).abs().max().item()
+        print(f"{name:>16} {every:>13.2f} s {labelled:>12.2f} s {every / labelled:>6.2f} {difference:>12.1e}")
+
+
+if __name__ == "__main__":
+    main()
