@@ -3,8 +3,8 @@
 Two costs of a CPU decoding step are not the model's arithmetic. PyTorch's GEMM multiplies a few rows by a
 weight (``x @ W.T``, what ``nn.Linear`` does) about half as fast as it multiplies the weight by the rows
 (``(W @ x.T).T``, with ``x`` contiguous: rows stored transposed are as slow again, so each product hands its
-result on in the usual layout), and transformers' ``DynamicCache`` appends a token by concatenation, copying each layer's
-whole cache once per token. :func:`fast_decoding` wraps ``generate`` so that, for the call, every
+result on in the usual layout), and transformers' ``DynamicCache`` appends a token by concatenation,
+copying each layer's whole cache once per token. :func:`fast_decoding` wraps ``generate`` so that, for the call, every
 ``nn.Linear`` given at most :data:`SKINNY_ROWS` rows takes the second product and the cache appends in
 place. Both are exact up to float rounding (the products sum in another order; the generated tokens of
 ``tests/bpf_train/test_decoding.py`` are identical); ``benchmarks/bench_decode.py`` measures what they save.
@@ -68,8 +68,7 @@ def _skinny_forward(linear: nn.Linear) -> Callable[[torch.Tensor], torch.Tensor]
     def forward(x: torch.Tensor) -> torch.Tensor:
         if x.numel() > SKINNY_ROWS * x.shape[-1]:
             return F.linear(x, linear.weight, linear.bias)
-        # MKL is fast only when the rows are given as the transpose of a contiguous matrix, and the product
-        # is handed on in the usual layout so that the next layer's input is one again
+        # fast only on contiguous rows (see the module docstring), so the result is made contiguous too
         rows = x.reshape(-1, x.shape[-1]).contiguous()
         if linear.bias is None:
             out = torch.mm(linear.weight, rows.t())
