@@ -67,7 +67,9 @@ def main() -> None:
     parser.add_argument(
         "--model", default=EMBEDDED, help="a model spec, or a folder saved by bpf_prune / a run"
     )
-    parser.add_argument("--rows", type=int, default=4, help="rows per batch (GRPO's group, SFT's micro-batch)")
+    parser.add_argument(
+        "--rows", type=int, default=4, help="rows per batch (GRPO's group, SFT's micro-batch)"
+    )
     parser.add_argument("--tokens", type=int, default=82, help="answer tokens per row")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
