@@ -38,6 +38,24 @@ def _seconds(fn, repeats: int) -> float:
     return sorted(times)[len(times) // 4]
 
 
+def load_model(spec: str):
+    """``(model, tokenizer)`` of a model spec, or of a folder saved by bpf_prune or a run (the embedded
+    model's tokenizer)."""
+    if spec.startswith("embedded:"):
+        return load_model_and_tokenizer(spec)
+    return load_pruned(spec), load_tokenizer(EMBEDDED)
+
+
+def training_prompt_ids(tokenizer, seed: int = 0) -> list[int]:
+    """Token ids of a GRPO training prompt as the CPU presets build it, chat template included."""
+    env = gymnasium.make("RaceLLM-v0", track="grand_tour", history_samples=3, prompt_style="minimal")
+    observation, _ = env.reset(seed=seed)
+    text = tokenizer.apply_chat_template(
+        [{"role": "user", "content": observation["prompt"]}], tokenize=False, add_generation_prompt=True
+    )
+    return tokenizer(text, add_special_tokens=False)["input_ids"]
+
+
 def gemm_table(out_features: int, in_features: int) -> None:
     weights = [torch.randn(out_features, in_features) for _ in range(60)]
     print(f"\n{out_features} x {in_features} weight, microseconds per product")
@@ -67,10 +85,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    if args.model.startswith("embedded:"):
-        model, tokenizer = load_model_and_tokenizer(args.model)
-    else:
-        model, tokenizer = load_pruned(args.model), load_tokenizer(EMBEDDED)
+    model, tokenizer = load_model(args.model)
     model.eval()
     up = next(m for name, m in model.named_modules() if name.endswith("mlp.up_proj"))
     print(
@@ -78,12 +93,8 @@ def main() -> None:
     )
     gemm_table(up.out_features, up.in_features)
 
-    env = gymnasium.make("RaceLLM-v0", track="grand_tour", history_samples=3, prompt_style="minimal")
-    observation, _ = env.reset(seed=0)
-    text = tokenizer.apply_chat_template(
-        [{"role": "user", "content": observation["prompt"]}], tokenize=False, add_generation_prompt=True
-    )
-    prompt = tokenizer(text, return_tensors="pt", add_special_tokens=False)
+    ids = torch.tensor([training_prompt_ids(tokenizer)])
+    prompt = {"input_ids": ids, "attention_mask": torch.ones_like(ids)}
     batch = {key: value.repeat(args.rows, 1) for key, value in prompt.items()}
     options = {
         "max_new_tokens": args.tokens,

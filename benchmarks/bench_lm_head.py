@@ -18,24 +18,13 @@ import argparse
 import contextlib
 import time
 
-import gymnasium
 import torch
 from trl.trainer.utils import add_fused_lm_head
 
-import racellm_env  # noqa: F401  (registers the envs)
-from bpf_prune import load_pruned
+from bench_decode import load_model, training_prompt_ids
 from bpf_train.generation import share_prompt_forward
 from bpf_train.lm_head import labelled_positions_only
-from bpf_train.models import EMBEDDED, load_model_and_tokenizer, load_tokenizer
-
-
-def _prompt_ids(tokenizer, seed: int) -> list[int]:
-    env = gymnasium.make("RaceLLM-v0", track="grand_tour", history_samples=3, prompt_style="minimal")
-    observation, _ = env.reset(seed=seed)
-    text = tokenizer.apply_chat_template(
-        [{"role": "user", "content": observation["prompt"]}], tokenize=False, add_generation_prompt=True
-    )
-    return tokenizer(text, add_special_tokens=False)["input_ids"]
+from bpf_train.models import EMBEDDED
 
 
 def _batch(prompts: list[list[int]], tokens: int, pad: int) -> dict[str, torch.Tensor]:
@@ -75,15 +64,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    if args.model.startswith("embedded:"):
-        model, tokenizer = load_model_and_tokenizer(args.model)
-    else:
-        model, tokenizer = load_pruned(args.model), load_tokenizer(EMBEDDED)
+    model, tokenizer = load_model(args.model)
     model.train()
     add_fused_lm_head(model, temperature=0.7, outputs=("log_probs", "entropy"))
     pad = tokenizer.pad_token_id
-    group = _batch([_prompt_ids(tokenizer, 0)] * args.rows, args.tokens, pad)
-    micro_batch = _batch([_prompt_ids(tokenizer, seed) for seed in range(args.rows)], args.tokens, pad)
+    group = _batch([training_prompt_ids(tokenizer, 0)] * args.rows, args.tokens, pad)
+    micro_batch = _batch(
+        [training_prompt_ids(tokenizer, seed) for seed in range(args.rows)], args.tokens, pad
+    )
     print(
         f"{args.model}: {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, "
         f"{args.threads} threads; {args.rows} rows x {group['input_ids'].shape[1]} tokens, "
