@@ -62,6 +62,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 PRESETS["cpu-study"] = {
     **PRESETS["cpu-quick"],
+    "sft_steps": 64,
+    "calibration_samples": 16,
     "sft_share": 0.5,
     "rl_steps": 18,
     "recovery_steps": 6,
@@ -72,10 +74,12 @@ steps, LLM-Pruner's whole KV groups + MLP channels spread uniformly); ``cpu-quic
 2-core CPU with the embedded model, with the same event structure scaled down but for BPF-SFT/RL's split:
 90% of the target during SFT, the last 10% over the RL events (at the 30% target, 1% of the prunable
 parameters per event: one or two GRPO steps of one prompt rebuild a 1% cut, not a 2.5% one; see the
-README); ``cpu-study`` is the schedule study's (benchmarks/study.py): a little longer, so that the RL events
-are two steps apart, each arm fits in 30 minutes, and BPF-SFT/RL splits its target half and half as the
-paper does. The CPU presets prune with :class:`bpf_prune.PruneConfig`'s defaults (see the README's
-bpf_prune section for the measurements behind them)."""
+README); ``cpu-study`` is the schedule study's (benchmarks/study.py): the SFT of the recipe that kept a 20%
+BPF-SFT/RL controller within 10 points of its dense model on every seed (two epochs, the SFT event scored on
+16 SFT examples), RL a little longer, so that the RL events are two steps apart and each arm fits in 30
+minutes, and BPF-SFT/RL's target split half and half as the paper does. The CPU presets prune
+with :class:`bpf_prune.PruneConfig`'s defaults (see the README's bpf_prune section for the measurements
+behind them)."""
 
 
 def _help(text: str, choices: tuple | None = None) -> dict:
