@@ -51,6 +51,7 @@ from bpf_prune import (
     count_parameters,
     load_pruned,
     next_token_loss,
+    next_token_losses,
     schedules,
 )
 from bpf_prune.groups import ATTENTION_UNITS, decoder_layers, default_prunable_layers, head_dim
@@ -269,10 +270,16 @@ def bench_quality(args, path, tokenizer):
 
 
 def first_prune(args, path, tokenizer):
-    """In this (fresh) process: load, then prune once with ``args.pruner``; print the peak extra memory."""
+    """In this (fresh) process: load, then prune once with ``args.pruner``; print the peak extra memory.
+
+    The model runs once on 8 tokens first: its weights are memory-mapped from the safetensors file, and the
+    pages its first forward pass reads in (~515 MiB for SmolLM2) are the model's, not the pruner's.
+    """
     batch, _ = calibration_and_held_out(tokenizer, args.samples, args.seq_len, 1)
-    loss_fn = next_token_loss(batch)
+    loss_fn = next_token_losses(batch, args.micro_batch) if args.micro_batch else next_token_loss(batch)
     model = load(path)
+    with torch.no_grad():
+        model(batch["input_ids"][:1, :8])
     with PeakMemory() as memory:
         if args.pruner == "bpf_prune":
             Pruner(model, loss_fn).prune_to(args.ratio)
@@ -282,15 +289,20 @@ def first_prune(args, path, tokenizer):
 
 
 def bench_memory(args, path, tokenizer):
-    pruners = ["bpf_prune"] + (["torch_pruning"] if torch_pruning_version() else [])
-    print("\nfirst prune in a fresh process (model loaded, calibration batch built; RSS sampled every 5 ms):")
-    for pruner in pruners:
+    runs = [("bpf_prune", 0), ("bpf_prune", args.micro_batch or 1)]
+    runs += [("torch_pruning", 0)] if torch_pruning_version() else []
+    print(
+        "\nfirst prune in a fresh process (model loaded and run once, calibration batch built; RSS every 5 ms):"
+    )
+    for pruner, micro_batch in runs:
         command = [sys.executable, __file__, "first-prune", "--pruner", pruner, "--ratio", str(args.ratio)]
         command += ["--samples", str(args.samples), "--seq-len", str(args.seq_len)]
+        command += ["--micro-batch", str(micro_batch)]
         env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
         out = subprocess.run(command, capture_output=True, text=True, check=True, env=env).stdout
         result = json.loads(out.strip().splitlines()[-1])
-        print(f"  {pruner}: peak extra {result['peak_extra_mib']:.0f} MiB")
+        parts = f"in parts of {micro_batch} rows" if micro_batch else "whole batch"
+        print(f"  {pruner} ({parts}): peak extra {result['peak_extra_mib']:.0f} MiB")
 
 
 def forward_throughput(models, tokens: torch.Tensor, repeats: int) -> list[float]:
@@ -462,6 +474,11 @@ def main():
         "--tp-settings", nargs="*", default=list(TP_SETTINGS), help="quality: Torch-Pruning's"
     )
     parser.add_argument("--pruner", default="bpf_prune", choices=["bpf_prune", "torch_pruning"])
+    parser.add_argument(
+        "--micro-batch", type=int, default=0,
+        help="memory, first-prune: bpf_prune scores the calibration in parts of this many rows (0: whole; "
+        "memory measures both, with 1 by default)",
+    )  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)

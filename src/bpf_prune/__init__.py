@@ -11,7 +11,7 @@ Plain loops use :class:`Pruner` directly (``pruner.prune_to(0.2, optimizer=opt)`
 """
 
 from . import schedules
-from .calibration import calibration_batch, next_token_loss, rollout_nll
+from .calibration import calibration_batch, next_token_loss, next_token_losses, rollout_nll
 from .callbacks import BPFCallback
 from .groups import default_prunable_layers
 from .io import load_pruned, save_uniform
@@ -30,6 +30,7 @@ __all__ = [
     "default_prunable_layers",
     "load_pruned",
     "next_token_loss",
+    "next_token_losses",
     "rollout_nll",
     "save_uniform",
     "schedules",

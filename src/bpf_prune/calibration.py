@@ -61,6 +61,23 @@ def next_token_loss(batch: dict) -> LossFn:
     return loss_fn
 
 
+def next_token_losses(batch: dict, micro_batch: int) -> list[LossFn]:
+    """:func:`next_token_loss` of ``batch`` in parts of ``micro_batch`` rows, scored one part at a time.
+
+    The scores are those of the whole batch (the loss is the mean over all rows either way); the forward
+    pass's activations and logits shrink to one part's, and the scored weights' gradients are accumulated
+    instead (on SmolLM2-135M at 8 x 128 tokens, ``micro_batch=1`` brings the first prune's peak extra memory
+    from 1764 to 538 MiB; ``python benchmarks/bench_prune.py memory``).
+    """
+    rows = batch["input_ids"].shape[0]
+    if micro_batch < 1:
+        raise ValueError(f"micro_batch={micro_batch}: need at least one row per part")
+    return [
+        next_token_loss({key: value[start : start + micro_batch] for key, value in batch.items()})
+        for start in range(0, rows, micro_batch)
+    ]
+
+
 ROLLOUT_KEYS = ("prompt_ids", "completion_ids", "weights")
 
 

@@ -9,12 +9,16 @@ Criteria (LLM-Pruner's names):
 - ``magnitude``: ``sum |w|``; ``random``: uniform noise from a seeded generator.
 
 The loss is a closure ``loss_fn(model) -> tensor``: a scalar, or a 1-D tensor of per-sample losses whose mean
-is the loss (second-order variants then take one backward pass per sample). First-order structured scores
-take one backward pass in which each weight's gradient is turned into its group scores as soon as it is
-complete and then freed, so no copy of the weights' gradients is ever held whole; the ``.grad`` fields the
-model had are set aside and put back, and no optimizer is touched. Scoring runs in eval mode (no dropout) and
-restores every module's mode and ``requires_grad`` flag afterwards. For a LoRA layer the score
-uses the effective weight ``W + B @ A * scale``; ``dL/dW`` is the same for the base and the effective weight.
+is the loss (second-order variants then take one backward pass per sample). It can also be a sequence of such
+closures, the calibration in parts (e.g. :func:`bpf_prune.next_token_losses`): the loss is then the mean over
+every sample of every part (a scalar part counts as one sample), and only one part's forward pass is held at a
+time, so the activations shrink by the number of parts while the scored weights' gradients are accumulated.
+First-order structured scores of one closure take one backward pass in which each weight's gradient is turned
+into its group scores as soon as it is complete and then freed, so no copy of the weights' gradients is ever
+held whole; the ``.grad`` fields the model had are set aside and put back, and no optimizer is touched.
+Scoring runs in eval mode (no dropout), with only the scored weights requiring gradients, and restores every
+module's mode and ``requires_grad`` flag afterwards. For a LoRA layer the score uses the effective weight
+``W + B @ A * scale``; ``dL/dW`` is the same for the base and the effective weight.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ from .groups import Family, base_linear, lora_adapters
 IMPORTANCE = ("taylor", "magnitude", "random")
 TAYLOR_VARIANTS = ("param_first", "vectorize", "param_second", "param_mix")
 
-LossFn = Callable[[nn.Module], torch.Tensor]
+LossFn = Callable[[nn.Module], torch.Tensor] | Sequence[Callable[[nn.Module], torch.Tensor]]
+"""A loss closure ``loss_fn(model) -> tensor``, or a sequence of them: the calibration in parts."""
 
 
 def effective_weight(module: nn.Module) -> torch.Tensor:
@@ -46,11 +51,19 @@ def effective_weight(module: nn.Module) -> torch.Tensor:
 
 @contextmanager
 def _scoring_mode(model: nn.Module, tensors: Sequence[torch.Tensor]):
-    """Eval mode and ``requires_grad`` on ``tensors`` for the duration; everything restored afterwards."""
+    """Eval mode, and ``requires_grad`` on ``tensors`` only, for the duration; everything restored afterwards.
+
+    The model's other parameters are frozen meanwhile, so the forward pass saves nothing for gradients that
+    are not asked for (the inputs of unscored layers, every layer below the first scored one).
+    """
     modes = [(module, module.training) for module in model.modules()]
-    flags = [(tensor, tensor.requires_grad) for tensor in tensors]
+    scored = {id(tensor) for tensor in tensors}
+    others = [p for p in model.parameters() if id(p) not in scored]
+    flags = [(tensor, tensor.requires_grad) for tensor in [*tensors, *others]]
     try:
         model.eval()
+        for tensor in others:
+            tensor.requires_grad_(False)
         for tensor in tensors:
             tensor.requires_grad_(True)
         with torch.enable_grad():
@@ -62,8 +75,18 @@ def _scoring_mode(model: nn.Module, tensors: Sequence[torch.Tensor]):
             module.training = mode
 
 
-def _checked_loss(model: nn.Module, loss_fn: LossFn) -> torch.Tensor:
-    loss = loss_fn(model)
+def _parts(loss_fn: LossFn) -> list[Callable[[nn.Module], torch.Tensor]]:
+    parts = [loss_fn] if callable(loss_fn) else list(loss_fn)
+    if not parts or not all(callable(part) for part in parts):
+        raise TypeError(
+            "loss_fn must be a closure loss_fn(model) -> tensor or a non-empty sequence of them (the calibration "
+            f"in parts), got {type(loss_fn).__name__}"
+        )
+    return parts
+
+
+def _checked_loss(model: nn.Module, part) -> torch.Tensor:
+    loss = part(model)
     if not torch.is_tensor(loss) or loss.ndim > 1 or not loss.requires_grad:
         raise TypeError(
             "loss_fn(model) must return a scalar or 1-D tensor of per-sample losses computed from the "
@@ -72,50 +95,58 @@ def _checked_loss(model: nn.Module, loss_fn: LossFn) -> torch.Tensor:
         )
     if not torch.isfinite(loss).all():
         raise ValueError(f"loss_fn(model) returned a non-finite loss {loss.detach().tolist()}: cannot score")
-    return loss
+    return loss.reshape(-1)
 
 
-def _gradients(model: nn.Module, loss_fn: LossFn, tensors: list[torch.Tensor], fisher: bool):
-    """``(gradients, fisher diagonals or None)`` of the closure's loss w.r.t. ``tensors``."""
+def _fisher_gradients(model: nn.Module, loss_fn: LossFn, tensors: list[torch.Tensor]):
+    """``(gradients, fisher diagonals)`` of the loss w.r.t. ``tensors``: one backward pass per sample."""
+    sums = [torch.zeros_like(t) for t in tensors]
+    squares = [torch.zeros_like(t) for t in tensors]
+    count = 0
     with _scoring_mode(model, tensors):
-        loss = _checked_loss(model, loss_fn)
-        if not fisher or loss.ndim == 0 or loss.numel() == 1:
-            grads = torch.autograd.grad(loss.mean(), tensors)
-            return grads, [g.square() for g in grads] if fisher else None
-        count = loss.numel()
-        sums = [torch.zeros_like(t) for t in tensors]
-        squares = [torch.zeros_like(t) for t in tensors]
-        for index in range(count):
-            sample = torch.autograd.grad(loss[index], tensors, retain_graph=index < count - 1)
-            for total, square, grad in zip(sums, squares, sample, strict=True):
-                total.add_(grad)
-                square.addcmul_(grad, grad)
-        return [s / count for s in sums], [q / count for q in squares]
+        for part in _parts(loss_fn):
+            losses = _checked_loss(model, part)
+            for index in range(losses.numel()):
+                sample = torch.autograd.grad(losses[index], tensors, retain_graph=index < losses.numel() - 1)
+                for total, square, grad in zip(sums, squares, sample, strict=True):
+                    total.add_(grad)
+                    square.addcmul_(grad, grad)
+            count += losses.numel()
+    return [s / count for s in sums], [q / count for q in squares]
 
 
 def _streamed_gradients(model: nn.Module, loss_fn: LossFn, tensors: list[torch.Tensor], consume) -> None:
-    """One backward pass; ``consume(index, gradient)`` gets each tensor's gradient once it is complete.
+    """One backward pass per part; ``consume(index, gradient)`` gets each tensor's gradient once it is complete.
 
-    Each gradient is freed right after, so the gradients are never all held at once. The tensors' ``.grad``
-    fields are set aside for the pass and put back afterwards.
+    With one part each gradient is freed right after, so the gradients are never all held at once; with
+    several they accumulate in ``.grad`` until the last part's backward pass completes them. The tensors'
+    ``.grad`` fields are set aside for the pass and put back afterwards.
     """
     indices: dict[int, list[int]] = {}
     for index, tensor in enumerate(tensors):
         indices.setdefault(id(tensor), []).append(index)
     unique = list({id(t): t for t in tensors}.values())
+    parts = _parts(loss_fn)
+    count = 0
 
     def hook(tensor: torch.Tensor) -> None:
+        gradient = tensor.grad.div_(count)
         for index in indices[id(tensor)]:
-            consume(index, tensor.grad)
+            consume(index, gradient)
         tensor.grad = None
 
     saved = [tensor.grad for tensor in unique]
+    handles = []
     with _scoring_mode(model, unique):
-        handles = [tensor.register_post_accumulate_grad_hook(hook) for tensor in unique]
         try:
             for tensor in unique:
                 tensor.grad = None
-            torch.autograd.backward(_checked_loss(model, loss_fn).mean(), inputs=unique)
+            for number, part in enumerate(parts):
+                losses = _checked_loss(model, part)
+                count += losses.numel()
+                if number == len(parts) - 1:
+                    handles = [tensor.register_post_accumulate_grad_hook(hook) for tensor in unique]
+                torch.autograd.backward(losses.sum(), inputs=unique)
         finally:
             for handle in handles:
                 handle.remove()
@@ -144,6 +175,8 @@ def _check(importance: str, taylor: str, loss_fn: LossFn | None) -> None:
         raise ValueError(f"taylor={taylor!r}: choose one of {TAYLOR_VARIANTS}")
     if importance == "taylor" and loss_fn is None:
         raise ValueError("importance='taylor' needs loss_fn(model) -> loss tensor")
+    if importance == "taylor":
+        _parts(loss_fn)
 
 
 def _each_tensor(model, loss_fn, params: list[torch.Tensor], importance: str, taylor: str, consume) -> None:
@@ -152,7 +185,7 @@ def _each_tensor(model, loss_fn, params: list[torch.Tensor], importance: str, ta
         for index, param in enumerate(params):
             consume(index, param.detach(), None, None)
     elif taylor in ("param_second", "param_mix"):
-        grads, fisher = _gradients(model, loss_fn, params, fisher=True)
+        grads, fisher = _fisher_gradients(model, loss_fn, params)
         for index, param in enumerate(params):
             consume(index, param, grads[index], fisher[index])
     else:

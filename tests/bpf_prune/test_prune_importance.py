@@ -8,6 +8,7 @@ import pytest
 import torch
 from prune_helpers import tiny_model
 
+from bpf_prune import next_token_loss, next_token_losses
 from bpf_prune.groups import families
 from bpf_prune.importance import family_scores
 
@@ -124,3 +125,44 @@ def test_next_token_loss_is_the_per_sample_causal_lm_loss(tokens):
         kept = int(mask[row].sum())
         ids = tokens[row : row + 1, :kept]
         torch.testing.assert_close(losses[row], model(input_ids=ids, labels=ids).loss, rtol=1e-5, atol=1e-6)
+
+
+def test_only_scored_weights_take_gradients_while_scoring(batch_loss):
+    """The forward pass saves nothing for unscored parameters (the first prune's peak memory)."""
+    model = tiny_model("llama")
+    seen = []
+
+    def recording_loss(m):
+        seen.append({n for n, p in m.named_parameters() if p.requires_grad})
+        return batch_loss(m)
+
+    family_scores(model, families(model, [1]), recording_loss)
+    assert seen and all(name.startswith("model.layers.1.") for name in seen[0])
+    assert {"model.layers.1.mlp.up_proj.weight", "model.layers.1.self_attn.q_proj.weight"} <= seen[0]
+    assert all(p.requires_grad for p in model.parameters())
+
+
+@pytest.mark.parametrize("taylor", ["param_first", "param_mix"])
+def test_calibration_in_parts_scores_as_the_whole_batch(taylor):
+    tokens = torch.randint(0, 128, (5, 12), generator=torch.Generator().manual_seed(2))
+    model = tiny_model("qwen2")
+    whole = family_scores(
+        model, families(model, [0, 1]), next_token_loss({"input_ids": tokens}), taylor=taylor
+    )
+    parts = next_token_losses({"input_ids": tokens}, micro_batch=2)
+    assert len(parts) == 3
+    for got, want in zip(
+        family_scores(model, families(model, [0, 1]), parts, taylor=taylor), whole, strict=True
+    ):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-7)
+    assert all(p.grad is None for p in model.parameters())
+
+
+def test_bad_calibration_parts_are_refused_before_scoring(batch_loss):
+    model = tiny_model("llama")
+    with pytest.raises(TypeError, match="non-empty sequence"):
+        family_scores(model, families(model, [0]), [])
+    with pytest.raises(TypeError, match="non-empty sequence"):
+        family_scores(model, families(model, [0]), [batch_loss, "text"])
+    with pytest.raises(ValueError, match="micro_batch=0"):
+        next_token_losses({"input_ids": torch.zeros(2, 4, dtype=torch.long)}, micro_batch=0)
