@@ -76,7 +76,9 @@ def _scoring_mode(model: nn.Module, tensors: Sequence[torch.Tensor]):
 
 
 def _parts(loss_fn: LossFn) -> list[Callable[[nn.Module], torch.Tensor]]:
-    parts = [loss_fn] if callable(loss_fn) else list(loss_fn)
+    if callable(loss_fn):
+        return [loss_fn]
+    parts = list(loss_fn) if isinstance(loss_fn, Sequence) else []
     if not parts or not all(callable(part) for part in parts):
         raise TypeError(
             "loss_fn must be a closure loss_fn(model) -> tensor or a non-empty sequence of them (the calibration "

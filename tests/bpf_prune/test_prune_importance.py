@@ -164,5 +164,7 @@ def test_bad_calibration_parts_are_refused_before_scoring(batch_loss):
         family_scores(model, families(model, [0]), [])
     with pytest.raises(TypeError, match="non-empty sequence"):
         family_scores(model, families(model, [0]), [batch_loss, "text"])
+    with pytest.raises(TypeError, match="non-empty sequence"):
+        family_scores(model, families(model, [0]), 5)
     with pytest.raises(ValueError, match="micro_batch=0"):
         next_token_losses({"input_ids": torch.zeros(2, 4, dtype=torch.long)}, micro_batch=0)
