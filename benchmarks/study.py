@@ -93,6 +93,12 @@ benchmark per model and ``--align-mlp`` value. ``report`` prints the measured te
 module, recipe and stage) and every part's hours, and ``plan`` the hours of what is left, from the same
 measurements.
 
+On 2 cores, two ``run`` processes side by side with one thread each (``OMP_NUM_THREADS=1``; different seeds,
+or arms of one seed that do not read each other, e.g. ``sft-stage`` beside ``bpf-sft-rl``, or either beside the
+dense arm's chain) finish about twice the arms per hour of one process on both threads: measured, an MPC SFT
+stage took 702-845 s that way, against 794-1371 s alone on two threads. ``seconds`` then count the shared
+cores, as they do whenever anything else runs.
+
 With the Qwen2.5 family on a machine that has it (a GPU and the hub or its cache), the paper's study is::
 
     python benchmarks/study.py run --module mpc --preset paper --work runs/study-paper \
@@ -608,7 +614,7 @@ def ordering(group: dict[str, list[dict]]) -> str:
     failed = [text(a, b, strict) for a, b, strict in links if not verdicts[(a, b)]]
     if not failed:
         return "holds: " + ", ".join(text(a, b, s) for a, b, s in links[:3]) + ", and sft-stage is lowest"
-    return "does not hold: " + "; ".join(failed) + " fails"
+    return "does not hold; failing: " + "; ".join(failed)
 
 
 def module_report(module: str, results: list[dict], figures: Path) -> str:

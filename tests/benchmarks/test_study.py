@@ -98,8 +98,8 @@ def test_paired_differences_decide_the_ordering_per_ratio(tmp_path, study):
     )
     assert "bpf-rl > ptp+r (+10.0 ± 1.0)" in text
     # 45%: d = (20, -6, -2), mean 4.0 < sd 14.0: the strict link fails, and only it.
-    assert "at 45%, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, sft-stage lowest) does not hold: " \
-        "bpf-rl > ptp+r (+4.0 ± 14.0) fails." in text  # fmt: skip
+    assert "at 45%, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, sft-stage lowest) does not hold; " \
+        "failing: bpf-rl > ptp+r (+4.0 ± 14.0)." in text  # fmt: skip
     assert "| 21.0 ± 1.0 |" in tables(text)["big, 20%"]["bpf-rl"]
 
 
