@@ -103,10 +103,14 @@ class EnvRewards:
         if module not in ENV_IDS:
             raise ValueError(f"unknown module {module!r}; choose one of {', '.join(ENV_IDS)}")
         self.module, self.terms = module, TERMS[module]
-        # fork where there is one: workers start in milliseconds and never re-import the caller's script
-        # (they only run numpy and CasADi, so torch's threads in the parent do not matter to them).
-        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-        context = multiprocessing.get_context(method)
+        # forkserver where there is one: workers fork from a server that imported only this module, not from
+        # the trainer. A worker forked from the trainer keeps the trainer's memory at the fork (model, optimizer,
+        # activations: ~4.5 GB each on the embedded model) as the trainer rewrites it; two runs side by side
+        # with fork ran out of 24 GB.
+        forkserver = "forkserver" in multiprocessing.get_all_start_methods()
+        context = multiprocessing.get_context("forkserver" if forkserver else "spawn")
+        if forkserver:
+            context.set_forkserver_preload([__name__, "racellm_env"])  # before the server starts; then no-op
         self.pool = ProcessPoolExecutor(
             workers, mp_context=context, initializer=_start_worker, initargs=(ENV_IDS[module], env_config)
         )

@@ -9,7 +9,8 @@ The run folder holds everything, so an interrupted run resumes where it stopped:
     runs/<name>/results.json         evaluation, sizes, pruning reports, timings, versions
     runs/<name>/reward_curve.png     RL reward with the pruning events marked
 
-A finished stage (its ``final/`` exists) is skipped; a stage with checkpoints resumes from the newest.
+A finished stage (its ``final/`` exists) is skipped, and so is every stage before the last finished one (a
+stage copied from another run needs none of them); a stage with checkpoints resumes from the newest.
 Nothing finished is overwritten unless ``config.overwrite`` is set.
 """
 
@@ -89,10 +90,16 @@ def run(config: RunConfig, until: str = "eval") -> dict | None:
     dense = count_parameters(model)
     seconds: dict[str, float] = {}
     logs: dict[str, list] = {}
-    for stage in recipes.stages(config):
+    stages = recipes.stages(config)
+    finished = [stage for stage in stages if (folder / stage / FINAL).is_dir()]
+    first = stages.index(finished[-1]) if finished else 0  # the stages before it are not needed
+    for index, stage in enumerate(stages):
         stage_dir = folder / stage
         started = time.perf_counter()
-        if (stage_dir / FINAL).is_dir():
+        if index < first:  # only its log is read, if it has one (a later stage may come from another run)
+            if (stage_dir / "log.json").is_file():
+                logs[stage] = json.loads((stage_dir / "log.json").read_text())
+        elif (stage_dir / FINAL).is_dir():
             model = load_model(stage_dir / FINAL, config)
             logs[stage] = json.loads((stage_dir / "log.json").read_text())
         else:
@@ -100,7 +107,8 @@ def run(config: RunConfig, until: str = "eval") -> dict | None:
             model, logs[stage] = _train(stage, model, tokenizer, config, schedule, stage_dir, state)
             if state.is_main_process:
                 (stage_dir / "log.json").write_text(json.dumps(logs[stage], indent=1))
-        seconds[stage] = stage_seconds(logs[stage]) or time.perf_counter() - started
+        if stage in logs:
+            seconds[stage] = stage_seconds(logs[stage]) or time.perf_counter() - started
         if stage == until:
             return None
     if not state.is_main_process:  # evaluation and results belong to the main process

@@ -12,7 +12,7 @@ from transformers import TrainerControl, TrainerState, TrainingArguments
 
 from bpf_prune import load_pruned
 from bpf_train.config import resolve
-from bpf_train.run import run
+from bpf_train.run import prepare_folder, run
 from bpf_train.stages import StageClock, last_checkpoint
 
 QUICK = dict(
@@ -121,6 +121,19 @@ def test_a_run_stopped_after_its_last_rl_step_still_prunes_after_training(tmp_pa
     resumed = run(resolve(overrides={**whole.to_dict(), "run_dir": str(stopped)}))
     assert_same_model(stopped / "rl" / "final", whole.folder / "rl" / "final")
     assert resumed["params"] < resumed["params_dense"]
+
+
+def test_a_stage_before_a_finished_one_is_not_trained(tmp_path, tiny_model_dir):
+    ptp = config_for(tmp_path, tiny_model_dir, "ptp")
+    run(ptp)
+    recovered = config_for(tmp_path, tiny_model_dir, "ptp+r")
+    prepare_folder(recovered)
+    shutil.copytree(ptp.folder / "rl", recovered.folder / "rl")  # its RL stage comes from the ptp run alone
+    results = run(recovered)
+    assert not (recovered.folder / "sft").exists()
+    assert (recovered.folder / "recovery" / "final").is_dir()
+    assert set(results["seconds"]) == {"rl", "recovery", "eval"}
+    assert results["params"] == json.loads((ptp.folder / "results.json").read_text())["params"]
 
 
 def test_the_stage_clock_adds_the_seconds_restored_with_a_checkpoint(tmp_path):
