@@ -575,6 +575,12 @@ def _mean_sd(values, digits: int = 1) -> str:
     return f"{np.mean(values):.{digits}f} ± {spread}"
 
 
+def _percent(shares) -> str:
+    """The mean of the recorded shares in percent, or - when none was recorded."""
+    shares = [s for s in shares if s is not None]
+    return f"{100 * np.mean(shares):.0f}" if shares else "-"
+
+
 def _sd(values) -> float:
     return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
 
@@ -642,6 +648,7 @@ def module_report(module: str, results: list[dict], figures: Path) -> str:
         "M removed per lost point",
         *((*ERRORS, "parse %") if module == "mpc" else ("format %",)),
         "tokens",
+        *(() if module == "mpc" else ("answers 'adhering' %",)),
     ]
 
     def row(arm) -> str:
@@ -657,6 +664,8 @@ def module_report(module: str, results: list[dict], figures: Path) -> str:
         else:
             cells.append(f"{100 * np.mean([r['eval']['format_rate'] for r in group]):.0f}")
         cells.append(f"{np.mean([r['eval']['tokens_per_answer'] for r in group]):.0f}")
+        if module == "decision":
+            cells.append(_percent([r["eval"].get("answers_adhering") for r in group]))
         return "| " + " | ".join(cells) + " |"
 
     order = {recipe: i for i, recipe in enumerate(RECIPES)}
@@ -664,6 +673,13 @@ def module_report(module: str, results: list[dict], figures: Path) -> str:
     if module == "decision":
         cases = sorted({r["config"]["eval_decision_cases"] for r in results})
         lines.append(f"\nAccuracy on {' or '.join(map(str, cases))} held-out decision cases per run.")
+        adhering = sorted({r["eval"]["labels_adhering"] for r in results if "labels_adhering" in r["eval"]})
+        if len(adhering) == 1:
+            lines[-1] += (
+                f" {100 * adhering[0]:.1f}% of them adhere, so one verdict given to every case scores "
+                f'{100 * adhering[0]:.1f}% ("adhering") or {100 - 100 * adhering[0]:.1f}% ("not adhering"); '
+                'the last column says how often an arm answers "adhering" (- where its run did not record it).'
+            )
     bars = []
     for model in sorted({arm[0] for arm in groups}, key=lambda m: -params.get(dense.get(m), 0)):
         mine = sorted((a for a in groups if a[0] == model), key=lambda a: (a[2], order[a[1]]))

@@ -7,7 +7,8 @@
   answer gives 1 for every behaviour); ``avg_improve`` is their mean in percent (the paper's AvgImprove)
   with its standard error ``avg_improve_se``. Also the parse success rate and generated tokens per answer.
 - Decision module: accuracy of the verdicts on ``eval_decision_cases`` decision-env cases of the
-  evaluation commands, format rate, tokens per answer.
+  evaluation commands, format rate, tokens per answer, and the shares of "adhering" labels and answers
+  (a model that says the same verdict to every case scores the share of that label).
 - Cascade: the decision module's answer is put into the MPC module's prompt (the paper's
   ``y_M = f(c, h_t, y_D, z_M)``) before the MPC module answers; AvgImprove and tokens per stage.
 """
@@ -216,5 +217,7 @@ def evaluate_decision(model, tokenizer, config: RunConfig) -> dict:
         "accuracy": float(np.mean([r["correct"] for r in rows])),
         "format_rate": float(np.mean([r["format_ok"] for r in rows])),
         "tokens_per_answer": float(np.mean([r["tokens"] for r in rows])),
+        "labels_adhering": float(np.mean([r["label"] for r in rows])),
+        "answers_adhering": float(np.mean([r["verdict"] is True for r in rows])),
         "cases": rows,
     }

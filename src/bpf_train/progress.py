@@ -96,6 +96,10 @@ def summary_table(results: dict) -> Table:
     else:
         table.add_row("decision accuracy", f"{100 * evaluation['accuracy']:.1f}%")
         table.add_row("format rate", f"{100 * evaluation['format_rate']:.0f}%")
+        table.add_row(
+            "answers 'adhering'",
+            f"{100 * evaluation['answers_adhering']:.0f}% (labels {100 * evaluation['labels_adhering']:.0f}%)",
+        )
     table.add_row("tokens per answer", f"{evaluation['tokens_per_answer']:.1f}")
     for stage, seconds in results["seconds"].items():
         table.add_row(f"time {stage}", f"{seconds:.0f} s")

@@ -36,7 +36,8 @@ def arm(folder: Path, recipe: str, target: float, seed: int, score: float, *, mo
         {"avg_improve": score, "parse_rate": 1.0, "tokens_per_answer": 80.0,
          "per_behavior": dict.fromkeys(("centerline", "refvel", "reverse", "smooth"), behavior)}
         if module == "mpc"
-        else {"accuracy": score / 100, "format_rate": 0.9, "tokens_per_answer": 30.0}
+        else {"accuracy": score / 100, "format_rate": 0.9, "tokens_per_answer": 30.0, "labels_adhering": 0.46,
+              "answers_adhering": 0.5}
     )  # fmt: skip
     summary = {"kind": "arm", "module": module, "model": model, "recipe": recipe, "target": target,
                "seed": seed, "params": params or (100e6 if recipe == "dense" else 80e6), "eval": evaluation,
@@ -128,14 +129,19 @@ def test_the_link_rule(study):
 def test_decision_arms_report_accuracy_format_and_tokens_and_old_files_read_as_mpc(tmp_path, study):
     for seed, accuracy in enumerate((80.0, 81.0, 79.0)):
         arm(tmp_path, "bpf-rl", 0.2, seed, accuracy, module="decision")
-    arm(tmp_path, "dense", 0.0, 0, 90.0, module="decision")
+    dense = arm(tmp_path, "dense", 0.0, 0, 90.0, module="decision")
+    summary = json.loads(dense.read_text())
+    del summary["eval"]["answers_adhering"]  # as a run before the field wrote it
+    dense.write_text(json.dumps(summary))
     arm(tmp_path, "bpf-rl", 0.2, 0, -30.0, old=True, error=float("nan"))
     text = study.report(tmp_path, tmp_path)
     assert text.startswith("**Study v1** (results files without a 'kind'")  # the old file is labelled
     decision = text[text.index("## Decision module") :]
-    assert "Accuracy on 200 held-out decision cases per run." in decision
+    assert "Accuracy on 200 held-out decision cases per run. 46.0% of them adhere" in decision
+    assert '46.0% ("adhering") or 54.0% ("not adhering")' in decision
     row = tables(decision)["big, 20%"]["bpf-rl"]
-    assert "| 3 | 80.0 | 80.0 ± 1.0 | 2.00 | 90 | 30 |" in row  # 20 M removed for 10 points lost
+    assert "| 3 | 80.0 | 80.0 ± 1.0 | 2.00 | 90 | 30 | 50 |" in row  # 20 M removed for 10 points lost
+    assert tables(decision)["big, 20%"]["dense"].endswith("| 90 | 30 | - |")
     mpc = tables(text[: text.index("## Decision module")])["big, 20%"]["bpf-rl"]
     assert "| -30.0 ± - |" in mpc and "| - | - | - | - | 100 |" in mpc  # no parsed answer: no errors
     assert (tmp_path / "study_decision_pareto.png").is_file()

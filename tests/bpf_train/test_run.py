@@ -82,7 +82,11 @@ def test_every_recipe_runs_prunes_on_schedule_and_evaluates(tmp_path, tiny_model
 
 def test_decision_module_runs_and_reports_accuracy(tmp_path, tiny_model_dir):
     results = run(config_for(tmp_path, tiny_model_dir, "bpf-rl", module="decision"))
-    assert 0 <= results["eval"]["accuracy"] <= 1 and len(results["eval"]["cases"]) == 4
+    evaluation = results["eval"]
+    assert 0 <= evaluation["accuracy"] <= 1 and len(evaluation["cases"]) == 4
+    labels, verdicts = zip(*((c["label"], c["verdict"]) for c in evaluation["cases"]), strict=True)
+    assert evaluation["labels_adhering"] == sum(labels) / 4
+    assert evaluation["answers_adhering"] == sum(v is True for v in verdicts) / 4
 
 
 def test_an_interrupted_run_resumes_with_its_pruned_architecture(tmp_path, tiny_model_dir):
