@@ -16,7 +16,8 @@ skipped; an interrupted arm resumes from its newest checkpoint (``bpf-train``'s 
 evaluation cases (``--decision-cases``; one case is half a point of accuracy), kept MLP widths a multiple of 32
 (``--mlp-align``; see "Deployment" below) and any ``--set KEY=VALUE`` (a :class:`bpf_train.config.RunConfig`
 key). The MPC module is scored by AvgImprove on the evaluation commands, the decision module by its accuracy
-on the held-out cases, its format rate and tokens per answer.
+on the held-out cases, its format rate, tokens per answer and how often it answers "adhering" (a constant
+verdict scores the share of its label).
 
 **Sharing identical computation.** Arms that would compute the same steps share them; a shared stage's clock
 comes with its log, so an arm's ``seconds`` are what it costs on its own, and ``own_seconds`` what this study
@@ -660,9 +661,9 @@ def module_report(module: str, results: list[dict], figures: Path) -> str:
         )
         if module == "mpc":
             cells += [_mean_sd([r["eval"]["per_behavior"][b]["error"] for r in group], 3) for b in BEHAVIORS]
-            cells.append(f"{100 * np.mean([r['eval']['parse_rate'] for r in group]):.0f}")
+            cells.append(_percent([r["eval"]["parse_rate"] for r in group]))
         else:
-            cells.append(f"{100 * np.mean([r['eval']['format_rate'] for r in group]):.0f}")
+            cells.append(_percent([r["eval"]["format_rate"] for r in group]))
         cells.append(f"{np.mean([r['eval']['tokens_per_answer'] for r in group]):.0f}")
         if module == "decision":
             cells.append(_percent([r["eval"].get("answers_adhering") for r in group]))
