@@ -58,7 +58,11 @@ every other checkpoint and model is deleted. With SmolLM2 (a model is ~0.5 GB, a
 ~1.6 GB per module and seed for the dense arm, ~0.45 GB per ``bpf-sft-rl`` model, and ~4 GB while an arm
 trains: about 20 GB at the end of the whole study, and ~2.5 GB of GGUF files; ``plan`` shows what ``--work``
 holds and the free disk.
-Give each preset its own ``--work`` and ``--results``.
+Give each preset its own ``--work`` and ``--results``. Where ``--work`` did not survive (another machine) but the
+results are committed, ``run`` finds those arms done; ``run --rebuild`` trains the dense and ``bpf-sft-rl`` arms
+the cascade and the deployment table read again into their folders, keeping the committed results file and
+printing both scores (the cascade records the rebuilt run's own scores as its ``alone``); ``plan``,
+``cascade`` and ``deploy`` print those commands where a model is missing.
 
 **Deployment and** ``--mlp-align``. llama.cpp's k-quants need rows that are multiples of 256, and SmolLM2's
 hidden size (576) is not one, so attention and gate/up are stored as Q5_1 whatever is pruned; only ffn_down's
@@ -153,6 +157,8 @@ CASCADE_PAIRS = ((0.0, 0.0), (0.1, 0.1), (0.3, 0.1), (0.1, 0.3), (0.3, 0.3), (0.
 RATIOS = (0.2, 0.45)
 """The ratios of the MPC and decision parts; the MPC module then at :data:`LATER_RATIOS`, as time allows."""
 LATER_RATIOS = (0.1, 0.3)
+DEPLOY_RATIOS = sorted((*RATIOS, *LATER_RATIOS))
+"""The ratios of the deployment table (with the dense arm)."""
 DECISION_CASES = 200
 MLP_ALIGN = 32
 QUANT = "Q5_K_M"
@@ -161,6 +167,8 @@ KEPT_MODELS = {"dense": ("sft", "rl"), "ptp": ("rl",), CASCADE_RECIPE: ("rl",)}
 """The stage models a finished arm keeps, as later parts read them: the dense arm's SFT (ptp, ptp+r and bpf-rl
 copy it) and RL (ptp, the cascade, the deployment table), ptp's (ptp+r copies it; freed once it has),
 bpf-sft-rl's (the cascade, the deployment table). Every other model goes once its results are written."""
+REBUILT = ("dense", CASCADE_RECIPE)
+"""Arms ``run --rebuild`` trains again when their models are gone: the ones the cascade and deployment read."""
 
 
 # --------------------------------------------------------------------------------------------- settings
@@ -336,21 +344,42 @@ def _without_lists(mapping: dict) -> dict:
     return {k: v for k, v in mapping.items() if not isinstance(v, list)}
 
 
-def run_arm(study: Study, module: str, recipe: str, ratio: float, seed: int) -> Path:
-    """Train, evaluate and summarise one arm (or resume it, or find it done); returns its results file."""
+def holds_models(folder: Path, recipe: str) -> bool:
+    """Whether an arm's run folder is finished and still holds the models later parts read (:data:`KEPT_MODELS`;
+    a folder from another machine, or deleted, does not)."""
+    return (folder / RESULTS).is_file() and all(
+        (folder / stage / FINAL).is_dir() for stage in KEPT_MODELS.get(recipe, ())
+    )
+
+
+def run_arm(study: Study, module: str, recipe: str, ratio: float, seed: int, rebuild: bool = False) -> Path:
+    """Train, evaluate and summarise one arm (or resume it, or find it done); returns its results file.
+
+    ``rebuild``: an arm whose results file exists but whose run folder lacks the models later parts read (the
+    dense and ``bpf-sft-rl`` arms: the cascade, the deployment table, the arms that copy the dense arm's steps)
+    is trained again into its folder; its results file is kept and the new run's scores, printed beside the
+    committed ones, stay in the folder's ``results.json`` (the cascade reads them from there)."""
     out = study.result(module, recipe, ratio, seed)
-    if out.is_file():
-        print(f"{out.name}: done")
-        return out
     config = study.config(module, recipe, ratio, seed)
     folder = config.folder
-    if not (folder / RESULTS).is_file():
+    again = rebuild and out.is_file() and recipe in REBUILT and not holds_models(folder, recipe)
+    if out.is_file() and not again:
+        print(f"{out.name}: done")
+        return out
+    if not (folder / RESULTS).is_file() or again:
+        if (folder / RESULTS).is_file():  # finished, its models deleted: its answers are kept beside it
+            (folder / RESULTS).rename(folder / "results-before-rebuild.json")
         prepare_folder(config)
         share(study, config)
         run(config)
     if not study.keep_all:
         free(study, config)
     results = json.loads((folder / RESULTS).read_text())
+    if again:
+        committed = json.loads(out.read_text())
+        print(f"{folder.name}: models trained again; scores {score(results):.1f} now, "
+              f"{score(committed):.1f} in {out.name} (kept)")  # fmt: skip
+        return out
     shared = json.loads((folder / SHARED).read_text()) if (folder / SHARED).is_file() else {}
     keys = ("module", "recipe", "target", "seed", "model", "params", "params_dense", "pruning", "seconds",
             "versions", "config", "command")  # fmt: skip
@@ -417,6 +446,43 @@ def gguf(study: Study, run_dir: Path, align_mlp: int, threads: int) -> Path:
     return path
 
 
+def lost_models(study: Study, wanted: list[tuple[str, str, float, int]]) -> list[tuple[str, str, float, int]]:
+    """The arms of ``wanted`` (module, recipe, ratio, seed) whose results file exists but whose run folder no
+    longer holds their models (``run --rebuild`` trains them again)."""
+    return [
+        a
+        for a in dict.fromkeys(wanted)
+        if study.result(*a).is_file() and not holds_models(study.folder(*a), a[1])
+    ]
+
+
+def rebuild_commands(study: Study, lost: list[tuple[str, str, float, int]]) -> list[str]:
+    """The ``run --rebuild`` commands that train the ``lost`` arms' models again, one per module and seed."""
+    labels: dict[tuple[str, int], list[str]] = {}
+    for module, recipe, ratio, seed in lost:
+        labels.setdefault((module, seed), []).append(arm_label(recipe, ratio))
+    return [
+        f"{SCRIPT} run --module {m} --seeds {s} --arms {' '.join(names)} --rebuild{study.flags()}"
+        for (m, s), names in labels.items()
+    ]
+
+
+def ready(study: Study, part: str, wanted: list[tuple[str, str, float, int]]) -> bool:
+    """Whether every arm of ``wanted`` has a run folder that holds its models; if not, prints what to run first."""
+    lost = lost_models(study, wanted)
+    unfinished = [
+        a for a in dict.fromkeys(wanted) if not holds_models(study.folder(*a), a[1]) and a not in lost
+    ]
+    if unfinished:
+        names = ", ".join(f"{m} {arm_label(r, x)}" for m, r, x, _ in unfinished)
+        print(f"{part}: needs the finished {names} arm(s)")
+    if lost:
+        names = ", ".join(f"{m} {arm_label(r, x)}" for m, r, x, _ in lost)
+        print(f"{part}: {study.work} no longer holds the models of {names}; train them again with: "
+              + "; ".join(rebuild_commands(study, lost)))  # fmt: skip
+    return not (unfinished or lost)
+
+
 def run_pair(study: Study, decision: float, mpc: float, seed: int, args) -> Path | None:
     """One cascade pair: end-to-end AvgImprove (transformers, greedy) and llama.cpp latency; None if a run
     it needs is not finished."""
@@ -433,10 +499,8 @@ def run_pair(study: Study, decision: float, mpc: float, seed: int, args) -> Path
         return out
     ratios = {"decision": decision, "mpc": mpc}
     runs = {m: study.folder(m, _cascade_recipe(r), r, seed) for m, r in ratios.items()}
-    missing = [m for m, folder in runs.items() if not (folder / RESULTS).is_file()]
-    if missing:
-        needed = ", ".join(f"{m} {arm_label(_cascade_recipe(ratios[m]), ratios[m])}" for m in missing)
-        print(f"cascade {pair_label(decision, mpc)} seed {seed}: needs the finished {needed} arm")
+    wanted = [(m, _cascade_recipe(r), r, seed) for m, r in ratios.items()]
+    if not ready(study, f"cascade {pair_label(decision, mpc)} seed {seed}", wanted):
         return None
     configs = {m: RunConfig.load(folder / "config.yaml") for m, folder in runs.items()}
     trained = {m: json.loads((folder / RESULTS).read_text()) for m, folder in runs.items()}
@@ -505,9 +569,7 @@ def run_deploy(study: Study, module: str, seed: int, args) -> Path | None:
         return out
     arms_ = [(_cascade_recipe(r), r) for r in (0.0, *args.ratios)]
     runs = {(recipe, r): study.folder(module, recipe, r, seed) for recipe, r in arms_}
-    missing = [arm_label(*arm) for arm, folder in runs.items() if not (folder / RESULTS).is_file()]
-    if missing:
-        print(f"deploy {module} seed {seed}: needs the finished {', '.join(missing)} arm(s)")
+    if not ready(study, f"deploy {module} seed {seed}", [(module, *arm, seed) for arm in arms_]):
         return None
     load, started = [os.getloadavg()[0]], time.perf_counter()
     rows, files = [], []
@@ -840,6 +902,14 @@ def plan(study: Study, seeds: list[int]) -> str:
                 names = " ".join(arm_label(*a) for a in todo[s])
                 lines.append(f"   {SCRIPT} run --module {module} --seeds {s} --arms {names}{flags}")
 
+    def rebuild_part(wanted: list[tuple[str, str, float, int]]) -> None:
+        lost = lost_models(study, wanted)
+        if lost:
+            hours = sum(np.mean(measured.get((m, r), [math.nan])) for m, r, _, _ in lost) / 3600
+            lines.append(f"   first, {len(lost)} arm(s) whose results are in but whose models {study.work} no "
+                         f"longer holds (about {hours:.1f} h):")  # fmt: skip
+            lines.extend(f"   {command}" for command in rebuild_commands(study, lost))
+
     seeds_flag = " ".join(map(str, seeds))
     arms_part("MPC module at 20% and 45%, every arm", "mpc", arms(RATIOS))
     arms_part("decision module at 20% and 45%, every arm", "decision", arms(RATIOS))
@@ -855,6 +925,9 @@ def plan(study: Study, seeds: list[int]) -> str:
                  f"{len(CASCADE_PAIRS) * len(seeds)} pairs done"
                  + (f"; {', '.join(sorted({pair_label(d, m) for d, m, _ in pairs}))} to run" if pairs else ""))  # fmt: skip
     if pairs:
+        rebuild_part(
+            [(m, _cascade_recipe(r), r, s) for d, mpc, s in pairs for m, r in (("mpc", mpc), ("decision", d))]
+        )
         lines.append(f"   {SCRIPT} cascade --seeds {seeds_flag}{flags}")
     rest = [a for a in arms(LATER_RATIOS, with_dense=False) if a[0] != CASCADE_RECIPE]
     arms_part("MPC module at 10% and 30%, the other arms", "mpc", rest)
@@ -863,6 +936,7 @@ def plan(study: Study, seeds: list[int]) -> str:
     lines.append(f"{number}. deployment of the trained models (seed {seeds[0]}): "
                  + (f"{', '.join(left)} to run" if left else "done"))  # fmt: skip
     if left:
+        rebuild_part([(m, _cascade_recipe(r), r, seeds[0]) for m in left for r in (0.0, *DEPLOY_RATIOS)])
         lines.append(f"   {SCRIPT} deploy --modules {' '.join(left)} --seed {seeds[0]}{flags}")
     held = sum(f.stat().st_size for f in study.work.rglob("*") if f.is_file()) if study.work.is_dir() else 0
     disk = next(p for p in (study.work, *study.work.absolute().parents) if p.exists())
@@ -905,6 +979,9 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--module", default="mpc", choices=MODULES)
     train.add_argument("--arms", nargs="*", help="recipe@ratio (or dense), run in this order; default: all")
     train.add_argument("--ratios", type=float, nargs="+", default=list(RATIOS))
+    train.add_argument("--rebuild", action="store_true", help="train again the dense and bpf-sft-rl arms whose "
+                       "results are in but whose run folders lost their models (the cascade and deployment read "
+                       "them); their results files are kept")  # fmt: skip
     train.add_argument(
         "--keep-all", action="store_true", help="keep every checkpoint and model of finished arms"
     )
@@ -920,7 +997,7 @@ def _parser() -> argparse.ArgumentParser:
     deploy = sub.add_parser("deploy", parents=[common, llama], help="llama.cpp table of the trained models")
     deploy.add_argument("--modules", nargs="+", default=list(MODULES), choices=MODULES)
     deploy.add_argument("--seed", type=int, default=0, help="the seed whose trained models are measured")
-    deploy.add_argument("--ratios", type=float, nargs="+", default=sorted((*RATIOS, *LATER_RATIOS)))
+    deploy.add_argument("--ratios", type=float, nargs="+", default=DEPLOY_RATIOS)
     deploy.add_argument("--align-mlp", type=int, nargs="+", default=[0, 256], help="exports to compare")
     deploy.add_argument("--n-prompt", type=int, default=128)
     deploy.add_argument("--n-gen", type=int, default=64)
@@ -965,7 +1042,7 @@ def main(argv: list[str] | None = None) -> None:
         chosen = [parse_arm(arm, parser) for arm in args.arms] if args.arms else arms(args.ratios)
         for seed in args.seeds:
             for recipe, ratio in chosen:
-                print(run_arm(study, args.module, recipe, ratio, seed))
+                print(run_arm(study, args.module, recipe, ratio, seed, args.rebuild))
     elif args.action == "cascade":
         for seed in args.seeds:
             for d, m in _pairs(args.pairs, parser):

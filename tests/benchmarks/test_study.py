@@ -7,6 +7,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import shutil
 import sys
 from pathlib import Path
 
@@ -206,15 +207,24 @@ def test_the_plan_lists_what_is_left_in_the_issues_order_with_its_commands(tmp_p
         lines[11]
         == "5. the cascade: 0 of 12 pairs done; 0%/0%, 10%/10%, 10%/30%, 30%/10%, 30%/30%, 45%/10% to run"
     )
-    assert lines[12] == f"   python benchmarks/study.py cascade --seeds 0 1 {flags}"
-    assert lines[13] == "6. MPC module at 10% and 30%, the other arms: 0 of 16 arms done; 16 to run (about 16.0 h " \
+    # The dense MPC model of seed 0 is not in the work folder (results from another machine): trained again first.
+    assert lines[12:15] == [
+        f"   first, 1 arm(s) whose results are in but whose models {work} no longer holds (about 1.0 h):",
+        f"{run} --module mpc --seeds 0 --arms dense --rebuild {flags}",
+        f"   python benchmarks/study.py cascade --seeds 0 1 {flags}",
+    ]
+    assert lines[15] == "6. MPC module at 10% and 30%, the other arms: 0 of 16 arms done; 16 to run (about 16.0 h " \
         "for 16 of them at the measured times)"  # fmt: skip
-    assert lines[14] == f"{run} --module mpc --seeds 0 --arms ptp@0.1 ptp+r@0.1 sft-stage@0.1 bpf-rl@0.1 ptp@0.3 " \
+    assert lines[16] == f"{run} --module mpc --seeds 0 --arms ptp@0.1 ptp+r@0.1 sft-stage@0.1 bpf-rl@0.1 ptp@0.3 " \
         f"ptp+r@0.3 sft-stage@0.3 bpf-rl@0.3 {flags}"  # fmt: skip
-    assert lines[16] == "7. deployment of the trained models (seed 0): mpc, decision to run"
-    assert lines[17] == f"   python benchmarks/study.py deploy --modules mpc decision --seed 0 {flags}"
-    assert lines[18].startswith(f"{work} holds 0.3 GB; ") and " GB free on its disk" in lines[18]
-    assert len(lines) == 19
+    assert lines[18:22] == [
+        "7. deployment of the trained models (seed 0): mpc, decision to run",
+        f"   first, 3 arm(s) whose results are in but whose models {work} no longer holds (about 3.0 h):",
+        f"{run} --module mpc --seeds 0 --arms dense bpf-sft-rl@0.2 bpf-sft-rl@0.45 --rebuild {flags}",
+        f"   python benchmarks/study.py deploy --modules mpc decision --seed 0 {flags}",
+    ]
+    assert lines[22].startswith(f"{work} holds 0.3 GB; ") and " GB free on its disk" in lines[22]
+    assert len(lines) == 23
 
 
 def test_bad_arms_settings_and_pairs_are_refused_by_name(study, capsys):
@@ -358,13 +368,30 @@ def assert_same_model(actual_dir, expected_dir):
 
 
 @pytest.mark.slow
-def test_cascade_and_deployment_of_the_trained_models(tiny, tiny_model_dir, study):
+def test_cascade_and_deployment_of_the_trained_models(tiny, tiny_model_dir, study, capsys):
     work = tiny
     run_arms(study, work, tiny_model_dir, "decision", "bpf-sft-rl@0.3")
     run_arms(study, work, tiny_model_dir, "mpc", "dense")
     plain = tiny_study(study, work, tiny_model_dir)
     argv = tiny_argv("cascade", work, tiny_model_dir, "--pairs", "0/0", "0.3/0", "--seeds", "0",
                      "--latency-cases", "2")  # fmt: skip
+    # The MPC model's folder is lost (its results are in, from another machine): the cascade says how to
+    # train it again, and --rebuild does, keeping the results file and scoring the same.
+    shutil.rmtree(plain.folder("mpc", "dense", 0.0, 0))
+    committed = plain.result("mpc", "dense", 0.0, 0).read_text()
+    capsys.readouterr()
+    study.main(argv)
+    printed = capsys.readouterr().out
+    assert f"{work} no longer holds the models of mpc dense; train them again with: python benchmarks/study.py " \
+        "run --module mpc --seeds 0 --arms dense --rebuild --model" in printed  # fmt: skip
+    assert not study.cascade_result(plain, 0, 0, 0).exists()
+    run_arms(study, work, tiny_model_dir, "mpc", "dense", "--rebuild")
+    printed = capsys.readouterr().out
+    score = json.loads(committed)["eval"]["avg_improve"]
+    assert f"mpc-dense-0-s0: models trained again; scores {score:.1f} now, {score:.1f} in" in printed
+    assert plain.result("mpc", "dense", 0.0, 0).read_text() == committed
+    run_arms(study, work, tiny_model_dir, "mpc", "dense", "--rebuild")  # now found done
+    assert "mpc-dense-0-s0.json: done" in capsys.readouterr().out
     study.main(argv)
     study.main(tiny_argv("deploy", work, tiny_model_dir, "--modules", "decision", "--ratios", "0.3",
                          "--align-mlp", "0", "--repetitions", "1", "--n-prompt", "8", "--n-gen", "4"))  # fmt: skip
