@@ -471,7 +471,7 @@ def ready(study: Study, part: str, wanted: list[tuple[str, str, float, int]]) ->
     """Whether every arm of ``wanted`` has a run folder that holds its models; if not, prints what to run first."""
     lost = lost_models(study, wanted)
     unfinished = [
-        a for a in dict.fromkeys(wanted) if not holds_models(study.folder(*a), a[1]) and a not in lost
+        a for a in dict.fromkeys(wanted) if a not in lost and not holds_models(study.folder(*a), a[1])
     ]
     if unfinished:
         names = ", ".join(f"{m} {arm_label(r, x)}" for m, r, x, _ in unfinished)
@@ -905,7 +905,7 @@ def plan(study: Study, seeds: list[int]) -> str:
     def rebuild_part(wanted: list[tuple[str, str, float, int]]) -> None:
         lost = lost_models(study, wanted)
         if lost:
-            hours = sum(np.mean(measured.get((m, r), [math.nan])) for m, r, _, _ in lost) / 3600
+            hours = sum(np.mean(measured[(m, r)]) for m, r, _, _ in lost) / 3600  # their results are measured
             lines.append(f"   first, {len(lost)} arm(s) whose results are in but whose models {study.work} no "
                          f"longer holds (about {hours:.1f} h):")  # fmt: skip
             lines.extend(f"   {command}" for command in rebuild_commands(study, lost))
