@@ -15,7 +15,8 @@
    the second is what an idle machine's wall clock would show, and other work on the shared cores barely
    moves it, so the target is checked on it.
 3. Cascade latency: decision then MPC on llama.cpp, both modules at the same ratio, on racing prompts built
-   with ``racellm_env.prompts`` from simulated state histories; tokens generated and seconds per stage.
+   with ``racellm_env.prompts`` from simulated state histories; tokens generated and seconds per stage; the
+   models side by side, case by case (``bpf_train.deploy.run_cascades``).
    These models are not fine-tuned, so their text is not meaningful: the table shows the measurement
    (how output length moves end-to-end latency), not task quality.
 
@@ -29,6 +30,7 @@ import dataclasses
 import os
 import tempfile
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import torch
@@ -42,7 +44,7 @@ from bpf_train.deploy import (
     export_model,
     format_bench_table,
     format_cascade_table,
-    run_cascade,
+    run_cascades,
 )
 from bpf_train.models import EMBEDDED, load_model_and_tokenizer
 
@@ -174,17 +176,14 @@ def main() -> None:
         print(
             f"\n## Cascade latency (decision -> MPC, same ratio, greedy, <= {args.cascade_tokens} tokens a stage)"
         )
-        rows = []
-        for name in args.cascade_models:
-            with LlamaCppRunner(files[name], n_ctx=4096, threads=args.threads) as runner:
-                for result in run_cascade(
-                    runner,
-                    runner,
-                    cases,
-                    decision_max_tokens=args.cascade_tokens,
-                    mpc_max_tokens=args.cascade_tokens,
-                ):
-                    rows.append(dataclasses.replace(result, case=f"{name} / {result.case}"))
+        with ExitStack() as stack:  # side by side, so that the models' rows compare on a noisy machine
+            runners = {name: stack.enter_context(LlamaCppRunner(files[name], n_ctx=4096, threads=args.threads))
+                       for name in args.cascade_models}  # fmt: skip
+            done = run_cascades(
+                {name: (runner, runner) for name, runner in runners.items()}, cases,
+                decision_max_tokens=args.cascade_tokens, mpc_max_tokens=args.cascade_tokens,
+            )  # fmt: skip
+        rows = [dataclasses.replace(r, case=f"{name} / {r.case}") for name, rs in done.items() for r in rs]
         print(format_cascade_table(rows))
     print(f"\nload average at end: {os.getloadavg()[0]:.2f}")
 

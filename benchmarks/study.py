@@ -44,7 +44,11 @@ seconds of each stage:
   trained decision and MPC runs (``dense`` at 0, ``bpf-sft-rl`` otherwise) of that seed; end-to-end AvgImprove
   through the cascade (:func:`bpf_train.evaluate.evaluate_mpc` with its ``decision_model``) and end-to-end
   latency on llama.cpp (both models exported to Q5_K_M; per case the prompt and generated tokens and seconds
-  of each stage, :func:`bpf_train.deploy.run_cascade`, one case per evaluation command).
+  of each stage, one case per evaluation command). Every pair of a seed is timed in one run, side by side
+  (:func:`bpf_train.deploy.run_cascades`: case by case, each pair in turn), because two runs of one model on
+  a shared machine differ by 10-20%; ``timed_with`` lists the pairs of that run, and when a pair lands the
+  seed's pairs whose models the work folder holds are timed again together (older files timed each pair
+  alone; ``report`` says which).
 - ``deploy-<module>-s<seed>.json``: the paper's Table 1 for the trained models: dense and ``bpf-sft-rl`` at
   every ratio, exported to Q5_K_M once per ``--align-mlp`` (0: as pruned; 256: zero-padded for k-quants),
   benchmarked side by side like ``benchmarks/bench_deploy.py`` (size, memory, prefill and decode tok/s).
@@ -93,10 +97,10 @@ ratios costs::
 
 so the MPC or decision part (n = 2, 3 seeds) is ``3 T``; 10% and 30% add ``3 n (...)`` without the dense
 arm. A cascade pair costs its cascade evaluation (``E`` plus the decision stage's generation), the llama.cpp
-latency of 20 cases and, once per model, a GGUF export; the deployment table one export and ~20 s of
-benchmark per model and ``--align-mlp`` value. ``report`` prints the measured terms (mean ``own_seconds`` per
-module, recipe and stage) and every part's hours, and ``plan`` the hours of what is left, from the same
-measurements.
+latency of 20 cases (again for every pair of its seed, side by side) and, once per model, a GGUF export;
+the deployment table one export and ~20 s of benchmark per model and ``--align-mlp`` value. ``report``
+prints the measured terms (mean ``own_seconds`` per module, recipe and stage) and every part's hours, and
+``plan`` the hours of what is left, from the same measurements.
 
 On 2 cores, two ``run`` processes side by side with one thread each (``OMP_NUM_THREADS=1``; different seeds,
 or arms of one seed that do not read each other, e.g. ``sft-stage`` beside ``bpf-sft-rl``, or either beside the
@@ -126,6 +130,7 @@ import os
 import shutil
 import sys
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -484,22 +489,20 @@ def ready(study: Study, part: str, wanted: list[tuple[str, str, float, int]]) ->
 
 
 def run_pair(study: Study, decision: float, mpc: float, seed: int, args) -> Path | None:
-    """One cascade pair: end-to-end AvgImprove (transformers, greedy) and llama.cpp latency; None if a run
-    it needs is not finished."""
+    """One cascade pair's end-to-end AvgImprove (transformers, greedy) and both GGUF exports; its latency is
+    left to :func:`time_pairs`. None if a run it needs is not finished."""
     from transformers import AutoTokenizer
 
     from bpf_train.cli import final_model
-    from bpf_train.deploy import CascadeCase, LlamaCppRunner, run_cascade
-    from bpf_train.evaluate import evaluate_mpc, evaluation_prompts
+    from bpf_train.evaluate import evaluate_mpc
     from bpf_train.stages import load_model
 
     out = cascade_result(study, decision, mpc, seed)
     if out.is_file():
         print(f"{out.name}: done")
         return out
-    ratios = {"decision": decision, "mpc": mpc}
-    runs = {m: study.folder(m, _cascade_recipe(r), r, seed) for m, r in ratios.items()}
-    wanted = [(m, _cascade_recipe(r), r, seed) for m, r in ratios.items()]
+    runs = pair_runs(study, decision, mpc, seed)
+    wanted = [(m, _cascade_recipe(r), r, seed) for m, r in (("decision", decision), ("mpc", mpc))]
     if not ready(study, f"cascade {pair_label(decision, mpc)} seed {seed}", wanted):
         return None
     configs = {m: RunConfig.load(folder / "config.yaml") for m, folder in runs.items()}
@@ -513,46 +516,85 @@ def run_pair(study: Study, decision: float, mpc: float, seed: int, args) -> Path
     seconds["eval"] = time.perf_counter() - started
 
     started = time.perf_counter()
-    files = {m: gguf(study, folder, args.align_mlp, args.threads) for m, folder in runs.items()}
+    for folder in runs.values():
+        gguf(study, folder, args.align_mlp, args.threads)
     seconds["export"] = time.perf_counter() - started
-
-    started = time.perf_counter()
-    prompts_ = evaluation_prompts(configs["mpc"])[:: configs["mpc"].eval_episodes][: args.latency_cases]
-    cases = [CascadeCase(p.command, p.decision, p.with_decision) for p in prompts_]
-    with (
-        LlamaCppRunner(files["decision"], n_ctx=args.n_ctx, threads=args.threads) as first,
-        LlamaCppRunner(files["mpc"], n_ctx=args.n_ctx, threads=args.threads) as second,
-    ):
-        done = run_cascade(
-            first, second, cases, decision_max_tokens=configs["decision"].completion_tokens,
-            mpc_max_tokens=configs["mpc"].completion_tokens,
-        )  # fmt: skip
-    seconds["latency"] = time.perf_counter() - started
     load.append(os.getloadavg()[0])
-    rows = []
-    for result in done:
-        row = {"case": result.case, "seconds": result.seconds}
-        for stage in ("decision", "mpc"):
-            c = getattr(result, stage)
-            row |= {f"{stage}_prompt_tokens": c.prompt_tokens, f"{stage}_tokens": c.generated_tokens,
-                    f"{stage}_seconds": c.seconds, f"{stage}_text": c.text}  # fmt: skip
-        rows.append(row)
-    numbers = [key for key in rows[0] if key != "case" and not key.endswith("_text")]
-    latency = {key: float(np.mean([row[key] for row in rows])) for key in numbers}
     summary = {
         "kind": "cascade", "decision_target": decision, "mpc_target": mpc, "seed": seed, "model": study.model,
         "runs": {m: folder.name for m, folder in runs.items()},
         "params": {m: trained[m]["params"] for m in runs},
         "alone": {"mpc_avg_improve": trained["mpc"]["eval"]["avg_improve"],
                   "decision_accuracy": trained["decision"]["eval"]["accuracy"]},
-        "eval": _without_lists(evaluation),
-        "latency": {**latency, "quant": QUANT, "align_mlp": args.align_mlp, "threads": args.threads,
-                    "cases": rows},
+        "eval": _without_lists(evaluation), "latency": None,
         "seconds": seconds, "load_average": load, "command": " ".join(sys.argv),
         "versions": _versions_with_llama(),
     }  # fmt: skip
     _write(out, summary)
     return out
+
+
+def pair_runs(study: Study, decision: float, mpc: float, seed: int) -> dict[str, Path]:
+    """The run folders a cascade pair reads, by module."""
+    ratios = {"decision": decision, "mpc": mpc}
+    return {m: study.folder(m, _cascade_recipe(r), r, seed) for m, r in ratios.items()}
+
+
+def time_pairs(study: Study, seed: int, args) -> None:
+    """Times, side by side in one llama.cpp run (:func:`bpf_train.deploy.run_cascades`), every cascade pair of
+    ``seed`` whose results are in and whose run folders hold their models, and writes each pair's latency
+    with the pairs it was timed with (``timed_with``); skipped where those pairs were timed together already.
+    Pairs whose models are gone keep their latency."""
+    from bpf_train.deploy import CascadeCase, LlamaCppRunner, run_cascades
+    from bpf_train.evaluate import evaluation_prompts
+
+    pairs = {}
+    for path in sorted(study.results.glob(f"{study.tag}cascade-d*-m*-s{seed}.json")):
+        content = json.loads(path.read_text())
+        d, m = content["decision_target"], content["mpc_target"]
+        runs = pair_runs(study, d, m, seed)
+        if all(holds_models(runs[module], _cascade_recipe(r)) for module, r in (("decision", d), ("mpc", m))):
+            pairs[pair_label(d, m)] = (path, content, runs)
+    labels = list(pairs)
+    if not labels or all((c["latency"] or {}).get("timed_with") == labels for _, c, _ in pairs.values()):
+        print(f"seed {seed}: latency of {', '.join(labels) or 'no pair'} timed together: done")
+        return
+    print(f"seed {seed}: timing {', '.join(labels)} side by side on llama.cpp", flush=True)
+    _, _, first_runs = pairs[labels[0]]
+    configs = {m: RunConfig.load(folder / "config.yaml") for m, folder in first_runs.items()}
+    prompts_ = evaluation_prompts(configs["mpc"])[:: configs["mpc"].eval_episodes][: args.latency_cases]
+    cases = [CascadeCase(p.command, p.decision, p.with_decision) for p in prompts_]
+    files = {label: [gguf(study, f, args.align_mlp, args.threads) for f in runs.values()]
+             for label, (_, _, runs) in pairs.items()}  # fmt: skip
+    load, started = [os.getloadavg()[0]], time.perf_counter()
+    with ExitStack() as stack:
+        runners = {f: stack.enter_context(LlamaCppRunner(f, n_ctx=args.n_ctx, threads=args.threads))
+                   for f in dict.fromkeys(f for both in files.values() for f in both)}  # fmt: skip
+        done = run_cascades(
+            {label: (runners[d], runners[m]) for label, (d, m) in files.items()}, cases,
+            decision_max_tokens=configs["decision"].completion_tokens,
+            mpc_max_tokens=configs["mpc"].completion_tokens,
+        )  # fmt: skip
+    run_seconds = time.perf_counter() - started
+    load.append(os.getloadavg()[0])
+    for label, (path, content, _) in pairs.items():
+        rows = []
+        for result in done[label]:
+            row = {"case": result.case, "seconds": result.seconds}
+            for stage in ("decision", "mpc"):
+                c = getattr(result, stage)
+                row |= {f"{stage}_prompt_tokens": c.prompt_tokens, f"{stage}_tokens": c.generated_tokens,
+                        f"{stage}_seconds": c.seconds, f"{stage}_text": c.text}  # fmt: skip
+            rows.append(row)
+        numbers = [key for key in rows[0] if key != "case" and not key.endswith("_text")]
+        content["latency"] = {
+            **{key: float(np.mean([row[key] for row in rows])) for key in numbers},
+            "quant": QUANT, "align_mlp": args.align_mlp, "threads": args.threads, "timed_with": labels,
+            "run_seconds": run_seconds, "load_average": load, "command": " ".join(sys.argv), "cases": rows,
+        }  # fmt: skip
+        content["seconds"]["latency"] = float(sum(row["seconds"] for row in rows))
+        _write(path, content)
+    print(f"seed {seed}: {len(labels)} pairs timed in {run_seconds:.0f} s", flush=True)
 
 
 def deploy_result(study: Study, module: str, seed: int) -> Path:
@@ -788,24 +830,63 @@ def cascade_report(results: list[dict], figures: Path) -> str:
              "| pair (decision/MPC) | seeds | parameters decision + MPC (M) | end-to-end AvgImprove % | "
              "MPC alone % | decision accuracy % | decision tokens | MPC tokens | latency s | decision s | MPC s |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    points = []
+    points = {}
     for (d, m), group in sorted(groups.items()):
-        total = [(r["params"]["decision"] + r["params"]["mpc"]) / 1e6 for r in group]
-        latency = [r["latency"]["seconds"] for r in group]
+        timed = [r["latency"] for r in group if r["latency"]]
         scores = [r["eval"]["avg_improve"] for r in group]
         lines.append(
-            f"| {pair_label(d, m)} | {len(group)} | {np.mean(total):.1f} | {_mean_sd(scores)} | "
+            f"| {pair_label(d, m)} | {len(group)} | {_pair_params(group[0]):.1f} | {_mean_sd(scores)} | "
             f"{_mean_sd([r['alone']['mpc_avg_improve'] for r in group])} | "
-            f"{_mean_sd([100 * r['alone']['decision_accuracy'] for r in group])} | "
-            f"{np.mean([r['latency']['decision_tokens'] for r in group]):.0f} | "
-            f"{np.mean([r['latency']['mpc_tokens'] for r in group]):.0f} | {_mean_sd(latency, 2)} | "
-            f"{np.mean([r['latency']['decision_seconds'] for r in group]):.2f} | "
-            f"{np.mean([r['latency']['mpc_seconds'] for r in group]):.2f} |"
+            f"{_mean_sd([100 * r['alone']['decision_accuracy'] for r in group])} | {_latency_cells(timed)} |"
         )
-        points.append({"label": pair_label(d, m), "params": float(np.mean(total)), "latency": float(np.mean(latency)),
-                       "latency_sd": _sd(latency), "score": float(np.mean(scores)), "score_sd": _sd(scores)})  # fmt: skip
-    cascade_pareto(points, figures / "study_cascade.png")
+        points[pair_label(d, m)] = {"label": pair_label(d, m), "params": _pair_params(group[0]),
+                                    "score": float(np.mean(scores)), "score_sd": _sd(scores)}  # fmt: skip
+    runs: dict[tuple[int, tuple[str, ...]], list[dict]] = {}
+    for r in results:
+        if r["latency"]:
+            label = pair_label(r["decision_target"], r["mpc_target"])
+            runs.setdefault((r["seed"], tuple(r["latency"].get("timed_with", [label]))), []).append(r)
+    together = {key: group for key, group in runs.items() if len(key[1]) > 1}
+    alone = sorted((pair_label(r["decision_target"], r["mpc_target"]), seed)
+                   for (seed, labels), group in runs.items() if len(labels) == 1 for r in group)  # fmt: skip
+    latency_label = "end-to-end latency on llama.cpp (s)"
+    if together:
+        lines += ["", "Latency timed side by side (one llama.cpp run per seed, the pairs interleaved case by case, so "
+                  "that a slow spell of the machine falls on every pair alike: these compare):"]  # fmt: skip
+        for (seed, _), group in sorted(together.items()):
+            lines += ["", f"Seed {seed}:", "",
+                      "| pair (decision/MPC) | parameters (M) | end-to-end AvgImprove % | decision tokens | "
+                      "MPC tokens | latency s | decision s | MPC s |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+            for r in sorted(group, key=lambda r: (r["decision_target"], r["mpc_target"])):
+                lines.append(f"| {pair_label(r['decision_target'], r['mpc_target'])} | {_pair_params(r):.1f} | "
+                             f"{r['eval']['avg_improve']:.1f} | {_latency_cells([r['latency']])} |")  # fmt: skip
+        (seed, _), group = max(together.items(), key=lambda item: (len(item[0][1]), -item[0][0]))
+        for r in group:
+            points[pair_label(r["decision_target"], r["mpc_target"])]["latency"] = r["latency"]["seconds"]
+        latency_label = f"end-to-end latency on llama.cpp (s), seed {seed}, one run"
+    else:
+        for (d, m), group in groups.items():
+            timed = [r["latency"]["seconds"] for r in group if r["latency"]]
+            if timed:
+                points[pair_label(d, m)] |= {"latency": float(np.mean(timed)), "latency_sd": _sd(timed)}
+    if alone:
+        lines += ["", "Timed alone, one run each (these compare only within a run): "
+                  + ", ".join(f"{label} seed {seed}" for label, seed in alone) + "."]  # fmt: skip
+    cascade_pareto(list(points.values()), figures / "study_cascade.png", latency_label=latency_label)
     return "\n".join(lines)
+
+
+def _pair_params(result: dict) -> float:
+    return (result["params"]["decision"] + result["params"]["mpc"]) / 1e6
+
+
+def _latency_cells(timed: list[dict]) -> str:
+    """Tokens and seconds per stage of a pair's llama.cpp latency (means over ``timed``; '-' if untimed)."""
+    if not timed:
+        return " | ".join("-" * 5)
+    tokens = [f"{np.mean([t[key] for t in timed]):.0f}" for key in ("decision_tokens", "mpc_tokens")]
+    seconds = [f"{np.mean([t[key] for t in timed]):.2f}" for key in ("decision_seconds", "mpc_seconds")]
+    return " | ".join([*tokens, _mean_sd([t["seconds"] for t in timed], 2), *seconds])
 
 
 def deploy_report(results: list[dict]) -> str:
@@ -1047,6 +1128,7 @@ def main(argv: list[str] | None = None) -> None:
         for seed in args.seeds:
             for d, m in _pairs(args.pairs, parser):
                 run_pair(study, d, m, seed, args)
+            time_pairs(study, seed, args)
     elif args.action == "deploy":
         for module in args.modules:
             run_deploy(study, module, args.seed, args)

@@ -111,18 +111,25 @@ def removed_per_lost_point(bars: list[tuple[str, str, float]], out: Path) -> Pat
     return _save(figure, out)
 
 
-def cascade_pareto(points: list[dict], out: Path, title: str = "Decision -> MPC cascade") -> Path:
+def cascade_pareto(
+    points: list[dict],
+    out: Path,
+    title: str = "Decision -> MPC cascade",
+    latency_label: str = "end-to-end latency on llama.cpp (s)",
+) -> Path:
     """The cascade's Pareto figure (the paper's Figs. 5-6): parameters of both modules vs end-to-end AvgImprove,
     and end-to-end latency vs AvgImprove. One point per pruning pair: ``label``, ``params`` (millions),
-    ``latency`` (seconds), ``score`` and their ``*_sd`` over seeds; the non-dominated pairs are joined."""
+    ``latency`` (seconds; a point without one is left off that panel), ``score`` and their ``*_sd`` over seeds;
+    the non-dominated pairs are joined."""
     figure = Figure(figsize=(10.0, 4.2))
     for axes, key, xlabel in zip(
         figure.subplots(1, 2, sharey=True),
         ("params", "latency"),
-        ("parameters of both modules (M)", "end-to-end latency on llama.cpp (s)"),
+        ("parameters of both modules (M)", latency_label),
         strict=True,
     ):
-        for p in points:
+        drawn = [p for p in points if p.get(key) is not None]
+        for p in drawn:
             axes.errorbar(
                 p[key], p["score"], xerr=p.get(f"{key}_sd") or None, yerr=p.get("score_sd") or None,
                 fmt="D", color="tab:blue", capsize=3,
@@ -131,7 +138,7 @@ def cascade_pareto(points: list[dict], out: Path, title: str = "Decision -> MPC 
                 p["label"], (p[key], p["score"]), fontsize=8, xytext=(4, 4), textcoords="offset points"
             )
         front = sorted(
-            (p for p in points if not any(_dominates(q, p, key) for q in points)), key=lambda p: p[key]
+            (p for p in drawn if not any(_dominates(q, p, key) for q in drawn)), key=lambda p: p[key]
         )
         axes.plot([p[key] for p in front], [p["score"] for p in front], color="tab:blue", alpha=0.4)
         axes.set_xlabel(xlabel)

@@ -149,14 +149,22 @@ def test_decision_arms_report_accuracy_format_and_tokens_and_old_files_read_as_m
 
 
 def test_cascade_and_deployment_tables(tmp_path, study):
-    for seed, (score, seconds) in enumerate(((40.0, 3.0), (44.0, 3.4))):
-        latency = {"seconds": seconds, "decision_tokens": 20.0, "mpc_tokens": 90.0, "decision_seconds": 0.5,
-                   "mpc_seconds": seconds - 0.5, "cases": []}  # fmt: skip
-        pair = {"kind": "cascade", "decision_target": 0.3, "mpc_target": 0.1, "seed": seed,
-                "params": {"decision": 100e6, "mpc": 120e6}, "eval": {"avg_improve": score},
-                "alone": {"mpc_avg_improve": 50.0, "decision_accuracy": 0.8}, "latency": latency,
-                "seconds": {"eval": 10.0}}  # fmt: skip
-        (tmp_path / f"cascade-d0.3-m0.1-s{seed}.json").write_text(json.dumps(pair))
+    def pair(d, m, seed, score, seconds, timed_with):
+        latency = seconds and {"seconds": seconds, "decision_tokens": 20.0, "mpc_tokens": 90.0,
+                               "decision_seconds": 0.5, "mpc_seconds": seconds - 0.5, "cases": []}  # fmt: skip
+        if latency and timed_with:
+            latency["timed_with"] = timed_with
+        content = {"kind": "cascade", "decision_target": d, "mpc_target": m, "seed": seed,
+                   "params": {"decision": 100e6 + 30e6 * (d == 0), "mpc": 120e6}, "eval": {"avg_improve": score},
+                   "alone": {"mpc_avg_improve": 50.0, "decision_accuracy": 0.8}, "latency": latency,
+                   "seconds": {"eval": 10.0}}  # fmt: skip
+        (tmp_path / f"cascade-d{d:g}-m{m:g}-s{seed}.json").write_text(json.dumps(content))
+
+    # Seed 0's pairs timed side by side; seed 1's 30%/10% alone (an older file), its 0%/0% not yet timed.
+    pair(0.3, 0.1, 0, 40.0, 3.0, ["0%/0%", "30%/10%"])
+    pair(0.0, 0.1, 0, 45.0, 3.6, ["0%/0%", "30%/10%"])
+    pair(0.3, 0.1, 1, 44.0, 3.4, None)
+    pair(0.0, 0.1, 1, 47.0, None, None)
     bench = {"file_mib": 100.0, "weights_mib": 90.0, "rss_mib": 120.0, "n_params": 1, "prefill": [100.0],
              "decode": [40.0], "decode_cpu": [42.0]}  # fmt: skip
     rows = [{**bench, "name": "x.gguf", "recipe": "dense", "target": 0.0, "align_mlp": 0, "params": 134.5e6},
@@ -170,6 +178,15 @@ def test_cascade_and_deployment_tables(tmp_path, study):
         "| 30%/10% | 2 | 220.0 | 42.0 ± 2.8 | 50.0 ± 0.0 | 80.0 ± 0.0 | 20 | 90 | 3.20 ± 0.28 | 0.50 | 2.70 |"
         in text
     )
+    assert (
+        "| 0%/10% | 2 | 250.0 | 46.0 ± 1.4 | 50.0 ± 0.0 | 80.0 ± 0.0 | 20 | 90 | 3.60 ± - | 0.50 | 3.10 |"
+        in text
+    )
+    seed_0 = text[text.index("Seed 0:") :]
+    assert "| 0%/10% | 250.0 | 45.0 | 20 | 90 | 3.60 ± - | 0.50 | 3.10 |" in seed_0
+    assert "| 30%/10% | 220.0 | 40.0 | 20 | 90 | 3.00 ± - | 0.50 | 2.50 |" in seed_0
+    assert "Seed 1:" not in text
+    assert "Timed alone, one run each (these compare only within a run): 30%/10% seed 1." in text
     assert (tmp_path / "study_cascade.png").is_file()
     assert "| bpf-sft-rl 20% (117.5 M, align 0) | 100.0 | 75.0 | 120 | 100 | 40.0 | 50.4 | 1.200 |" in text
 
@@ -400,6 +417,7 @@ def test_cascade_and_deployment_of_the_trained_models(tiny, tiny_model_dir, stud
                             "mpc": plain.folder("mpc", "dense", 0.0, 0).name}  # fmt: skip
     assert math.isfinite(pair["eval"]["avg_improve"]) and pair["eval"]["decision_tokens"] > 0
     assert len(pair["latency"]["cases"]) == 2 and pair["latency"]["seconds"] > 0
+    assert pair["latency"]["timed_with"] == ["0%/0%", "30%/0%"]  # one run, side by side
     case = pair["latency"]["cases"][0]
     assert case["mpc_prompt_tokens"] > 0 and case["seconds"] == pytest.approx(
         case["decision_seconds"] + case["mpc_seconds"]

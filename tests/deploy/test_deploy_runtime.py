@@ -18,6 +18,7 @@ from bpf_train.deploy import (
     format_bench_table,
     format_cascade_table,
     run_cascade,
+    run_cascades,
 )
 
 
@@ -106,3 +107,38 @@ def test_cascade_feeds_the_decision_text_to_the_mpc_stage(smol_tokenizer, tmp_pa
     assert 1 <= result.decision.generated_tokens <= 12 and 1 <= result.mpc.generated_tokens <= 7
     assert result.seconds == result.decision.seconds + result.mpc.seconds > 0
     assert "| overtake |" in format_cascade_table(results)
+
+
+class _Recording:
+    """A real runner that also records which pair's stage called it, in order."""
+
+    def __init__(self, runner, calls, name):
+        self.runner, self.calls, self.name = runner, calls, name
+
+    def chat(self, prompt, max_tokens):
+        self.calls.append(self.name)
+        return self.runner.chat(prompt, max_tokens)
+
+
+def test_cascades_side_by_side_take_turns_and_match_one_pair_alone(smol_tokenizer, tmp_path):
+    report = export_gguf(tiny_model("llama"), smol_tokenizer, tmp_path / "model.gguf")
+    cases = [
+        CascadeCase(f"case {i}", f"Car {i} ahead. Decide.", lambda text: f"Tune the MPC: {text}")
+        for i in range(3)
+    ]
+    calls = []
+    with LlamaCppRunner(report.path, n_ctx=256, threads=1) as runner:
+        pairs = {name: (_Recording(runner, calls, f"{name} decision"), _Recording(runner, calls, f"{name} mpc"))
+                 for name in ("a", "b")}  # fmt: skip
+        together = run_cascades(pairs, cases, decision_max_tokens=6, mpc_max_tokens=5)
+        alone = run_cascade(runner, runner, cases, decision_max_tokens=6, mpc_max_tokens=5)
+    # Case by case, each pair in turn, the first pair rotating: a then b, b then a, a then b.
+    turns = [call.split()[0] for call in calls[::2]]
+    assert turns == ["a", "b", "b", "a", "a", "b"]
+    assert calls[1::2] == [f"{name} mpc" for name in turns]
+    for results in together.values():
+        assert [r.case for r in results] == [c.name for c in cases]
+        assert [(r.decision.text, r.mpc.text) for r in results] == [
+            (r.decision.text, r.mpc.text) for r in alone
+        ]
+    assert run_cascades({}, cases) == {}

@@ -6,7 +6,13 @@ no llama.cpp; quantization, the runner, benchmarks and the cascade need the ``de
 """
 
 from bpf_train.deploy.bench import BenchResult, bench_models, format_bench_table
-from bpf_train.deploy.cascade import CascadeCase, CascadeResult, format_cascade_table, run_cascade
+from bpf_train.deploy.cascade import (
+    CascadeCase,
+    CascadeResult,
+    format_cascade_table,
+    run_cascade,
+    run_cascades,
+)
 from bpf_train.deploy.commands import ExportResult, bench, export_model
 from bpf_train.deploy.config import BenchConfig, ExportConfig
 from bpf_train.deploy.prompts import Prompt, as_messages
@@ -33,5 +39,6 @@ __all__ = [
     "format_cascade_table",
     "quantize",
     "run_cascade",
+    "run_cascades",
     "tensor_types",
 ]

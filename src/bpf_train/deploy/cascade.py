@@ -7,7 +7,7 @@ reports its generated tokens next to its seconds.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from bpf_train.deploy.prompts import Prompt
@@ -44,11 +44,35 @@ def run_cascade(
 ) -> list[CascadeResult]:
     """Run every case: the decision model answers its prompt, then the MPC model answers the prompt built
     from that answer; greedy decoding, each stage from a cold KV cache."""
-    results = []
-    for case in cases:
-        first = decision.chat(case.decision_prompt, decision_max_tokens)
-        second = mpc.chat(case.build_mpc_prompt(first.text), mpc_max_tokens)
-        results.append(CascadeResult(case=case.name, decision=first, mpc=second))
+    (results,) = run_cascades(
+        {"": (decision, mpc)}, cases, decision_max_tokens=decision_max_tokens, mpc_max_tokens=mpc_max_tokens
+    ).values()
+    return results
+
+
+def run_cascades(
+    pairs: Mapping[str, tuple[LlamaCppRunner, LlamaCppRunner]],
+    cases: list[CascadeCase],
+    *,
+    decision_max_tokens: int = 256,
+    mpc_max_tokens: int = 256,
+) -> dict[str, list[CascadeResult]]:
+    """Run every case through every named (decision, MPC) pair side by side, as :func:`run_cascade` does for
+    one: case by case, each pair in turn, the order rotated by one pair per case, so that a slow spell of a
+    shared machine falls on every pair alike (separate runs of one model on such a machine can differ by
+    10-20%, as much as a 10% prune saves). A runner may serve several pairs. Returns each pair's results in
+    case order."""
+    names = list(pairs)
+    if not names:
+        return {}
+    results: dict[str, list[CascadeResult]] = {name: [] for name in names}
+    for index, case in enumerate(cases):
+        shift = index % len(names)
+        for name in names[shift:] + names[:shift]:
+            decision, mpc = pairs[name]
+            first = decision.chat(case.decision_prompt, decision_max_tokens)
+            second = mpc.chat(case.build_mpc_prompt(first.text), mpc_max_tokens)
+            results[name].append(CascadeResult(case=case.name, decision=first, mpc=second))
     return results
 
 
