@@ -556,8 +556,11 @@ def time_pairs(study: Study, seed: int, args) -> None:
         if all(holds_models(runs[module], _cascade_recipe(r)) for module, r in (("decision", d), ("mpc", m))):
             pairs[pair_label(d, m)] = (path, content, runs)
     labels = list(pairs)
-    if not labels or all((c["latency"] or {}).get("timed_with") == labels for _, c, _ in pairs.values()):
-        print(f"seed {seed}: latency of {', '.join(labels) or 'no pair'} timed together: done")
+    if not labels:
+        print(f"seed {seed}: no finished cascade pair whose models {study.work} holds: nothing to time")
+        return
+    if all((c["latency"] or {}).get("timed_with") == labels for _, c, _ in pairs.values()):
+        print(f"seed {seed}: latency of {', '.join(labels)} timed together: done")
         return
     print(f"seed {seed}: timing {', '.join(labels)} side by side on llama.cpp", flush=True)
     _, _, first_runs = pairs[labels[0]]
