@@ -502,8 +502,7 @@ def run_pair(study: Study, decision: float, mpc: float, seed: int, args) -> Path
         print(f"{out.name}: done")
         return out
     runs = pair_runs(study, decision, mpc, seed)
-    wanted = [(m, _cascade_recipe(r), r, seed) for m, r in (("decision", decision), ("mpc", mpc))]
-    if not ready(study, f"cascade {pair_label(decision, mpc)} seed {seed}", wanted):
+    if not ready(study, f"cascade {pair_label(decision, mpc)} seed {seed}", pair_arms(decision, mpc, seed)):
         return None
     configs = {m: RunConfig.load(folder / "config.yaml") for m, folder in runs.items()}
     trained = {m: json.loads((folder / RESULTS).read_text()) for m, folder in runs.items()}
@@ -534,10 +533,14 @@ def run_pair(study: Study, decision: float, mpc: float, seed: int, args) -> Path
     return out
 
 
+def pair_arms(decision: float, mpc: float, seed: int) -> list[tuple[str, str, float, int]]:
+    """The arms (module, recipe, ratio, seed) a cascade pair reads: decision first."""
+    return [(m, _cascade_recipe(r), r, seed) for m, r in (("decision", decision), ("mpc", mpc))]
+
+
 def pair_runs(study: Study, decision: float, mpc: float, seed: int) -> dict[str, Path]:
     """The run folders a cascade pair reads, by module."""
-    ratios = {"decision": decision, "mpc": mpc}
-    return {m: study.folder(m, _cascade_recipe(r), r, seed) for m, r in ratios.items()}
+    return {arm[0]: study.folder(*arm) for arm in pair_arms(decision, mpc, seed)}
 
 
 def time_pairs(study: Study, seed: int, args) -> None:
@@ -552,9 +555,8 @@ def time_pairs(study: Study, seed: int, args) -> None:
     for path in sorted(study.results.glob(f"{study.tag}cascade-d*-m*-s{seed}.json")):
         content = json.loads(path.read_text())
         d, m = content["decision_target"], content["mpc_target"]
-        runs = pair_runs(study, d, m, seed)
-        if all(holds_models(runs[module], _cascade_recipe(r)) for module, r in (("decision", d), ("mpc", m))):
-            pairs[pair_label(d, m)] = (path, content, runs)
+        if all(holds_models(study.folder(*arm), arm[1]) for arm in pair_arms(d, m, seed)):
+            pairs[pair_label(d, m)] = (path, content, pair_runs(study, d, m, seed))
     labels = list(pairs)
     if not labels:
         print(f"seed {seed}: no finished cascade pair whose models {study.work} holds: nothing to time")
@@ -886,7 +888,7 @@ def _pair_params(result: dict) -> float:
 def _latency_cells(timed: list[dict]) -> str:
     """Tokens and seconds per stage of a pair's llama.cpp latency (means over ``timed``; '-' if untimed)."""
     if not timed:
-        return " | ".join("-" * 5)
+        return " | ".join(["-"] * 5)
     tokens = [f"{np.mean([t[key] for t in timed]):.0f}" for key in ("decision_tokens", "mpc_tokens")]
     seconds = [f"{np.mean([t[key] for t in timed]):.2f}" for key in ("decision_seconds", "mpc_seconds")]
     return " | ".join([*tokens, _mean_sd([t["seconds"] for t in timed], 2), *seconds])
