@@ -144,6 +144,7 @@ from bpf_train.plots import cascade_pareto, pareto, removed_per_lost_point
 from bpf_train.rewards import ROLLOUTS
 from bpf_train.run import LOCAL_KEYS, RESULTS, _versions, prepare_folder, run
 from bpf_train.stages import FINAL, last_checkpoint, stage_seconds
+from racellm_env.parsing import check_format, parse_params
 
 SCRIPT = "python benchmarks/study.py"
 RESULTS_DIR = Path(__file__).parent / "results"
@@ -861,10 +862,12 @@ def cascade_report(results: list[dict], figures: Path) -> str:
         for (seed, _), group in sorted(together.items()):
             lines += ["", f"Seed {seed}:", "",
                       "| pair (decision/MPC) | parameters (M) | end-to-end AvgImprove % | decision tokens | "
-                      "MPC tokens | latency s | decision s | MPC s |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                      "MPC tokens | latency s | decision s | MPC s | decision format on llama.cpp % | "
+                      "MPC answers parse on llama.cpp % |", "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
             for r in sorted(group, key=lambda r: (r["decision_target"], r["mpc_target"])):
                 lines.append(f"| {pair_label(r['decision_target'], r['mpc_target'])} | {_pair_params(r):.1f} | "
-                             f"{r['eval']['avg_improve']:.1f} | {_latency_cells([r['latency']])} |")  # fmt: skip
+                             f"{r['eval']['avg_improve']:.1f} | {_latency_cells([r['latency']])} | "
+                             f"{_deployed_format(r['latency'])} |")  # fmt: skip
         (seed, _), group = max(together.items(), key=lambda item: (len(item[0][1]), -item[0][0]))
         for r in group:
             points[pair_label(r["decision_target"], r["mpc_target"])]["latency"] = r["latency"]["seconds"]
@@ -892,6 +895,16 @@ def _latency_cells(timed: list[dict]) -> str:
     tokens = [f"{np.mean([t[key] for t in timed]):.0f}" for key in ("decision_tokens", "mpc_tokens")]
     seconds = [f"{np.mean([t[key] for t in timed]):.2f}" for key in ("decision_seconds", "mpc_seconds")]
     return " | ".join([*tokens, _mean_sd([t["seconds"] for t in timed], 2), *seconds])
+
+
+def _deployed_format(latency: dict) -> str:
+    """How often the timed llama.cpp answers keep the format the evaluation scores (the decision verdict line,
+    an MPC parameter dict that parses): the end-to-end AvgImprove is measured on the trained models in
+    transformers, the latency on their Q5_K_M exports, whose greedy answers can differ."""
+    cases = latency["cases"]
+    decision = np.mean([check_format(case["decision_text"]) is None for case in cases])
+    mpc = np.mean([parse_params(case["mpc_text"]).found for case in cases])
+    return f"{100 * decision:.0f} | {100 * mpc:.0f}"
 
 
 def deploy_report(results: list[dict]) -> str:

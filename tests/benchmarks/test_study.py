@@ -149,9 +149,15 @@ def test_decision_arms_report_accuracy_format_and_tokens_and_old_files_read_as_m
 
 
 def test_cascade_and_deployment_tables(tmp_path, study):
+    verdict = "<reasoning>\nr\n</reasoning>\n<answer>\nAdhering to Human: True\n</answer>"
+    answer = "<reasoning>\nr\n</reasoning>\n<answer>\nnew_mpc_params = {'v_max': 3.0}\n</answer>"
+    # llama.cpp's answers to four cases: the verdict kept three times, the parameters twice.
+    cases = [{"decision_text": verdict, "mpc_text": answer}, {"decision_text": verdict, "mpc_text": "</reasoning>"},
+             {"decision_text": verdict, "mpc_text": answer}, {"decision_text": "True", "mpc_text": "{'v_max': 1.0"}]  # fmt: skip
+
     def pair(d, m, seed, score, seconds, timed_with):
         latency = seconds and {"seconds": seconds, "decision_tokens": 20.0, "mpc_tokens": 90.0,
-                               "decision_seconds": 0.5, "mpc_seconds": seconds - 0.5, "cases": []}  # fmt: skip
+                               "decision_seconds": 0.5, "mpc_seconds": seconds - 0.5, "cases": cases}  # fmt: skip
         if latency and timed_with:
             latency["timed_with"] = timed_with
         content = {"kind": "cascade", "decision_target": d, "mpc_target": m, "seed": seed,
@@ -183,8 +189,8 @@ def test_cascade_and_deployment_tables(tmp_path, study):
         in text
     )
     seed_0 = text[text.index("Seed 0:") :]
-    assert "| 0%/10% | 250.0 | 45.0 | 20 | 90 | 3.60 ± - | 0.50 | 3.10 |" in seed_0
-    assert "| 30%/10% | 220.0 | 40.0 | 20 | 90 | 3.00 ± - | 0.50 | 2.50 |" in seed_0
+    assert "| 0%/10% | 250.0 | 45.0 | 20 | 90 | 3.60 ± - | 0.50 | 3.10 | 75 | 50 |" in seed_0
+    assert "| 30%/10% | 220.0 | 40.0 | 20 | 90 | 3.00 ± - | 0.50 | 2.50 | 75 | 50 |" in seed_0
     assert "Seed 1:" not in text
     assert "Timed alone, one run each (these compare only within a run): 30%/10% seed 1." in text
     assert (tmp_path / "study_cascade.png").is_file()
