@@ -422,16 +422,6 @@ def cascade_result(study: Study, decision: float, mpc: float, seed: int) -> Path
     return study.results / f"{study.tag}cascade-d{decision:g}-m{mpc:g}-s{seed}.json"
 
 
-def _versions_with_llama() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        llama = version("llama-cpp-python")
-    except PackageNotFoundError:
-        llama = "not installed"
-    return {**_versions(), "llama-cpp-python": llama}
-
-
 def gguf(study: Study, run_dir: Path, align_mlp: int, threads: int) -> Path:
     """The run's final model exported to Q5_K_M (kept in ``<work>/gguf``; written once)."""
     from bpf_train.cli import final_model
@@ -528,7 +518,7 @@ def run_pair(study: Study, decision: float, mpc: float, seed: int, args) -> Path
                   "decision_accuracy": trained["decision"]["eval"]["accuracy"]},
         "eval": _without_lists(evaluation), "latency": None,
         "seconds": seconds, "load_average": load, "command": " ".join(sys.argv),
-        "versions": _versions_with_llama(),
+        "versions": _versions(),
     }  # fmt: skip
     _write(out, summary)
     return out
@@ -640,7 +630,7 @@ def run_deploy(study: Study, module: str, seed: int, args) -> Path | None:
         "settings": {"n_prompt": args.n_prompt, "n_gen": args.n_gen, "repetitions": args.repetitions,
                      "threads": args.threads},
         "rows": rows, "seconds": {"export": export_seconds, "bench": time.perf_counter() - started},
-        "load_average": load, "command": " ".join(sys.argv), "versions": _versions_with_llama(),
+        "load_average": load, "command": " ".join(sys.argv), "versions": _versions(),
     }  # fmt: skip
     _write(out, summary)
     return out

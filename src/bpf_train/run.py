@@ -68,7 +68,16 @@ def prepare_folder(config: RunConfig) -> Path:
 
 
 def _versions() -> dict[str, str]:
-    names = ("before-parc-ferme", "torch", "transformers", "trl", "peft", "casadi", "gymnasium")
+    names = (
+        "before-parc-ferme",
+        "torch",
+        "transformers",
+        "trl",
+        "peft",
+        "casadi",
+        "gymnasium",
+        "llama-cpp-python",
+    )
     found = {}
     for name in names:
         try:

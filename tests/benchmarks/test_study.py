@@ -442,3 +442,22 @@ def test_cascade_and_deployment_of_the_trained_models(tiny, tiny_model_dir, stud
     before = study.cascade_result(plain, 0.3, 0.0, 0).read_text()
     study.main(argv)
     assert study.cascade_result(plain, 0.3, 0.0, 0).read_text() == before
+
+
+@pytest.mark.slow
+def test_an_f32_export_answers_what_the_trained_model_answers(tiny, tiny_model_dir, study, tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("quant_fidelity", SCRIPT.with_name("quant_fidelity.py"))
+    fidelity = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fidelity)
+    run = tiny_study(study, tiny, tiny_model_dir).folder("decision", "dense", 0.0, 0)
+    with pytest.raises(SystemExit):
+        fidelity.main([str(tmp_path)])
+    assert "not a bpf-train run folder (no config.yaml)" in capsys.readouterr().err
+    fidelity.main(
+        [str(run), "--quants", "F32", "--cases", "3", "--gguf", str(tmp_path), "--results", str(tmp_path)]
+    )
+    result = json.loads((tmp_path / f"{run.name}.json").read_text())
+    assert [row["export"] for row in result["rows"]] == ["transformers fp32", "F32 align 0"]
+    assert result["answers"]["F32 align 0"] == result["answers"]["transformers fp32"]
+    assert result["rows"][1]["same"] == 3 and result["versions"]["llama-cpp-python"] != "not installed"
+    assert f"| {run.name} | F32 align 0 | 3/3 |" in capsys.readouterr().out
