@@ -888,9 +888,10 @@ def _latency_cells(timed: list[dict]) -> str:
 
 
 def _deployed_format(latency: dict) -> str:
-    """How often the timed llama.cpp answers keep the format the evaluation scores (the decision verdict line,
-    an MPC parameter dict that parses): the end-to-end AvgImprove is measured on the trained models in
-    transformers, the latency on their Q5_K_M exports, whose greedy answers can differ."""
+    """How often the timed llama.cpp answers keep the format the evaluation scores (a decision answer's one
+    reasoning and one answer block, an MPC parameter dict that parses): the end-to-end AvgImprove is measured
+    on the trained models in transformers, the latency on their Q5_K_M exports, whose greedy answers can
+    differ."""
     cases = latency["cases"]
     decision = np.mean([check_format(case["decision_text"]) is None for case in cases])
     mpc = np.mean([parse_params(case["mpc_text"]).found for case in cases])
