@@ -22,13 +22,12 @@ import json
 import sys
 from pathlib import Path
 
-import gymnasium
 import numpy as np
 
 from bpf_train.cli import final_model
 from bpf_train.config import RunConfig
-from bpf_train.deploy import ExportConfig, LlamaCppRunner, export_model
-from bpf_train.evaluate import EVAL_SEED, evaluation_prompts, generate
+from bpf_train.deploy import ExportConfig, LlamaCppRunner, export_once
+from bpf_train.evaluate import decision_cases, evaluation_prompts, generate
 from bpf_train.run import _versions
 from bpf_train.stages import load_model
 from racellm_env.parsing import check_format, parse_params
@@ -44,10 +43,7 @@ def prompts_of(config: RunConfig, n: int) -> list[str]:
     """The first ``n`` evaluation prompts of the run's module (MPC: one per evaluation command)."""
     if config.module == "mpc":
         return [case.mpc for case in evaluation_prompts(config)[:: config.eval_episodes][:n]]
-    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track))
-    prompts = [env.reset(seed=EVAL_SEED + i)[0]["prompt"] for i in range(n)]
-    env.close()
-    return prompts
+    return [prompt for prompt, _ in decision_cases(config, n)]
 
 
 def fidelity(run: Path, quants: list[str], aligns: list[int], n: int, gguf_dir: Path) -> dict:
@@ -63,14 +59,12 @@ def fidelity(run: Path, quants: list[str], aligns: list[int], n: int, gguf_dir: 
     answers = {"transformers fp32": reference}
     for quant in quants:
         for align in aligns:
-            path = gguf_dir / f"{run.name}-{quant}-align{align}.gguf"
-            if not path.is_file():
-                partial = path.with_name(path.name + ".partial")
-                config_ = ExportConfig(
-                    model=str(model_dir), output=str(partial), quant=quant, align_mlp=align, threads=1
+            output = gguf_dir / f"{run.name}-{quant}-align{align}.gguf"
+            path = export_once(
+                ExportConfig(
+                    model=str(model_dir), output=str(output), quant=quant, align_mlp=align, threads=1
                 )
-                print(export_model(config_).summary(), flush=True)
-                partial.rename(path)
+            )
             with LlamaCppRunner(path, n_ctx=4096, threads=1) as runner:
                 done = [runner.chat(prompt, config.completion_tokens) for prompt in prompts]
             answers[f"{quant} align {align}"] = [(c.text, c.generated_tokens) for c in done]

@@ -425,21 +425,13 @@ def cascade_result(study: Study, decision: float, mpc: float, seed: int) -> Path
 def gguf(study: Study, run_dir: Path, align_mlp: int, threads: int) -> Path:
     """The run's final model exported to Q5_K_M (kept in ``<work>/gguf``; written once)."""
     from bpf_train.cli import final_model
-    from bpf_train.deploy import ExportConfig, export_model
+    from bpf_train.deploy import ExportConfig, export_once
 
-    path = study.work / "gguf" / f"{run_dir.name}-{QUANT}-align{align_mlp}.gguf"
-    if not path.is_file():
-        partial = path.with_name(path.name + ".partial")
-        config = ExportConfig(
-            model=str(final_model(run_dir)),
-            output=str(partial),
-            quant=QUANT,
-            align_mlp=align_mlp,
-            threads=threads,
-        )
-        print(export_model(config).summary(), flush=True)
-        partial.rename(path)
-    return path
+    output = study.work / "gguf" / f"{run_dir.name}-{QUANT}-align{align_mlp}.gguf"
+    model = str(final_model(run_dir))
+    return export_once(
+        ExportConfig(model=model, output=str(output), quant=QUANT, align_mlp=align_mlp, threads=threads)
+    )
 
 
 def lost_models(study: Study, wanted: list[tuple[str, str, float, int]]) -> list[tuple[str, str, float, int]]:

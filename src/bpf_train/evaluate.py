@@ -198,14 +198,23 @@ def evaluate_rule(config: RunConfig, rule: Callable[[behaviors.Command], dict[st
     return {**_summary(rows, [0] * len(rows)), "episodes": rows}
 
 
-def evaluate_decision(model, tokenizer, config: RunConfig) -> dict:
-    """Verdict accuracy of the decision module on decision-env cases of the evaluation commands."""
+def decision_cases(config: RunConfig, n: int | None = None) -> list[tuple[str, dict]]:
+    """The first ``n`` (default ``config.eval_decision_cases``) held-out decision cases as (prompt, reset
+    info): the decision env on the evaluation track, reset with seeds ``EVAL_SEED``, ``EVAL_SEED + 1``, ..."""
     env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track))
     cases = []
-    for i in range(config.eval_decision_cases):
+    for i in range(config.eval_decision_cases if n is None else n):
         observation, info = env.reset(seed=EVAL_SEED + i)
         cases.append((observation["prompt"], info))
+    env.close()
+    return cases
+
+
+def evaluate_decision(model, tokenizer, config: RunConfig) -> dict:
+    """Verdict accuracy of the decision module on decision-env cases of the evaluation commands."""
+    cases = decision_cases(config)
     answers = generate(model, tokenizer, [p for p, _ in cases], config.completion_tokens)
+    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track))
     rows = []
     for (_, info), (text, tokens) in zip(cases, answers, strict=True):
         env.reset(seed=EVAL_SEED + len(rows))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bpf_train.config import resolve
-from bpf_train.evaluate import _mpc_episodes, _summary, evaluation_prompts
+from bpf_train.evaluate import _mpc_episodes, _summary, decision_cases, evaluation_prompts
 from bpf_train.rewards import _spread
 from racellm_env import prompts
 
@@ -65,3 +65,13 @@ def test_evaluation_prompts_are_the_mpc_episodes_and_take_each_its_own_decision(
         assert "Decision module: The speed matches." in cascade and f"Command: {info['command']}" in cascade
         assert cascade.replace("Decision module: The speed matches.\n", "") == case.mpc
     env.close()
+
+
+def test_decision_cases_are_the_decision_env_reset_with_the_evaluation_seeds():
+    config = resolve("cpu-quick", overrides={"eval_decision_cases": 6})
+    cases = decision_cases(config)
+    assert len(cases) == 6 and decision_cases(config, 3) == cases[:3]
+    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track))
+    observation, info = env.reset(seed=10_004)
+    env.close()
+    assert cases[4][0] == observation["prompt"] and cases[4][1]["label"] == info["label"]

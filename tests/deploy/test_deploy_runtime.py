@@ -15,6 +15,7 @@ from bpf_train.deploy import (
     LlamaCppRunner,
     bench,
     export_model,
+    export_once,
     format_bench_table,
     format_cascade_table,
     run_cascade,
@@ -49,6 +50,16 @@ def test_export_command_from_saved_pruned_folder(pruned_folder, smol_tokenizer, 
     assert set(q.quantized.type_counts()) <= {"F32", "Q5_K", "Q6_K", "Q5_1", "Q8_0"}
     assert not list(tmp_path.glob(".export-*")), "the F16 scratch file is removed"
     assert "Q5_K_M" in q.summary() and "fell back from k-quants" in q.summary()
+
+
+def test_export_once_reuses_a_complete_file_and_redoes_a_cut_off_one(pruned_folder, tmp_path):
+    folder, _ = pruned_folder
+    config = ExportConfig(model=str(folder), output=str(tmp_path / "m.gguf"), quant="F16")
+    (tmp_path / "m.gguf.partial").write_bytes(b"cut off")
+    path = export_once(config)
+    assert path == tmp_path / "m.gguf" and not (tmp_path / "m.gguf.partial").exists()
+    written = path.stat().st_mtime_ns
+    assert export_once(config) == path and path.stat().st_mtime_ns == written
 
 
 @pytest.mark.parametrize("qtype", ["Q8_0", "Q4_K_M"])

@@ -13,7 +13,7 @@ from bpf_train.deploy.cascade import (
     run_cascade,
     run_cascades,
 )
-from bpf_train.deploy.commands import ExportResult, bench, export_model
+from bpf_train.deploy.commands import ExportResult, bench, export_model, export_once
 from bpf_train.deploy.config import BenchConfig, ExportConfig
 from bpf_train.deploy.prompts import Prompt, as_messages
 from bpf_train.deploy.quantize import COMMON_TYPES, QuantizeResult, quantize, tensor_types
@@ -35,6 +35,7 @@ __all__ = [
     "bench",
     "bench_models",
     "export_model",
+    "export_once",
     "format_bench_table",
     "format_cascade_table",
     "quantize",

@@ -52,6 +52,17 @@ def export_model(config: ExportConfig, model=None, tokenizer=None) -> ExportResu
     return ExportResult(path=output, export=dataclasses.replace(report, path=output), quantized=quantized)
 
 
+def export_once(config: ExportConfig) -> Path:
+    """``config.output``, exported as ``config`` says unless it is already there. The export is written
+    under a ``.partial`` name and renamed, so a file at ``config.output`` is always a complete export."""
+    output = Path(config.output)
+    if not output.is_file():
+        partial = output.with_name(output.name + ".partial")
+        print(export_model(dataclasses.replace(config, output=str(partial))).summary(), flush=True)
+        partial.rename(output)
+    return output
+
+
 def load_for_export(spec: str):
     """Model and tokenizer of a model spec (see :func:`bpf_train.models.resolve_model`); a pruned folder with
     per-layer sizes loads through :func:`bpf_prune.load_pruned`."""
