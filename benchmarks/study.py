@@ -827,7 +827,7 @@ def cascade_report(results: list[dict], figures: Path) -> str:
             f"{_mean_sd([r['alone']['mpc_avg_improve'] for r in group])} | "
             f"{_mean_sd([100 * r['alone']['decision_accuracy'] for r in group])} | {_latency_cells(timed)} |"
         )
-        points[pair_label(d, m)] = {"label": pair_label(d, m), "params": _pair_params(group[0]),
+        points[pair_label(d, m)] = {"label": f"{pair_label(d, m)} n={len(group)}", "params": _pair_params(group[0]),
                                     "score": float(np.mean(scores)), "score_sd": _sd(scores)}  # fmt: skip
     runs: dict[tuple[int, tuple[str, ...]], list[dict]] = {}
     for r in results:

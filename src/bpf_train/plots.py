@@ -128,15 +128,19 @@ def cascade_pareto(
         ("parameters of both modules (M)", latency_label),
         strict=True,
     ):
-        drawn = [p for p in points if p.get(key) is not None]
-        for p in drawn:
+        drawn = sorted((p for p in points if p.get(key) is not None), key=lambda p: p[key])
+        for i, p in enumerate(drawn):
             axes.errorbar(
                 p[key], p["score"], xerr=p.get(f"{key}_sd") or None, yerr=p.get("score_sd") or None,
                 fmt="D", color="tab:blue", capsize=3,
             )  # fmt: skip
             axes.annotate(
-                p["label"], (p[key], p["score"]), fontsize=8, xytext=(4, 4), textcoords="offset points"
-            )
+                p["label"],
+                (p[key], p["score"]),
+                fontsize=8,
+                xytext=(4, 4 if i % 2 else -10),
+                textcoords="offset points",
+            )  # neighbours along x labelled above and below, so that close points stay readable
         front = sorted(
             (p for p in drawn if not any(_dominates(q, p, key) for q in drawn)), key=lambda p: p[key]
         )
