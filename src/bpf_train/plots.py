@@ -141,9 +141,7 @@ def cascade_pareto(
                 xytext=(4, 4 if i % 2 else -10),
                 textcoords="offset points",
             )  # neighbours along x labelled above and below, so that close points stay readable
-        front = sorted(
-            (p for p in drawn if not any(_dominates(q, p, key) for q in drawn)), key=lambda p: p[key]
-        )
+        front = [p for p in drawn if not any(_dominates(q, p, key) for q in drawn)]  # drawn is sorted along x
         axes.plot([p[key] for p in front], [p["score"] for p in front], color="tab:blue", alpha=0.4)
         axes.set_xlabel(xlabel)
         axes.grid(alpha=0.3)
