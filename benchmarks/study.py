@@ -62,11 +62,14 @@ every other checkpoint and model is deleted. With SmolLM2 (a model is ~0.5 GB, a
 ~1.6 GB per module and seed for the dense arm, ~0.45 GB per ``bpf-sft-rl`` model, and ~4 GB while an arm
 trains: about 20 GB at the end of the whole study, and ~2.5 GB of GGUF files; ``plan`` shows what ``--work``
 holds and the free disk.
-Give each preset its own ``--work`` and ``--results``. Where ``--work`` did not survive (another machine) but the
-results are committed, ``run`` finds those arms done; ``run --rebuild`` trains the dense and ``bpf-sft-rl`` arms
-the cascade and the deployment table read again into their folders, keeping the committed results file and
-printing both scores (the cascade records the rebuilt run's own scores as its ``alone``); ``plan``,
-``cascade`` and ``deploy`` print those commands where a model is missing.
+Give each preset its own ``--work`` and ``--results``, and so each variant of one module's recipe (e.g.
+``--set decision_context=true``: the MPC module trained with the decision text the cascade gives it);
+``--decision-work runs/study`` lets such a variant's cascade read the first study's decision models. Where
+``--work`` did not survive (another machine) but the results are committed, ``run`` finds those arms done;
+``run --rebuild`` trains the dense and ``bpf-sft-rl`` arms the cascade and the deployment table read again into
+their folders, keeping the committed results file and printing both scores (the cascade records the rebuilt
+run's own scores as its ``alone``); ``plan``, ``cascade`` and ``deploy`` print those commands where a model is
+missing.
 
 **Deployment and** ``--mlp-align``. llama.cpp's k-quants need rows that are multiples of 256, and SmolLM2's
 hidden size (576) is not one, so attention and gate/up are stored as Q5_1 whatever is pruned; only ffn_down's
@@ -192,6 +195,9 @@ class Study:
     mlp_align: int = MLP_ALIGN
     overrides: dict = field(default_factory=dict)
     keep_all: bool = False
+    decision_work: Path | None = None
+    """Where the decision arms' run folders are, if not in ``work`` (a study of MPC variants reads another
+    study's decision models in its cascade)."""
 
     @property
     def tag(self) -> str:
@@ -201,7 +207,8 @@ class Study:
         return f"{self.tag}{module}-{recipe}-{0 if recipe == 'dense' else ratio:g}-s{seed}"
 
     def folder(self, module: str, recipe: str, ratio: float, seed: int) -> Path:
-        return self.work / self.name(module, recipe, ratio, seed)
+        root = self.decision_work if module == "decision" and self.decision_work else self.work
+        return root / self.name(module, recipe, ratio, seed)
 
     def result(self, module: str, recipe: str, ratio: float, seed: int) -> Path:
         return self.results / f"{self.name(module, recipe, ratio, seed)}.json"
@@ -230,6 +237,7 @@ class Study:
             ("--results", self.results),
             ("--decision-cases", self.decision_cases),
             ("--mlp-align", self.mlp_align),
+            ("--decision-work", self.decision_work),
         ):
             if value != getattr(default, option[2:].replace("-", "_")):
                 parts.append(f"{option} {value}")
@@ -1049,6 +1057,8 @@ def _parser() -> argparse.ArgumentParser:
         "--decision-cases", type=int, default=DECISION_CASES, help="decision evaluation cases"
     )
     common.add_argument("--mlp-align", type=int, default=MLP_ALIGN, help="kept MLP widths a multiple of this")
+    common.add_argument("--decision-work", type=Path, help="the decision arms' run folders, if not in --work "
+                        "(a study of MPC variants reads another study's decision models)")  # fmt: skip
     common.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE",
                         help="a RunConfig setting for every arm (repeatable)")  # fmt: skip
     seeded = argparse.ArgumentParser(add_help=False)
@@ -1108,7 +1118,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = _parser()
     args = parser.parse_args(argv)
     study = Study(args.preset, args.model, args.work, args.results, args.decision_cases, args.mlp_align,
-                  dict(args.set), getattr(args, "keep_all", False))  # fmt: skip
+                  dict(args.set), getattr(args, "keep_all", False), args.decision_work)  # fmt: skip
     if args.action == "report":
         print(report(study.results, args.figures))
         return

@@ -189,6 +189,13 @@ class RunConfig:
             "spread (False: RobotxR1's all-or-nothing terms)."
         ),
     )
+    decision_context: bool = field(
+        default=False,
+        metadata=_help(
+            "MPC module: every training and evaluation prompt holds the adherence rule's decision answer, so "
+            "the module learns with the text a cascade's decision module gives it (the paper's y_D)."
+        ),
+    )
     train_track: str = field(
         default="training_ring", metadata=_help("Track of the training episodes (built-in name or CSV).")
     )
@@ -297,8 +304,10 @@ class RunConfig:
             "prompt_style": self.prompt_style,
             "graded_form": self.graded_form,
         }
-        if self.module == "mpc" and self.reward_duration and split == "train":
-            kwargs["duration"] = self.reward_duration
+        if self.module == "mpc":
+            kwargs["decision_context"] = self.decision_context
+            if self.reward_duration and split == "train":
+                kwargs["duration"] = self.reward_duration
         return kwargs
 
     def to_dict(self) -> dict[str, Any]:

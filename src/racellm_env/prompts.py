@@ -218,6 +218,13 @@ def decision_prompt(command: str, history: np.ndarray, seconds: float, style: st
     )
 
 
+def rule_decision(behavior: str, error: float, target_speed: float | None = None) -> str:
+    """The decision answer of the adherence rule (the decision module's supervised target): the verdict
+    ``error <= tolerance`` with :func:`explain_decision`'s reasoning."""
+    adhering = error <= behaviors.check_behavior(behavior).tolerance
+    return format_verdict(adhering, explain_decision(behavior, error, target_speed))
+
+
 def explain_decision(behavior: str, error: float, target_speed: float | None = None) -> str:
     """A short, true reasoning for a decision verdict (for supervised targets): the rule and the error."""
     b = behaviors.check_behavior(behavior)

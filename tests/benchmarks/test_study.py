@@ -250,6 +250,19 @@ def test_the_plan_lists_what_is_left_in_the_issues_order_with_its_commands(tmp_p
     assert len(lines) == 23
 
 
+def test_a_variant_of_the_mpc_recipe_reads_another_studys_decision_models(tmp_path, study):
+    args = study._parser().parse_args(["plan", "--work", str(tmp_path / "decided"), "--decision-work",
+                                       str(tmp_path / "study"), "--set", "decision_context=true"])  # fmt: skip
+    variant = study.Study(work=args.work, overrides=dict(args.set), decision_work=args.decision_work)
+    assert (
+        variant.folder("decision", "bpf-sft-rl", 0.3, 1) == tmp_path / "study" / "decision-bpf-sft-rl-0.3-s1"
+    )
+    assert variant.folder("mpc", "bpf-sft-rl", 0.1, 1) == tmp_path / "decided" / "mpc-bpf-sft-rl-0.1-s1"
+    assert f"--decision-work {tmp_path / 'study'} --set decision_context=True" in variant.flags()
+    assert variant.config("mpc", "dense", 0.0, 0).env_kwargs("eval")["decision_context"] is True
+    assert "decision_context" not in variant.config("decision", "dense", 0.0, 0).env_kwargs("eval")
+
+
 def test_bad_arms_settings_and_pairs_are_refused_by_name(study, capsys):
     for argv, message in (
         (["run", "--arms", "bpf-rl@1.5"], "arm 'bpf-rl@1.5'"),

@@ -14,7 +14,9 @@ import racellm_env
 from racellm_env import behaviors, sim
 from racellm_env import params as P
 from racellm_env.envs import RaceLLMEnv
-from racellm_env.prompts import format_answer
+from racellm_env.envs.history import history_error
+from racellm_env.parsing import parse_verdict
+from racellm_env.prompts import format_answer, mpc_prompt, rule_decision
 
 FAST = {"track": "training_ring", "duration": 1.5, "warmup": 1.0}
 REVERSE = {"behavior": "reverse"}
@@ -128,6 +130,33 @@ def test_seeding_is_exact_and_seeds_differ():
     env.reset(seed=11)
     second = env.step(answer)
     assert first[1] == second[1] and first[4] == second[4]
+
+
+@pytest.mark.parametrize("style", ["full", "minimal"])
+def test_decision_context_puts_the_rules_verdict_on_the_history_shown_into_the_prompt(style):
+    plain, decided = make(prompt_style=style), make(prompt_style=style, decision_context=True, max_turns=2)
+    answer = format_answer({"qn": 5.0}, "r")
+    for turn in range(2):
+        if turn == 0:
+            (obs, info), (plain_obs, _) = (env.reset(seed=3, options=REVERSE) for env in (decided, plain))
+        else:
+            (obs, reward, *_), (plain_obs, plain_reward, *_) = (env.step(answer) for env in (decided, plain))
+            assert reward == plain_reward  # the text in the prompt changes nothing the car does
+        error = history_error(obs["history"].astype(float), "reverse")
+        decision = rule_decision("reverse", error)
+        assert parse_verdict(decision)[0] is False  # driving forwards is not reversing
+        with_decision = mpc_prompt(
+            info["command"],
+            obs["history"],
+            2.0,
+            info["params"] if turn == 0 else {"qn": 5.0},
+            decision,
+            style,
+        )
+        without = mpc_prompt(
+            info["command"], obs["history"], 2.0, info["params"] if turn == 0 else {"qn": 5.0}, style=style
+        )
+        assert obs["prompt"] == with_decision and plain_obs["prompt"] == without != with_decision
 
 
 def test_options_choose_command_track_and_start_parameters():

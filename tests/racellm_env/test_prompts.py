@@ -17,6 +17,7 @@ from racellm_env.prompts import (
     formulation_text,
     history_table,
     mpc_prompt,
+    rule_decision,
     state_series,
 )
 
@@ -75,7 +76,7 @@ def test_answers_written_by_the_templates_are_read_back():
 
 
 @pytest.mark.parametrize("error, adheres", [(0.1, True), (0.3, True), (0.31, False)])
-def test_explanations_agree_with_the_tolerance(error, adheres):
+def test_explanations_and_rule_decisions_agree_with_the_tolerance(error, adheres):
     text = explain_decision("refvel", error, 3.5)
     assert "v - 3.5" in text and f"{error:.3f} m/s" in text
     assert (
@@ -83,6 +84,9 @@ def test_explanations_agree_with_the_tolerance(error, adheres):
         if adheres
         else text.endswith("does not adhere to the command.")
     )
+    decision = rule_decision("refvel", error, 3.5)
+    assert decision == format_verdict(adheres, text) and check_format(decision) is None
+    assert parse_verdict(decision) == (adheres, None)
 
 
 def test_history_of_the_wrong_shape_is_refused():

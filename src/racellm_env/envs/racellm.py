@@ -13,7 +13,7 @@ from racellm_env import behaviors, parsing, prompts, render, sim
 from racellm_env import params as P
 from racellm_env.envs import common
 from racellm_env.envs.common import _help
-from racellm_env.envs.history import state_history
+from racellm_env.envs.history import history_error, state_history
 from racellm_env.mpc.formulation import DT
 
 DRIVING_CLIP = 4.0
@@ -43,6 +43,13 @@ class RaceLLMConfig(common.SharedConfig):
     validity_weight: float = field(
         default=1.0, metadata=_help("Weight of the validity reward (known names, in bounds).")
     )
+    decision_context: bool = field(
+        default=False,
+        metadata=_help(
+            "Put a decision module's answer into the prompt: the adherence rule's verdict on the history "
+            "shown (racellm_env.prompts.rule_decision), the text a cascade's decision module writes."
+        ),
+    )
 
     def __post_init__(self):
         super().__post_init__()
@@ -64,7 +71,8 @@ class RaceLLMEnv(gym.Env):
 
     **Observation**: ``{"prompt": str, "history": float32 array (history_samples, 9)}``: the prompt of
     :func:`racellm_env.prompts.mpc_prompt` (command, state history, current parameters, parameter table,
-    MPC formulation, answer format) and the same history as numbers (columns
+    MPC formulation, answer format; with ``decision_context`` also the adherence rule's verdict on the
+    history, as a cascade's decision module gives it) and the same history as numbers (columns
     :data:`racellm_env.envs.history.COLUMNS`).
 
     **Reward**: ``driving_weight * driving + format_weight * format + extraction_weight * extraction +
@@ -228,8 +236,13 @@ class RaceLLMEnv(gym.Env):
     def _observation(self) -> dict[str, Any]:
         config = self.config
         history = state_history(self._trajectory, config.history_seconds, config.history_samples)
+        command = self._command
+        decision = None
+        if config.decision_context:
+            error = history_error(history, command.behavior, command.target_speed)
+            decision = prompts.rule_decision(command.behavior, error, command.target_speed)
         prompt = prompts.mpc_prompt(
-            self._command.text, history, config.history_seconds, self._params, style=config.prompt_style
+            command.text, history, config.history_seconds, self._params, decision, config.prompt_style
         )
         return {"prompt": prompt, "history": history.astype(np.float32)}
 
