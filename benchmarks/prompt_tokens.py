@@ -22,9 +22,12 @@ from racellm_env.prompts import PROMPT_STYLES
 RESETS = 20
 
 
-def prompt_tokens(tokenizer, env_id: str, style: str, samples: int) -> int:
-    """Median tokens of ``env_id``'s prompts in ``style`` with ``samples`` history rows, chat template included."""
-    env = gymnasium.make(env_id, track="training_ring", history_samples=samples, prompt_style=style)
+def prompt_tokens(tokenizer, env_id: str, style: str, samples: int, **options) -> int:
+    """Median tokens of ``env_id``'s prompts in ``style`` with ``samples`` history rows (and any other config
+    ``options``), chat template included."""
+    env = gymnasium.make(
+        env_id, track="training_ring", history_samples=samples, prompt_style=style, **options
+    )
     counts = []
     for seed in range(RESETS):
         observation, _ = env.reset(seed=seed)
@@ -45,9 +48,13 @@ def main() -> None:
     tokenizer = load_tokenizer(args.model)
     print(f"| module | history rows | {' | '.join(PROMPT_STYLES)} |")
     print("|---|---:|" + "---:|" * len(PROMPT_STYLES))
-    for env_id, module in (("RaceLLM-v0", "mpc"), ("RaceLLMDecision-v0", "decision")):
+    for env_id, module, options in (
+        ("RaceLLM-v0", "mpc", {}),
+        ("RaceLLM-v0", "mpc, decision_context", {"decision_context": True}),
+        ("RaceLLMDecision-v0", "decision", {}),
+    ):
         for samples in args.samples:
-            counts = [prompt_tokens(tokenizer, env_id, style, samples) for style in PROMPT_STYLES]
+            counts = [prompt_tokens(tokenizer, env_id, s, samples, **options) for s in PROMPT_STYLES]
             print(f"| {module} | {samples} | {' | '.join(map(str, counts))} |")
 
 
