@@ -423,7 +423,11 @@ def bench_controller(args, path, tokenizer):
     config, source = controller_config(folder, args.eval_episodes)
     tokenizer = AutoTokenizer.from_pretrained(folder)
     examples = data.sft_examples(
-        "mpc", config.sft_examples, config.env_kwargs("train"), config.seed, config.teacher_budget
+        "mpc",
+        config.sft_examples,
+        config.env_kwargs("train", module="mpc"),
+        config.seed,
+        config.teacher_budget,
     )
     loss_fn = completion_loss(tokenizer, examples[: config.calibration_samples], config.max_length)
     print(f"controller {folder} ({source}, eval_episodes {config.eval_episodes}), ratio {args.ratio}")

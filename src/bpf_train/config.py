@@ -295,8 +295,9 @@ class RunConfig:
             return Path(self.run_dir)
         return Path("runs") / f"{self.module}-{self.recipe}-{self.target:g}-s{self.seed}"
 
-    def env_kwargs(self, split: str, track: str | None = None) -> dict[str, Any]:
-        """Keyword arguments of ``gymnasium.make`` for this run's module on ``track`` (default: the training track)."""
+    def env_kwargs(self, split: str, track: str | None = None, module: str | None = None) -> dict[str, Any]:
+        """Keyword arguments of ``gymnasium.make`` for ``module``'s env (default: this run's module) on ``track``
+        (default: the training track)."""
         kwargs: dict[str, Any] = {
             "split": split,
             "track": track or self.train_track,
@@ -304,7 +305,7 @@ class RunConfig:
             "prompt_style": self.prompt_style,
             "graded_form": self.graded_form,
         }
-        if self.module == "mpc":
+        if (module or self.module) == "mpc":
             kwargs["decision_context"] = self.decision_context
             if self.reward_duration and split == "train":
                 kwargs["duration"] = self.reward_duration

@@ -85,7 +85,7 @@ def _mpc_episodes(config: RunConfig) -> list[tuple[int, behaviors.Command]]:
 
 
 def _drive(config: RunConfig, episodes, answers: list[str]) -> list[dict]:
-    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track))
+    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
     rows = []
     for (seed, command), answer in zip(episodes, answers, strict=True):
         env.reset(seed=seed, options={"command": command})
@@ -152,7 +152,7 @@ class EvalPrompts(NamedTuple):
 
 def evaluation_prompts(config: RunConfig) -> list[EvalPrompts]:
     """The prompts of every evaluation episode of :func:`evaluate_mpc`, in its order."""
-    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track))
+    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
     seconds = env.unwrapped.config.history_seconds
     cases = []
     for seed, command in _mpc_episodes(config):
@@ -201,7 +201,7 @@ def evaluate_rule(config: RunConfig, rule: Callable[[behaviors.Command], dict[st
 def decision_cases(config: RunConfig, n: int | None = None) -> list[tuple[str, dict]]:
     """The first ``n`` (default ``config.eval_decision_cases``) held-out decision cases as (prompt, reset
     info): the decision env on the evaluation track, reset with seeds ``EVAL_SEED``, ``EVAL_SEED + 1``, ..."""
-    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track))
+    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track, "decision"))
     cases = []
     for i in range(config.eval_decision_cases if n is None else n):
         observation, info = env.reset(seed=EVAL_SEED + i)
@@ -214,7 +214,7 @@ def evaluate_decision(model, tokenizer, config: RunConfig) -> dict:
     """Verdict accuracy of the decision module on decision-env cases of the evaluation commands."""
     cases = decision_cases(config)
     answers = generate(model, tokenizer, [p for p, _ in cases], config.completion_tokens)
-    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track))
+    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track, "decision"))
     rows = []
     for (_, info), (text, tokens) in zip(cases, answers, strict=True):
         env.reset(seed=EVAL_SEED + len(rows))

@@ -261,6 +261,9 @@ def test_a_variant_of_the_mpc_recipe_reads_another_studys_decision_models(tmp_pa
     assert f"--decision-work {tmp_path / 'study'} --set decision_context=True" in variant.flags()
     assert variant.config("mpc", "dense", 0.0, 0).env_kwargs("eval")["decision_context"] is True
     assert "decision_context" not in variant.config("decision", "dense", 0.0, 0).env_kwargs("eval")
+    assert "decision_context" not in variant.config("mpc", "dense", 0.0, 0).env_kwargs(
+        "eval", module="decision"
+    )
 
 
 def test_bad_arms_settings_and_pairs_are_refused_by_name(study, capsys):

@@ -71,7 +71,7 @@ def test_decision_cases_are_the_decision_env_reset_with_the_evaluation_seeds():
     config = resolve("cpu-quick", overrides={"eval_decision_cases": 6})
     cases = decision_cases(config)
     assert len(cases) == 6 and decision_cases(config, 3) == cases[:3]
-    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track))
+    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track, "decision"))
     observation, info = env.reset(seed=10_004)
     env.close()
     assert cases[4][0] == observation["prompt"] and cases[4][1]["label"] == info["label"]
