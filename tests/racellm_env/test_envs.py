@@ -145,16 +145,10 @@ def test_decision_context_puts_the_rules_verdict_on_the_history_shown_into_the_p
         error = history_error(obs["history"].astype(float), "reverse")
         decision = rule_decision("reverse", error)
         assert parse_verdict(decision)[0] is False  # driving forwards is not reversing
-        with_decision = mpc_prompt(
-            info["command"],
-            obs["history"],
-            2.0,
-            info["params"] if turn == 0 else {"qn": 5.0},
-            decision,
-            style,
-        )
-        without = mpc_prompt(
-            info["command"], obs["history"], 2.0, info["params"] if turn == 0 else {"qn": 5.0}, style=style
+        current = info["params"] if turn == 0 else {"qn": 5.0}
+        with_decision, without = (
+            mpc_prompt(info["command"], obs["history"], 2.0, current, text, style)
+            for text in (decision, None)
         )
         assert obs["prompt"] == with_decision and plain_obs["prompt"] == without != with_decision
 
