@@ -40,6 +40,10 @@ class Behavior:
     tolerance: float
     """Largest error (in ``unit``, over a short state history) at which a car counts as adhering."""
 
+    def adheres(self, error: float) -> bool:
+        """Whether a car with this ``error`` over its state history adheres (``error <= tolerance``)."""
+        return bool(error <= self.tolerance)
+
 
 BEHAVIORS: Mapping[str, Behavior] = {
     b.name: b

@@ -220,8 +220,8 @@ def decision_prompt(command: str, history: np.ndarray, seconds: float, style: st
 
 def rule_decision(behavior: str, error: float, target_speed: float | None = None) -> str:
     """The decision answer of the adherence rule (the decision module's supervised target): the verdict
-    ``error <= tolerance`` with :func:`explain_decision`'s reasoning."""
-    adhering = error <= behaviors.check_behavior(behavior).tolerance
+    :meth:`~racellm_env.behaviors.Behavior.adheres` with :func:`explain_decision`'s reasoning."""
+    adhering = behaviors.check_behavior(behavior).adheres(error)
     return format_verdict(adhering, explain_decision(behavior, error, target_speed))
 
 
@@ -229,7 +229,7 @@ def explain_decision(behavior: str, error: float, target_speed: float | None = N
     """A short, true reasoning for a decision verdict (for supervised targets): the rule and the error."""
     b = behaviors.check_behavior(behavior)
     residual = b.residual.replace("V", f"{target_speed:g}") if behavior == "refvel" else b.residual
-    adhering = error <= b.tolerance
+    adhering = b.adheres(error)
     return (
         f"The command asks the car to {b.description}"
         + (f" ({target_speed:g} m/s)" if behavior == "refvel" else "")

@@ -87,6 +87,7 @@ def test_explanations_and_rule_decisions_agree_with_the_tolerance(error, adheres
     decision = rule_decision("refvel", error, 3.5)
     assert decision == format_verdict(adheres, text) and check_format(decision) is None
     assert parse_verdict(decision) == (adheres, None)
+    assert BEHAVIORS["refvel"].adheres(error) is adheres
 
 
 def test_history_of_the_wrong_shape_is_refused():

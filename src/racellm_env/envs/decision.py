@@ -121,7 +121,7 @@ class RaceLLMDecisionEnv(gym.Env):
         self._trajectory = drive.trajectory(task, params, switch, drive.samples - switch)
         self._history = state_history(self._trajectory, config.history_seconds, config.history_samples)
         error = history_error(self._history, command.behavior, task.target_speed)
-        tolerance = behaviors.BEHAVIORS[command.behavior].tolerance
+        behavior = behaviors.BEHAVIORS[command.behavior]
         self._done = False
         self._info = {
             "command": command.text,
@@ -132,8 +132,8 @@ class RaceLLMDecisionEnv(gym.Env):
             "style": style,
             "params": dict(params),
             "history_error": error,
-            "tolerance": tolerance,
-            "label": bool(error <= tolerance),
+            "tolerance": behavior.tolerance,
+            "label": behavior.adheres(error),
             "ended_early": drive.ended is not None,
         }
         return self._observation(), copy.deepcopy(self._info)
