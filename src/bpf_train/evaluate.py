@@ -30,6 +30,7 @@ from bpf_train.config import RunConfig
 from bpf_train.decoding import fast_decoding
 from bpf_train.progress import track
 from racellm_env import behaviors, prompts
+from racellm_env.envs.decision import judge
 
 EVAL_SEED = 10_000
 """First env seed of the evaluation episodes (training prompts use other seeds)."""
@@ -214,14 +215,11 @@ def evaluate_decision(model, tokenizer, config: RunConfig) -> dict:
     """Verdict accuracy of the decision module on decision-env cases of the evaluation commands."""
     cases = decision_cases(config)
     answers = generate(model, tokenizer, [p for p, _ in cases], config.completion_tokens)
-    env = gymnasium.make("RaceLLMDecision-v0", **config.env_kwargs("eval", config.eval_track, "decision"))
     rows = []
     for (_, info), (text, tokens) in zip(cases, answers, strict=True):
-        env.reset(seed=EVAL_SEED + len(rows))
-        _, _, _, _, result = env.step(text)
+        result = judge(text, info["label"])
         rows.append({"command": info["command"], "label": info["label"], "verdict": result["verdict"], "correct": result["correct"],
                      "format_ok": result["format_reason"] is None, "tokens": tokens, "answer": text})  # fmt: skip
-    env.close()
     return {
         "accuracy": float(np.mean([r["correct"] for r in rows])),
         "format_rate": float(np.mean([r["format_ok"] for r in rows])),

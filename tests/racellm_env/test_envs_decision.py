@@ -7,6 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 from racellm_env import behaviors
 from racellm_env.envs import RaceLLMDecisionEnv
+from racellm_env.envs.decision import judge
 from racellm_env.envs.history import history_error
 from racellm_env.prompts import explain_decision, format_verdict
 
@@ -54,6 +55,28 @@ def test_a_correct_verdict_in_format_earns_two_a_wrong_one_one_garbage_nothing()
         _, reward, terminated, truncated, info = env.step(answer(info["label"]))
         assert reward == expected and terminated and not truncated
     assert "no 'Adhering to Human" in info["verdict_reason"] and info["verdict"] is None
+
+
+def test_judge_scores_an_answer_as_step_does_without_an_episode():
+    env = make()
+    _, info = env.reset(seed=5)
+    label = info["label"]
+    for answer in (
+        format_verdict(label, "r"),
+        format_verdict(not label, "r"),
+        f"Adhering to Human: {label}",
+        "x",
+    ):
+        env.reset(seed=5)
+        _, _, _, _, info = env.step(answer)
+        judged = judge(answer, label)
+        assert judged == {key: info[key] for key in ("verdict", "correct", "format_reason", "verdict_reason")}
+    assert judge(format_verdict(True, "r"), False) == {
+        "verdict": True,
+        "correct": False,
+        "format_reason": None,
+        "verdict_reason": None,
+    }
 
 
 def test_sampled_runs_both_match_and_miss_their_commands_and_explanations_are_true():

@@ -165,23 +165,19 @@ class RaceLLMDecisionEnv(gym.Env):
             raise ResetNeeded("call reset() before step() (the episode has ended)")
         if not isinstance(action, str):
             raise ValueError(f"RaceLLMDecision-v0 actions are text (str), got {type(action).__name__}")
-        format_reason = parsing.check_format(action)
-        verdict, verdict_reason = parsing.parse_verdict(action)
-        correct = verdict is not None and verdict == self._info["label"]
-        form = parsing.format_credit(action) if self.config.graded_form else float(format_reason is None)
-        terms = {"correctness": float(correct), "format": form}
+        judged = judge(action, self._info["label"])
+        form = (
+            parsing.format_credit(action)
+            if self.config.graded_form
+            else float(judged["format_reason"] is None)
+        )
+        terms = {"correctness": float(judged["correct"]), "format": form}
         reward = (
             self.config.correctness_weight * terms["correctness"]
             + self.config.format_weight * terms["format"]
         )
         self._done = True
-        self._info.update(
-            verdict=verdict,
-            correct=correct,
-            reward_terms=terms,
-            format_reason=format_reason,
-            verdict_reason=verdict_reason,
-        )
+        self._info.update(judged, reward_terms=terms)
         return self._observation(), float(reward), True, False, copy.deepcopy(self._info)
 
     def _observation(self) -> dict[str, Any]:
@@ -197,6 +193,19 @@ class RaceLLMDecisionEnv(gym.Env):
             return render.render_rgb(self._trajectory, f"{self._command.text} ({self._info['style']})")
         keys = ("command", "behavior", "style", "history_error", "tolerance", "label", "verdict")
         return render.ansi_summary(self._trajectory, {k: self._info[k] for k in keys if k in self._info})
+
+
+def judge(answer: str, label: bool) -> dict[str, Any]:
+    """An answer scored against a label, as ``step`` adds it to ``info``: ``verdict`` (the last one in the
+    text, or None), ``correct`` (a verdict equal to ``label``), ``format_reason`` (None when the format
+    holds) and ``verdict_reason`` (why no verdict was read, or None). Needs no episode."""
+    verdict, verdict_reason = parsing.parse_verdict(answer)
+    return {
+        "verdict": verdict,
+        "correct": verdict is not None and verdict == label,
+        "format_reason": parsing.check_format(answer),
+        "verdict_reason": verdict_reason,
+    }
 
 
 def _clip(params: Mapping[str, float]) -> dict[str, float]:
