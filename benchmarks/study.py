@@ -987,6 +987,8 @@ def plan(study: Study, seeds: list[int]) -> str:
         )
         lines.append(f"{number}. {title}: {len(chosen) * len(seeds) - count} of {len(chosen) * len(seeds)} arms done"
                      + (f"; {count} to run ({hours})" if count else ""))  # fmt: skip
+        # ptp, ptp+r and bpf-rl copy the dense arm's steps; without its models each would train them alone.
+        rebuild_part([(module, "dense", 0.0, s) for s in seeds if any(r in SHARED_SFT for r, _ in todo[s])])
         for s in seeds:
             if todo[s]:
                 names = " ".join(arm_label(*a) for a in todo[s])

@@ -238,16 +238,21 @@ def test_the_plan_lists_what_is_left_in_the_issues_order_with_its_commands(tmp_p
     ]
     assert lines[15] == "6. MPC module at 10% and 30%, the other arms: 0 of 16 arms done; 16 to run (about 16.0 h " \
         "for 16 of them at the measured times)"  # fmt: skip
-    assert lines[16] == f"{run} --module mpc --seeds 0 --arms ptp@0.1 ptp+r@0.1 sft-stage@0.1 bpf-rl@0.1 ptp@0.3 " \
+    # ptp, ptp+r and bpf-rl copy the dense arm's steps, so its lost models come first here too.
+    assert lines[16:18] == [
+        f"   first, 1 arm(s) whose results are in but whose models {work} no longer holds (about 1.0 h):",
+        f"{run} --module mpc --seeds 0 --arms dense --rebuild {flags}",
+    ]
+    assert lines[18] == f"{run} --module mpc --seeds 0 --arms ptp@0.1 ptp+r@0.1 sft-stage@0.1 bpf-rl@0.1 ptp@0.3 " \
         f"ptp+r@0.3 sft-stage@0.3 bpf-rl@0.3 {flags}"  # fmt: skip
-    assert lines[18:22] == [
+    assert lines[20:24] == [
         "7. deployment of the trained models (seed 0): mpc, decision to run",
         f"   first, 3 arm(s) whose results are in but whose models {work} no longer holds (about 3.0 h):",
         f"{run} --module mpc --seeds 0 --arms dense bpf-sft-rl@0.2 bpf-sft-rl@0.45 --rebuild {flags}",
         f"   python benchmarks/study.py deploy --modules mpc decision --seed 0 {flags}",
     ]
-    assert lines[22].startswith(f"{work} holds 0.3 GB; ") and " GB free on its disk" in lines[22]
-    assert len(lines) == 23
+    assert lines[24].startswith(f"{work} holds 0.3 GB; ") and " GB free on its disk" in lines[24]
+    assert len(lines) == 25
 
 
 def test_a_variant_of_the_mpc_recipe_reads_another_studys_decision_models(tmp_path, study):
