@@ -69,7 +69,7 @@ Give each preset its own ``--work`` and ``--results``, and so each variant of on
 ``run --rebuild`` trains the dense and ``bpf-sft-rl`` arms the cascade and the deployment table read again into
 their folders, keeping the committed results file and printing both scores (the cascade records the rebuilt
 run's own scores as its ``alone``); ``plan``, ``cascade`` and ``deploy`` print those commands where a model is
-missing.
+missing, and ``run`` stops with them before an arm that shares the dense arm's steps would train them again.
 
 **Deployment and** ``--mlp-align``. llama.cpp's k-quants need rows that are multiples of 256, and SmolLM2's
 hidden size (576) is not one, so attention and gate/up are stored as Q5_1 whatever is pruned; only ffn_down's
@@ -380,6 +380,10 @@ def run_arm(study: Study, module: str, recipe: str, ratio: float, seed: int, reb
     if out.is_file() and not again:
         print(f"{out.name}: done")
         return out
+    lost = lost_models(study, [(module, "dense", 0.0, seed)] if recipe in SHARED_SFT else [])
+    if lost and not (folder / "rl").exists():  # it would train the steps it shares again, on its own clock
+        raise SystemExit(f"{folder.name} shares the dense arm's steps, but {study.work} no longer holds its "
+                         "models; train them again first: " + "; ".join(rebuild_commands(study, lost)))  # fmt: skip
     if not (folder / RESULTS).is_file() or again:
         if (folder / RESULTS).is_file():  # finished, its models deleted: its answers are kept beside it
             (folder / RESULTS).rename(folder / "results-before-rebuild.json")

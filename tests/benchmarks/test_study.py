@@ -403,6 +403,17 @@ def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_exactly_and_ptp_r_from_pt
     assert len(json.loads((config.folder / "results.json").read_text())["eval"]["cases"]) == 4
 
 
+def test_an_arm_sharing_a_lost_dense_arms_steps_names_the_rebuild_first(tmp_path, tiny_model_dir, study):
+    plain = tiny_study(study, tmp_path, tiny_model_dir)
+    study._write(plain.result("mpc", "dense", 0.0, 0), {"kind": "arm"})  # committed, from another machine
+    ptp = plain.folder("mpc", "ptp", 0.3, 0)
+    with pytest.raises(SystemExit, match=rf"{ptp.name} shares the dense arm's steps, but {tmp_path} no longer "
+                       r"holds its models; train them again first: .* run --module mpc --seeds 0 --arms dense "
+                       r"--rebuild"):  # fmt: skip
+        run_arms(study, tmp_path, tiny_model_dir, "mpc", "ptp@0.3")
+    assert not ptp.exists()  # nothing trained
+
+
 def assert_same_model(actual_dir, expected_dir):
     """Same (pruned) shapes and the same weights within 1e-5."""
     expected, actual = load_pruned(expected_dir).state_dict(), load_pruned(actual_dir).state_dict()
