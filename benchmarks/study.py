@@ -744,8 +744,8 @@ def module_report(module: str, results: list[dict], figures: Path) -> str:
         reference = dense.get(largest if recipe == "dense" else model)
         if reference is None or reference == arm:
             return None
-        lost = mean[reference] - mean[arm]
-        return (params[reference] - params[arm]) / 1e6 / lost if lost > 0 else math.inf
+        lost = mean[reference] - mean[arm]  # under the table's 0.05 points: float noise of the same answers
+        return (params[reference] - params[arm]) / 1e6 / lost if lost >= 0.05 else math.inf
 
     what = "AvgImprove %" if module == "mpc" else "accuracy %"
     columns = ["model", "arm", "target", "seeds", "parameters (M)", f"{what} (mean ± sd)"]

@@ -69,11 +69,13 @@ def test_removed_parameters_per_lost_point_and_the_smaller_model_baseline(tmp_pa
     arm(tmp_path, "ptp", 0.2, 0, 28.0)
     arm(tmp_path, "ptp", 0.2, 1, 32.0)
     arm(tmp_path, "bpf-rl", 0.2, 0, 45.0)
+    arm(tmp_path, "sft-stage", 0.2, 0, 39.9999)  # the dense answers, one float rounding lower
     arm(tmp_path, "dense", 0.0, 0, 20.0, model="small", params=50e6)
     text = study.report(tmp_path, tmp_path / "figures")
     rows = tables(text)
     assert "| 30.0 ± 2.8 | 2.00 |" in rows["big, 20%"]["ptp"]  # 20 M removed for 10 points lost
     assert "| no loss |" in rows["big, 20%"]["bpf-rl"]
+    assert "| no loss |" in rows["big, 20%"]["sft-stage"]
     assert "| 40.0 ± - | - |" in rows["big, 20%"]["dense"]
     assert "| 20.0 ± - | 2.50 |" in rows["small"]["dense"]  # the pick-a-smaller-model baseline
     assert list(rows)[1] == "big, 20%"  # the largest model first
