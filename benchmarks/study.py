@@ -806,7 +806,7 @@ def module_report(module: str, results: list[dict], figures: Path) -> str:
                          f"sft-stage lowest) {ordering(at)}.")  # fmt: skip
         for arm in mine:
             efficiency = removed_per_point(arm)
-            if efficiency is not None and math.isfinite(efficiency):
+            if efficiency is not None:
                 label = f"{arm[1]}\n{arm[2]:.0%}"
                 bars.append((f"{_short(model)}\n{label}" if len(dense) > 1 else label, arm[1], efficiency))
     figures.mkdir(parents=True, exist_ok=True)

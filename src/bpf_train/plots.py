@@ -4,6 +4,7 @@ removed-parameters-per-lost-point figures."""
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -97,11 +98,18 @@ def pareto(results_files: Iterable[Path], out: Path, title: str = "Control adapt
 
 
 def removed_per_lost_point(bars: list[tuple[str, str, float]], out: Path) -> Path:
-    """Bars of parameters removed (millions) per AvgImprove point lost, one (label, recipe, value) per arm."""
+    """Bars of parameters removed (millions) per AvgImprove point lost, one (label, recipe, value) per arm; an
+    infinite value (an arm that lost nothing) is a hatched bar above the others, marked "no loss"."""
     figure = Figure(figsize=(max(4.0, 0.9 * len(bars) + 1.5), 3.8))
     axes = figure.add_subplot()
     labels, recipes, values = zip(*bars, strict=True)
-    axes.bar(range(len(bars)), values, color=[RECIPE_STYLE.get(r, ("grey", "x"))[0] for r in recipes])
+    top = 1.15 * max((v for v in values if math.isfinite(v)), default=1.0)
+    drawn = axes.bar(range(len(bars)), [v if math.isfinite(v) else top for v in values],
+                     color=[RECIPE_STYLE.get(r, ("grey", "x"))[0] for r in recipes])  # fmt: skip
+    for i, (bar, value) in enumerate(zip(drawn, values, strict=True)):
+        if not math.isfinite(value):
+            bar.set_hatch("//")
+            axes.text(i, top, "no loss", ha="center", va="bottom", fontsize=7)
     axes.set_xticks(range(len(bars)), labels, fontsize=7)
     axes.set_ylabel("M parameters removed per lost point")
     axes.set_title("Removed per lost point (higher is better)")
