@@ -2,7 +2,7 @@
 
     python benchmarks/bench_learning.py run --examples 0 64 128 256 512 --seeds 0    # the SFT sweep
     python benchmarks/bench_learning.py run --examples 256 --seeds 0 1 2 --rl         # + the preset's GRPO
-    python benchmarks/bench_learning.py report                                        # table + docs/learning.png
+    python benchmarks/bench_learning.py report                                        # table + docs/figures/learning.png
 
 Each point is a dense SFT run of the preset (``cpu-study`` by default) on ``N`` distinct training examples,
 ``--epochs`` passes over them (``sft_steps = epochs * N / sft_batch_size``; N = 0 is the untrained model),
@@ -14,7 +14,7 @@ reward spread of every term over the GRPO steps (``spread/<term>``: where the le
 The reference-parameters rule (:func:`racellm_env.behaviors.reference_params`) and the SFT teacher's
 own answers are evaluated on the same episodes, as the lines a trained model is compared with.
 
-Results go to ``--results`` (default ``benchmarks/results-learning/``), one JSON per point, with the
+Results go to ``--results`` (default ``benchmarks/results/learning/``), one JSON per point, with the
 command, config and versions; run folders to ``--work`` (not committed). Finished points are skipped.
 """
 
@@ -38,7 +38,7 @@ from bpf_train.run import RESULTS, _versions, run
 from bpf_train.stages import FINAL, load_model, stage_seconds
 from racellm_env import behaviors
 
-RESULTS_DIR = Path(__file__).parent / "results-learning"
+RESULTS_DIR = Path(__file__).parent / "results" / "learning"
 SUMMARY = ("avg_improve", "avg_improve_se", "parse_rate", "tokens_per_answer", "per_behavior")
 
 
@@ -243,7 +243,7 @@ def main() -> None:
     run_parser.add_argument("--tag", default="", help="name of the variant (results file suffix)")
     run_parser.add_argument("--work", type=Path, default=Path("runs/learning"))
     report_parser = commands.add_parser("report", help="table and figure")
-    report_parser.add_argument("--figure", type=Path, default=Path("docs/learning.png"))
+    report_parser.add_argument("--figure", type=Path, default=Path("docs/figures/learning.png"))
     for sub in (run_parser, report_parser):
         sub.add_argument("--results", type=Path, default=RESULTS_DIR)
     args = parser.parse_args()

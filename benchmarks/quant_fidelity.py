@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--align-mlp", type=int, nargs="+", default=[0], help="export MLP padding (0: none)")
     parser.add_argument("--cases", type=int, default=20, help="evaluation prompts per run")
     parser.add_argument("--gguf", type=Path, default=Path("runs/fidelity"), help="where the exports are kept")
-    parser.add_argument("--results", type=Path, default=Path(__file__).parent / "results-fidelity")
+    parser.add_argument("--results", type=Path, default=Path(__file__).parent / "results" / "quant-fidelity")
     args = parser.parse_args(argv)
     for run in args.runs:
         if not (run / "config.yaml").is_file():

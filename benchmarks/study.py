@@ -33,13 +33,13 @@ equal the source's in everything but the recipe and the target; otherwise it tra
   moments, 1.6 GB for SmolLM2) per module and seed for the ratios still to come: ~10 GB over the study,
   on a disk that has already filled up here.
 
-**Results** (``--results``, default ``benchmarks/results/``; committed), each with the command, versions and
+**Results** (``--results``, default ``benchmarks/results/study/``; committed), each with the command, versions and
 seconds of each stage:
 
 - ``<module>-<recipe>-<ratio>-s<seed>.json``: one arm (config, seed, sizes, pruning events, evaluation without
   the per-episode answers, which stay in the run folder's ``results.json``). The first study's files
-  (``benchmarks/results-v1/<recipe>-<ratio>-s<seed>.json``, no ``kind``; an older recipe) are read as MPC arms
-  under a "study v1" label: ``report --results benchmarks/results-v1 --figures docs/v1``.
+  (``benchmarks/results/study-v1/<recipe>-<ratio>-s<seed>.json``, no ``kind``; an older recipe) are read as MPC arms
+  under a "study v1" label: ``report --results benchmarks/results/study-v1 --figures docs/figures/study-v1``.
 - ``cascade-d<decision ratio>-m<MPC ratio>-s<seed>.json``: one pair of the cascade (paper Figs. 5-6): the
   trained decision and MPC runs (``dense`` at 0, ``bpf-sft-rl`` otherwise) of that seed; end-to-end AvgImprove
   through the cascade (:func:`bpf_train.evaluate.evaluate_mpc` with its ``decision_model``) and end-to-end
@@ -114,10 +114,10 @@ cores, as they do whenever anything else runs.
 With the Qwen2.5 family on a machine that has it (a GPU and the hub or its cache), the paper's study is::
 
     python benchmarks/study.py run --module mpc --preset paper --work runs/study-paper \
-        --results benchmarks/results-paper --model Qwen/Qwen2.5-3B-Instruct --mlp-align 256
+        --results benchmarks/results/study-paper --model Qwen/Qwen2.5-3B-Instruct --mlp-align 256
     python benchmarks/study.py run --module mpc --preset paper --work runs/study-paper \
-        --results benchmarks/results-paper --model Qwen/Qwen2.5-1.5B-Instruct --mlp-align 256 --arms dense
-    python benchmarks/study.py report --results benchmarks/results-paper --figures docs/paper
+        --results benchmarks/results/study-paper --model Qwen/Qwen2.5-1.5B-Instruct --mlp-align 256 --arms dense
+    python benchmarks/study.py report --results benchmarks/results/study-paper --figures docs/figures/study-paper
 
 (Qwen2.5-3B's hidden size, 2048, is a multiple of 256: there every tensor can be a k-quant.) The smaller dense
 model is the pick-a-smaller-model baseline of the removed-parameters-per-lost-point figure.
@@ -150,7 +150,7 @@ from bpf_train.stages import FINAL, last_checkpoint, stage_seconds
 from racellm_env.parsing import check_format, parse_params
 
 SCRIPT = "python benchmarks/study.py"
-RESULTS_DIR = Path(__file__).parent / "results"
+RESULTS_DIR = Path(__file__).parent / "results" / "study"
 MODULES = ("mpc", "decision")
 PRUNED = RECIPES[1:]
 """The pruned arms, in the report's order."""
@@ -644,7 +644,7 @@ def run_deploy(study: Study, module: str, seed: int, args) -> Path | None:
 
 
 V1_NOTE = (
-    "**Study v1** (results files without a 'kind', as in benchmarks/results-v1/): the first study, MPC module "
+    "**Study v1** (results files without a 'kind', as in benchmarks/results/study-v1/): the first study, MPC module "
     "only, trained with the recipe before issue 13's prompts, teachers and presets (its `cpu-study` then: SFT 12 "
     "steps of 4 examples, compact prompts, teachers of budget 8, RL on training_ring at temperature 1, 20 "
     "evaluation episodes). Not comparable with a later "
@@ -1101,7 +1101,7 @@ def _parser() -> argparse.ArgumentParser:
     deploy.add_argument("--n-gen", type=int, default=64)
     deploy.add_argument("--repetitions", type=int, default=7)
     show = sub.add_parser("report", parents=[common], help="every table and figure from --results")
-    show.add_argument("--figures", type=Path, default=Path("docs"), help="folder of the figures")
+    show.add_argument("--figures", type=Path, default=Path("docs/figures"), help="folder of the figures")
     return parser
 
 
