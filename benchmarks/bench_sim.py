@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.closed_loop import closed_loop
 from racellm_env.sim import Task, simulate, start_state
 from racellm_env.tracks import load_track
@@ -30,7 +30,7 @@ def step_times(track: str, params: dict, steps: int) -> tuple[np.ndarray, np.nda
     Each is one call from Python, so both include CasADi's call overhead (inside a rollout there is none).
     """
     loop = closed_loop(track)
-    p = P.as_vector(P.validate(params))
+    p = param_table.as_vector(param_table.validate(params))
     carry = loop.initial_carry(start_state(track, 0), p)
     mpc, fused, active = [], [], 0
     loop.step(carry, p)
@@ -50,7 +50,7 @@ def step_times(track: str, params: dict, steps: int) -> tuple[np.ndarray, np.nda
 
 def real_time_factor(track: str, seconds: float) -> float:
     loop = closed_loop(track)
-    p = P.as_vector(P.DEFAULTS)
+    p = param_table.as_vector(param_table.DEFAULTS)
     carry = loop.initial_carry(start_state(track, 0), p)
     steps = int(seconds * 20)
     loop.advance(carry, p, steps)  # build the rollout once

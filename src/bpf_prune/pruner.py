@@ -49,7 +49,7 @@ import torch
 from torch import nn
 
 from . import distributed
-from . import groups as G
+from . import groups as coupling
 from .importance import IMPORTANCE, TAYLOR_VARIANTS, LossFn, family_scores, weight_scores
 from .optim import carry_state, check_carriable
 from .surgery import slice_family, sync_config
@@ -112,7 +112,7 @@ class PruneConfig:
             "importance": IMPORTANCE,
             "taylor": TAYLOR_VARIANTS,
             "mode": MODES,
-            "attention": G.ATTENTION_UNITS,
+            "attention": coupling.ATTENTION_UNITS,
             "allocation": ALLOCATIONS,
         }
         for name, allowed in choices.items():
@@ -181,19 +181,19 @@ class PruneReport:
 
 def count_parameters(model: nn.Module) -> int:
     """Parameters of the base model (LoRA factors excluded; tied weights counted once)."""
-    return sum(p.numel() for name, p in G.base_model(model).named_parameters() if "lora_" not in name)
+    return sum(p.numel() for name, p in coupling.base_model(model).named_parameters() if "lora_" not in name)
 
 
 def _round_half_up(value: float) -> int:
     return math.floor(value + 0.5)
 
 
-def _attention(pruned: tuple[G.Family, ...]) -> G.Family | None:
+def _attention(pruned: tuple[coupling.Family, ...]) -> coupling.Family | None:
     """The attention-side family among a layer's pruned families, if any."""
     return pruned[0] if len(pruned) == 2 else None
 
 
-def _keep(family: G.Family, score: torch.Tensor, count: int) -> torch.Tensor:
+def _keep(family: coupling.Family, score: torch.Tensor, count: int) -> torch.Tensor:
     """Sorted indices of the ``count`` best-scoring groups, the same number from every block of ``family``."""
     per_block = count // family.blocks
     blocks = score.view(family.blocks, -1)
@@ -201,7 +201,7 @@ def _keep(family: G.Family, score: torch.Tensor, count: int) -> torch.Tensor:
     return (best + torch.arange(family.blocks).view(-1, 1) * blocks.shape[1]).view(-1).sort().values
 
 
-def _unit_scores(family: G.Family, score: torch.Tensor) -> torch.Tensor:
+def _unit_scores(family: coupling.Family, score: torch.Tensor) -> torch.Tensor:
     """Scores of the family's removal units, cheapest first: the ``j``-th cheapest group of every block."""
     return score.view(family.blocks, -1).sort(dim=1).values.sum(dim=0)
 
@@ -229,12 +229,12 @@ class Pruner:
         self.model = model
         self.loss_fn = loss_fn
         self.generator = torch.Generator().manual_seed(self.config.seed)
-        self.model_config = G.base_model(model).config
-        num_layers = len(G.decoder_layers(model))
+        self.model_config = coupling.base_model(model).config
+        num_layers = len(coupling.decoder_layers(model))
         record = getattr(self.model_config, "bpf_dense", None)
         if self.config.mode == "structured" and record is not None:
             recorded = record["prunable_layers"]
-            if self.config.layers != "auto" and G.resolve_layers(self.config.layers, num_layers) != list(
+            if self.config.layers != "auto" and coupling.resolve_layers(self.config.layers, num_layers) != list(
                 recorded
             ):
                 raise ValueError(
@@ -244,28 +244,28 @@ class Pruner:
             self.layers = list(recorded)
             self.dense = {key: record[key] for key in DENSE_KEYS}
         else:
-            self.layers = G.resolve_layers(self.config.layers, num_layers)
+            self.layers = coupling.resolve_layers(self.config.layers, num_layers)
             self.dense = {key: getattr(self.model_config, key) for key in DENSE_KEYS}
         self.masks: dict[nn.Module, torch.Tensor] = {}
         if self.config.mode == "unstructured":
             self.modules = [
-                slot.module for family in G.families(model, self.layers, "kv_groups") for slot in family.slots
+                slot.module for family in coupling.families(model, self.layers, "kv_groups") for slot in family.slots
             ]
-            if any(G.lora_adapters(module) for module in self.modules):
+            if any(coupling.lora_adapters(module) for module in self.modules):
                 raise ValueError(
                     "unstructured mode needs full fine-tuning: LoRA deltas would refill the masked weights "
                     "(merge the adapters first or use mode='structured')"
                 )
             # Exact zeros count as already pruned, so an SFT-stage mask survives save/load into RL.
-            self.masks = {m: G.base_linear(m).weight.detach() != 0 for m in self.modules}
+            self.masks = {m: coupling.base_linear(m).weight.detach() != 0 for m in self.modules}
 
     # ----------------------------------------------------------------- accounting
-    def _layer_families(self) -> list[G.LayerFamilies]:
-        return [G.layer_families(self.model, index) for index in self.layers]
+    def _layer_families(self) -> list[coupling.LayerFamilies]:
+        return [coupling.layer_families(self.model, index) for index in self.layers]
 
-    def _dense_params(self, layer: G.LayerFamilies) -> tuple[int, int]:
+    def _dense_params(self, layer: coupling.LayerFamilies) -> tuple[int, int]:
         """``(attention, mlp)`` prunable parameters of ``layer`` at the dense sizes."""
-        dim = G.head_dim(self.model_config)
+        dim = coupling.head_dim(self.model_config)
         rows = {
             "q_proj": self.dense["num_attention_heads"] * dim,
             "o_proj": self.dense["num_attention_heads"] * dim,
@@ -277,7 +277,7 @@ class Pruner:
         return attention, mlp
 
     @staticmethod
-    def _params(family: G.Family) -> int:
+    def _params(family: coupling.Family) -> int:
         return family.count * family.params_per_group()
 
     def prunable_counts(self) -> tuple[int, int]:
@@ -347,7 +347,7 @@ class Pruner:
             seconds=time.perf_counter() - start,
         )
 
-    def _layer_counts(self, layer: G.LayerFamilies, attention: G.Family | None, ratio: float) -> list[int]:
+    def _layer_counts(self, layer: coupling.LayerFamilies, attention: coupling.Family | None, ratio: float) -> list[int]:
         """Kept groups of ``[attention (if pruned), mlp]`` for ``layer`` to lose ``ratio`` of its dense params.
 
         Attention keeps whole units (one group per block), the count nearest to the ratio, at least one, and
@@ -374,7 +374,7 @@ class Pruner:
         align = self.config.mlp_align
         return min(max(_round_half_up(keep / align) * align, min(align, current)), current)
 
-    def _least_params(self, layer: G.LayerFamilies, pruned: tuple[G.Family, ...]) -> int:
+    def _least_params(self, layer: coupling.LayerFamilies, pruned: tuple[coupling.Family, ...]) -> int:
         """Prunable parameters ``layer`` keeps with every pruned family at its minimum."""
         kept = self._params(layer.attention) + self._params(layer.mlp)
         for family in pruned:
@@ -413,7 +413,7 @@ class Pruner:
             )
         return ratios(high).tolist()
 
-    def _global_counts(self, families: list[G.Family], scores: list[torch.Tensor], ratio: float) -> list[int]:
+    def _global_counts(self, families: list[coupling.Family], scores: list[torch.Tensor], ratio: float) -> list[int]:
         dense = sum(sum(self._dense_params(layer)) for layer in self._layer_families())
         excess = self.prunable_counts()[1] - (1 - ratio) * dense
         units = [f.count // f.blocks for f in families]
@@ -438,7 +438,7 @@ class Pruner:
 
     def _remove_to(self, ratio: float, optimizer) -> dict[int, dict[str, list[int]]]:
         layers = self._layer_families()
-        chosen = [G.pruned_families(layer, self.config.attention) for layer in layers]
+        chosen = [coupling.pruned_families(layer, self.config.attention) for layer in layers]
         families = [family for group in chosen for family in group]
         if optimizer is not None:  # an event is all or nothing: refuse before any weight is cut
             check_carriable(optimizer, [p for f in families for s in f.slots for p in s.module.parameters()])
@@ -486,7 +486,7 @@ class Pruner:
         sync_config(self.model)
         return removed
 
-    def _family_scores(self, families: Sequence[G.Family]) -> list[torch.Tensor]:
+    def _family_scores(self, families: Sequence[coupling.Family]) -> list[torch.Tensor]:
         c = self.config
         return distributed.scores_of_every_rank(
             lambda: family_scores(self.model, families, self.loss_fn, c.importance, c.taylor, self.generator)
@@ -528,4 +528,4 @@ class Pruner:
         """Zero the masked weights again (unstructured mode; call after every optimizer step)."""
         with torch.no_grad():
             for module, mask in self.masks.items():
-                G.base_linear(module).weight.masked_fill_(~mask, 0)
+                coupling.base_linear(module).weight.masked_fill_(~mask, 0)

@@ -32,7 +32,7 @@ import numpy as np
 import racellm_env  # noqa: F401  (registers the envs)
 from bpf_train.models import cache_dir
 from racellm_env import behaviors, prompts, sim
-from racellm_env import params as P
+from racellm_env import params as param_table
 
 Progress = Callable[[Iterable, int, str], Iterable] | None
 """An optional wrapper that shows progress over an iterable: ``progress(items, total, description)``."""
@@ -96,7 +96,7 @@ def _rounded(params: dict[str, float], keep: tuple[str, ...] = ()) -> dict[str, 
     from the default."""
     out = {}
     for name, value in params.items():
-        spec = P.BY_NAME[name]
+        spec = param_table.BY_NAME[name]
         short = value if name in keep else (float(f"{value:.2g}") if value else 0.0)
         short = min(max(short, spec.low), spec.high)
         if name in keep or abs(short - spec.default) > 0.01 * (spec.high - spec.low):
@@ -123,7 +123,7 @@ def search_teacher(behavior: str, track: str, budget: int, duration: float = 8.0
     if budget == 0:
         return best
     rng = np.random.default_rng(seed)
-    free = [i for i, name in enumerate(P.NAMES) if name not in pinned]
+    free = [i for i, name in enumerate(param_table.NAMES) if name not in pinned]
 
     def cost(teacher: Teacher) -> tuple[float, float]:
         error = _relative_error(teacher, track, duration)
@@ -132,9 +132,9 @@ def search_teacher(behavior: str, track: str, budget: int, duration: float = 8.0
     best_cost, best_error = cost(best)
     step = 0.15
     for _ in range(budget):
-        candidate = dict(P.validate(best.extra))
+        candidate = dict(param_table.validate(best.extra))
         for i in rng.choice(free, size=int(rng.integers(1, 4)), replace=False):
-            spec = P.PARAMETERS[i]
+            spec = param_table.PARAMETERS[i]
             unit = (candidate[spec.name] - spec.low) / (spec.high - spec.low)
             unit = float(np.clip(unit + step * rng.standard_normal(), 0.0, 1.0))
             candidate[spec.name] = spec.low + unit * (spec.high - spec.low)

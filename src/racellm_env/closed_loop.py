@@ -14,11 +14,10 @@ import os
 import casadi as ca
 import numpy as np
 
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.car import Car
 from racellm_env.compiled import compiled
-from racellm_env.mpc import SOLVERS
-from racellm_env.mpc import formulation as F
+from racellm_env.mpc import SOLVERS, formulation
 from racellm_env.tracks import Track, load_track, track_source
 
 SUBSTEPS = 4
@@ -27,7 +26,7 @@ QUEUE = 3
 """Commands in flight: the 0.125 s delay spans 2.5 control periods."""
 LOG = ("s", "n", "mu", "vx", "vy", "r", "delta", "ax", "ay", "speed_command", "steer_command", "fallback")
 """Rows of a rollout's log, one column per control period (state at the end of the period)."""
-NCARRY = 7 + 2 * QUEUE + F.NPLAN
+NCARRY = 7 + 2 * QUEUE + formulation.NPLAN
 """Carry = plant state, command queue (newest first), MPC plan."""
 
 
@@ -45,7 +44,7 @@ class ClosedLoop:
         if solver not in SOLVERS:
             raise ValueError(f"unknown MPC solver {solver!r}; choose one of {', '.join(SOLVERS)}")
         self.track, self.car, self.solver = track, car or Car(), solver
-        self.tables = F.RacingLineTables.of(track)
+        self.tables = formulation.RacingLineTables.of(track)
         self.iteration = SOLVERS[solver](self.tables, self.car.wheelbase)
         self.step = self._step_function()
         self._rollouts: dict[int, ca.Function] = {}
@@ -55,25 +54,25 @@ class ClosedLoop:
         carry = ca.SX.sym("carry", NCARRY)
         plant, queue, plan = carry[:7], carry[7 : 7 + 2 * QUEUE], carry[7 + 2 * QUEUE :]
         # Before the MPC: warm start, and the measured state propagated over the delay.
-        guess = F.shift(plan, tables, wheelbase)
+        guess = formulation.shift(plan, tables, wheelbase)
         measured = ca.vertcat(plant[0], plant[1], plant[2], plant[3], plant[6])
         in_flight = [queue[2 * i : 2 * i + 2] for i in range(QUEUE)]
         lags = (car.speed_time_constant, car.steer_time_constant)
-        start = F.predict_start(measured, in_flight, tables, wheelbase, car.actuation_delay, lags)
+        start = formulation.predict_start(measured, in_flight, tables, wheelbase, car.actuation_delay, lags)
         self.prepare = compiled(ca.Function("prepare", [carry], [start, guess]))
         # After the MPC: queue its command; substeps 0-1 see the command from three periods ago, 2-3 from two.
-        new_plan, failed = ca.SX.sym("plan", F.NPLAN), ca.SX.sym("failed")
-        first = F.split(new_plan)[0][1]
+        new_plan, failed = ca.SX.sym("plan", formulation.NPLAN), ca.SX.sym("failed")
+        first = formulation.split(new_plan)[0][1]
         command = ca.vertcat(first[3], first[4])
         x = plant
         for i in range(SUBSTEPS):
             active = queue[4:6] if i < SUBSTEPS // 2 else queue[2:4]
-            x = self._plant_rk4(x, active, F.DT / SUBSTEPS)
+            x = self._plant_rk4(x, active, formulation.DT / SUBSTEPS)
         new_queue = ca.vertcat(command, queue[: 2 * (QUEUE - 1)])
         _, ax, ay = car.derivatives(x, new_queue[4:6], tables.curvature(tables.wrap(x[0])))
         outputs = [ca.vertcat(x, new_queue, new_plan), ca.vertcat(x, ax, ay, command, failed)]
         self.finish = compiled(ca.Function("finish", [carry, new_plan, failed], outputs))
-        carry_mx, p = ca.MX.sym("carry", NCARRY), ca.MX.sym("p", len(P.NAMES))
+        carry_mx, p = ca.MX.sym("carry", NCARRY), ca.MX.sym("p", len(param_table.NAMES))
         start_mx, guess_mx = self.prepare(carry_mx)
         plan_mx, failed_mx = self.iteration(start_mx, guess_mx, p)
         next_carry, log = self.finish(carry_mx, plan_mx, failed_mx)
@@ -105,7 +104,7 @@ class ClosedLoop:
     def initial_carry(self, plant_state: np.ndarray, p: np.ndarray, iterations: int = 10) -> np.ndarray:
         """A carry at rest in time: the plant state, its setpoints queued, and a converged first plan."""
         measured = plant_state[[0, 1, 2, 3, 6]]
-        plan = F.straight_plan(measured, self.track, self.car.wheelbase)
+        plan = formulation.straight_plan(measured, self.track, self.car.wheelbase)
         for _ in range(iterations):
             plan = np.asarray(self.iteration(measured, plan, p)[0]).ravel()
         queue = np.tile([plant_state[3], plant_state[6]], QUEUE)

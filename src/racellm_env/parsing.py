@@ -20,7 +20,7 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.prompts import ANSWER, PARAMS_NAME, REASONING, VERDICT
 
 MAX_CANDIDATES = 64
@@ -53,7 +53,7 @@ def _normal(key: str) -> str:
 
 
 def _aliases() -> dict[str, str]:
-    table = {_normal(name): name for name in P.NAMES}
+    table = {_normal(name): name for name in param_table.NAMES}
     for weight in ("qv", "qn", "qalpha", "qac", "qddelta"):
         table[f"weight{weight}"] = table[f"{weight}weight"] = weight
     groups = {
@@ -292,12 +292,12 @@ def _entries(items: list) -> tuple[Entry, ...]:
         name, issue = None, None
         if not isinstance(key, str):
             issue = f"key {_quote(key_text)} is not a string"
-        elif key in P.BY_NAME:
+        elif key in param_table.BY_NAME:
             name = key
         elif _normal(key) in ALIASES:
             name = ALIASES[_normal(key)]
         else:
-            issue = f"unknown parameter {_quote(key)}; known: {', '.join(P.NAMES)}"
+            issue = f"unknown parameter {_quote(key)}; known: {', '.join(param_table.NAMES)}"
         value = item if isinstance(item, float) and math.isfinite(item) else None
         if name is not None and value is None:
             issue = f"{name}: {_describe(item, item_text)}"
@@ -339,7 +339,7 @@ def check_params(parsed: ParsedParams) -> Validity:
             issues.append(entry.issue)
         if entry.name is None or entry.value is None:
             continue
-        p = P.BY_NAME[entry.name]
+        p = param_table.BY_NAME[entry.name]
         inside = p.low <= entry.value <= p.high
         applied[p.name] = min(max(entry.value, p.low), p.high)
         clipped.pop(p.name, None)
@@ -400,7 +400,7 @@ def names_credit(text: str) -> float:
     (``'v_max'``), else 0."""
     if not isinstance(text, str):
         return 0.0
-    return 0.5 if any(f"'{name}'" in text or f'"{name}"' in text for name in P.NAMES) else 0.0
+    return 0.5 if any(f"'{name}'" in text or f'"{name}"' in text for name in param_table.NAMES) else 0.0
 
 
 def parse_verdict(text: str) -> tuple[bool | None, str | None]:

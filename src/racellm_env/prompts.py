@@ -31,7 +31,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from racellm_env import behaviors
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.envs.history import COLUMNS, JUDGED, NAMES
 from racellm_env.mpc import formulation
 
@@ -65,7 +65,7 @@ def formulation_text() -> str:
 
 def format_params(params: Mapping[str, float], name: str = PARAMS_NAME) -> str:
     """``new_mpc_params = {'qv': 2.0, ...}``: exact floats (``repr``), in :data:`racellm_env.params.NAMES` order."""
-    order = sorted(params, key=lambda k: P.NAMES.index(k) if k in P.NAMES else len(P.NAMES))
+    order = sorted(params, key=lambda k: param_table.NAMES.index(k) if k in param_table.NAMES else len(param_table.NAMES))
     return f"{name} = {{{', '.join(f'{key!r}: {float(params[key])!r}' for key in order)}}}"
 
 
@@ -136,17 +136,17 @@ def mpc_prompt(
     parameters, parameter table, MPC formulation and answer format, less of them in the shorter styles.
     ``decision`` is the decision module's answer, when there is one."""
     check_style(style)
-    current = P.validate(current or {})
+    current = param_table.validate(current or {})
     answer_format = _blocks("your reasoning", f"{PARAMS_NAME} = {{'name': value, ...}}")
     if style == "minimal":
-        changed = ", ".join(f"{k}={v:g}" for k, v in current.items() if v != P.DEFAULTS[k]) or "none"
+        changed = ", ".join(f"{k}={v:g}" for k, v in current.items() if v != param_table.DEFAULTS[k]) or "none"
         return "\n".join(
             [
                 _MINIMAL_MPC_ROLE,
                 f"Command: {command}",
                 state_series(history, seconds),
                 *([f"Decision module: {' '.join(decision.split())}"] if decision is not None else []),
-                f"Parameters: {', '.join(P.NAMES)}; changed from their defaults: {changed}",
+                f"Parameters: {', '.join(param_table.NAMES)}; changed from their defaults: {changed}",
                 "Answer in this format, listing only the parameters you change:",
                 answer_format,
             ]
@@ -161,7 +161,7 @@ def mpc_prompt(
         sections.append(f"## Decision module's assessment\n{decision.strip()}")
     sections += [
         f"## Current MPC parameters\n{format_params(current, 'current_mpc_params')}",
-        f"## MPC parameters you may change\n{P.markdown_table(meanings=not compact)}",
+        f"## MPC parameters you may change\n{param_table.markdown_table(meanings=not compact)}",
         *([] if compact else [f"## MPC formulation\n{formulation_text()}"]),
         "## Answer format\n"
         "Think about the command and the car's state, then answer in exactly this format:\n"

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from racellm_env import behaviors
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.car import Car
 from racellm_env.closed_loop import LOG, closed_loop
 from racellm_env.mpc.formulation import DT
@@ -185,7 +185,7 @@ class Drive:
         self.loop_args = (track, solver)
         self.loop = closed_loop(track, solver)
         plant = start_state(track, int(seed))
-        self.carry = self.loop.initial_carry(plant, P.as_vector(P.validate(params or {})))
+        self.carry = self.loop.initial_carry(plant, param_table.as_vector(param_table.validate(params or {})))
         self.log = np.concatenate([plant, [0.0, 0.0, plant[3], plant[6], 0.0]])[:, None]
         self.ended: str | None = None
 
@@ -208,7 +208,7 @@ class Drive:
 
     def drive(self, params: Mapping[str, float], seconds: float) -> int:
         """Drive ``seconds`` with ``params`` (validated; missing names keep defaults); returns the steps driven."""
-        p = P.as_vector(P.validate(params))
+        p = param_table.as_vector(param_table.validate(params))
         remaining, driven = round(seconds / DT), 0
         while remaining > 0 and self.ended is None:
             steps = min(CHUNK, remaining)
@@ -278,7 +278,7 @@ def simulate(
     """
     if not isinstance(task, Task):
         raise ValueError(f"task must be a racellm_env.sim.Task, got {type(task).__name__}")
-    tested = P.validate(params)
+    tested = param_table.validate(params)
     drive = Drive(task.track, seed, solver, warmup_params)
     drive.drive(warmup_params or {}, task.warmup)
     switch = drive.samples
@@ -297,7 +297,7 @@ def default_error(task: Task, seed: int, solver: str = "rti") -> float:
 
 @functools.lru_cache(maxsize=8192)
 def _default_error(task: Task, source: tuple[str, str], seed: int, solver: str) -> float:
-    return simulate(P.DEFAULTS, task, seed, solver=solver, with_default=False).error
+    return simulate(param_table.DEFAULTS, task, seed, solver=solver, with_default=False).error
 
 
 def _first_stop(log: np.ndarray, track) -> tuple[int | None, str | None]:

@@ -5,7 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.behaviors import (
     BEHAVIORS,
     EVAL_PHRASINGS,
@@ -98,7 +98,7 @@ def test_bad_arguments_are_named(call, message):
 
 @pytest.mark.parametrize("command", commands("eval"), ids=lambda c: c.text)
 def test_reference_params_are_valid_for_every_evaluation_command(command):
-    assert P.validate(reference_params(command.behavior, command.target_speed))
+    assert param_table.validate(reference_params(command.behavior, command.target_speed))
 
 
 @pytest.mark.parametrize(

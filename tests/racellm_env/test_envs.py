@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 
 import racellm_env
 from racellm_env import behaviors, sim
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.envs import RaceLLMEnv
 from racellm_env.envs.history import history_error
 from racellm_env.parsing import parse_verdict
@@ -52,7 +52,7 @@ def test_one_step_reward_is_the_simulators_improvement_plus_the_text_terms():
     terms = info["reward_terms"]
     assert terms == {"format": 1.0, "extraction": 1.0, "validity": 1.0, "driving": run.improvement}
     assert reward == pytest.approx(3.0 + run.improvement) and run.improvement > 0.2
-    assert info["applied_params"] == {**P.DEFAULTS, **behaviors.reference_params("reverse")}
+    assert info["applied_params"] == {**param_table.DEFAULTS, **behaviors.reference_params("reverse")}
     assert "current_mpc_params = {" in obs["prompt"] and "'v_max': -1.0" in obs["prompt"]
 
 
@@ -225,8 +225,8 @@ def test_several_turns_continue_the_drive_and_compare_each_with_the_default_from
     assert not terminated and first["turn"] == 1 and "'v_min': -1.0" in obs["prompt"]
     twin = env._drive.copy()
     switch = twin.samples
-    twin.drive(P.DEFAULTS, 1.5)
-    default = twin.trajectory(env._task, P.DEFAULTS, switch, 30).error
+    twin.drive(param_table.DEFAULTS, 1.5)
+    default = twin.trajectory(env._task, param_table.DEFAULTS, switch, 30).error
     _, _, terminated, _, second = env.step(format_answer({"v_max": -1.0}, "now reverse"))
     assert terminated and second["turn"] == 2 and second["default_error"] == default
     assert second["applied_params"]["v_min"] == -1.0 and second["applied_params"]["v_max"] == -1.0

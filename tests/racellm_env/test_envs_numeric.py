@@ -5,7 +5,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.envs import NumericParams
 from racellm_env.envs.wrappers import to_action, to_params
 
@@ -17,9 +17,9 @@ def make():
 
 
 def test_zero_is_the_default_and_the_corners_are_the_bounds():
-    assert to_params(np.zeros(11)) == dict(P.DEFAULTS)
-    assert list(to_params(-np.ones(11)).values()) == list(P.LOW)
-    assert list(to_params(np.ones(11) * 5).values()) == list(P.HIGH)
+    assert to_params(np.zeros(11)) == dict(param_table.DEFAULTS)
+    assert list(to_params(-np.ones(11)).values()) == list(param_table.LOW)
+    assert list(to_params(np.ones(11) * 5).values()) == list(param_table.HIGH)
     action = np.linspace(-0.9, 0.9, 11)
     assert np.allclose(to_action(to_params(action)), action, atol=1e-6)
 

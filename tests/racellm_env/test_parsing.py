@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.parsing import (
     MAX_CANDIDATES,
     MAX_DEPTH,
@@ -23,7 +23,7 @@ from racellm_env.prompts import format_answer, format_verdict
 
 in_bounds = st.fixed_dictionaries(
     {},
-    optional={p.name: st.floats(p.low, p.high, allow_nan=False) for p in P.PARAMETERS},
+    optional={p.name: st.floats(p.low, p.high, allow_nan=False) for p in param_table.PARAMETERS},
 ).filter(bool)
 
 
@@ -61,13 +61,13 @@ def test_any_text_is_parsed_without_raising_and_explains_a_failure(text):
     if not parsed.found:
         assert isinstance(parsed.reason, str) and parsed.reason and validity.score == 0.0
     for name, value in validity.applied.items():
-        assert P.BY_NAME[name].low <= value <= P.BY_NAME[name].high
+        assert param_table.BY_NAME[name].low <= value <= param_table.BY_NAME[name].high
     assert check_format(text) is None or isinstance(check_format(text), str)
     verdict, reason = parse_verdict(text)
     assert (verdict is None) == isinstance(reason, str)
 
 
-@given(st.dictionaries(st.sampled_from(P.NAMES), literal, min_size=1, max_size=5))
+@given(st.dictionaries(st.sampled_from(param_table.NAMES), literal, min_size=1, max_size=5))
 def test_python_literal_dicts_keep_exactly_their_finite_numbers(entries):
     parsed = parse_params(f"new_mpc_params = {entries!r}")
     expected = {

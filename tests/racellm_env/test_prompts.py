@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.behaviors import BEHAVIORS
 from racellm_env.envs.history import COLUMNS, JUDGED
 from racellm_env.parsing import check_format, parse_params, parse_verdict
@@ -28,11 +28,11 @@ def test_mpc_prompt_holds_command_history_parameter_table_formulation_and_answer
     current = {"qv": 3.25, "v_max": 4.0}
     prompt = mpc_prompt("Drive smoothly", HISTORY, 2.0, current)
     assert "## Human command\nDrive smoothly" in prompt
-    assert P.markdown_table() in prompt
-    for p in P.PARAMETERS:
+    assert param_table.markdown_table() in prompt
+    for p in param_table.PARAMETERS:
         assert f"| {p.name} | {p.default:g} | [{p.low:g}, {p.high:g}] | {p.unit} | {p.meaning} |" in prompt
     assert formulation_text() in prompt and "qn n^2 + qalpha alpha^2" in prompt
-    assert format_params(P.validate(current), "current_mpc_params") in prompt
+    assert format_params(param_table.validate(current), "current_mpc_params") in prompt
     assert "last 2 s in 4 samples" in prompt
     for column in COLUMNS:
         assert f"{column.name} [{column.unit}]" in prompt and column.meaning in prompt
@@ -105,7 +105,7 @@ def test_minimal_prompts_carry_command_judged_state_names_and_answer_format():
         )
         assert f"{name} {values} {column.unit}" in prompt
     assert (
-        "Parameters: " + ", ".join(P.NAMES) in prompt and "changed from their defaults: v_max=3.5" in prompt
+        "Parameters: " + ", ".join(param_table.NAMES) in prompt and "changed from their defaults: v_max=3.5" in prompt
     )
     assert "new_mpc_params = {'name': value, ...}" in prompt and not parse_params(prompt).found
     assert "changed from their defaults: none" in mpc_prompt("Go", HISTORY, 2.0, style="minimal")

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.behaviors import BEHAVIORS, avg_improve, improvement, rms_error
 from racellm_env.closed_loop import closed_loop
 from racellm_env.sim import Drive, Task, simulate, start_state
@@ -17,7 +17,7 @@ from racellm_env.tracks import BUILTIN_TRACKS
 def test_default_parameters_drive_a_full_lap_on_the_track(track):
     lap = Task("centerline", track=track).tested_seconds
     task = Task("centerline", track=track, duration=1.1 * lap, warmup=0.0)
-    run = simulate(P.DEFAULTS, task, seed=2, with_default=False)
+    run = simulate(param_table.DEFAULTS, task, seed=2, with_default=False)
     assert run.events.left_track_at is None and run.events.crashed_at is None
     assert run.events.lap_completed_at is not None
     assert run.events.solver_fallbacks == 0
@@ -116,7 +116,7 @@ def test_leaving_the_track_ends_the_run_with_the_penalty():
 
 def test_a_failed_qp_keeps_the_warm_start_and_is_reported():
     loop = closed_loop("grand_tour")
-    p = P.as_vector(P.DEFAULTS)
+    p = param_table.as_vector(param_table.DEFAULTS)
     carry = loop.initial_carry(start_state("grand_tour", 0), p)
     start, guess = loop.prepare(carry)
     broken = np.array(guess).ravel()

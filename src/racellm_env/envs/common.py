@@ -13,7 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from racellm_env import behaviors
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.envs.history import COLUMNS
 from racellm_env.envs.text_space import PromptText
 from racellm_env.mpc import SOLVERS
@@ -197,7 +197,7 @@ def check_params(params: object) -> dict[str, float]:
     """Start parameters from ``reset`` options, validated (a ``ValueError`` names a bad entry)."""
     if not isinstance(params, Mapping):
         raise ValueError(f"options['params'] must be a dict of MPC parameters, got {type(params).__name__}")
-    return P.validate(params)
+    return param_table.validate(params)
 
 
 def init_text_env(env, config_class, config, overrides: dict, render_mode: str | None) -> None:

@@ -12,7 +12,7 @@ import numpy as np
 from gymnasium.error import ResetNeeded
 
 from racellm_env import behaviors, parsing, prompts, render, sim
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.envs import common
 from racellm_env.envs.common import _help
 from racellm_env.envs.history import history_error, state_history
@@ -156,8 +156,8 @@ class RaceLLMDecisionEnv(gym.Env):
             )
             return f"other:{other}", behaviors.reference_params(other, speed)
         if style == "random":
-            names = rng.choice(len(P.NAMES), size=int(rng.integers(1, 4)), replace=False)
-            return style, {P.NAMES[i]: float(rng.uniform(P.LOW[i], P.HIGH[i])) for i in sorted(names)}
+            names = rng.choice(len(param_table.NAMES), size=int(rng.integers(1, 4)), replace=False)
+            return style, {param_table.NAMES[i]: float(rng.uniform(param_table.LOW[i], param_table.HIGH[i])) for i in sorted(names)}
         return style, {}
 
     def step(self, action: str):
@@ -210,6 +210,6 @@ def judge(answer: str, label: bool) -> dict[str, Any]:
 
 def _clip(params: Mapping[str, float]) -> dict[str, float]:
     return {
-        name: float(np.clip(value, P.BY_NAME[name].low, P.BY_NAME[name].high))
+        name: float(np.clip(value, param_table.BY_NAME[name].low, param_table.BY_NAME[name].high))
         for name, value in params.items()
     }

@@ -10,7 +10,7 @@ import numpy as np
 from gymnasium.error import ResetNeeded
 
 from racellm_env import behaviors, parsing, prompts, render, sim
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.envs import common
 from racellm_env.envs.common import _help
 from racellm_env.envs.history import history_error, state_history
@@ -223,12 +223,12 @@ class RaceLLMEnv(gym.Env):
 
     def _default_error(self, seconds: float, expected: int) -> float:
         """The default parameters' error over this turn, from the same state (cached for a fresh start)."""
-        if self._turn == 0 and self._start == P.DEFAULTS:
+        if self._turn == 0 and self._start == param_table.DEFAULTS:
             return sim.default_error(self._task, self._sim_seed, self.config.solver)
         twin = self._drive.copy()
         switch = twin.samples
-        twin.drive(P.DEFAULTS, seconds)
-        return twin.trajectory(self._task, P.DEFAULTS, switch, expected).error
+        twin.drive(param_table.DEFAULTS, seconds)
+        return twin.trajectory(self._task, param_table.DEFAULTS, switch, expected).error
 
     def _whole_drive(self, switch: int, expected: int) -> sim.Trajectory:
         return self._drive.trajectory(self._task, self._params, switch, expected)

@@ -9,28 +9,28 @@ import numpy as np
 from gymnasium import spaces
 
 from racellm_env import behaviors
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.envs.racellm import RaceLLMEnv
 from racellm_env.prompts import format_answer
 
-DEFAULTS = np.array([P.DEFAULTS[name] for name in P.NAMES])
+DEFAULTS = np.array([param_table.DEFAULTS[name] for name in param_table.NAMES])
 
 
 def to_params(action: np.ndarray) -> dict[str, float]:
     """A normalised action in [-1, 1]^11 as parameters: -1 is the lower bound, 0 the default, 1 the upper."""
-    a = np.clip(np.asarray(action, dtype=float).reshape(len(P.NAMES)), -1.0, 1.0)
-    values = np.where(a < 0, DEFAULTS + a * (DEFAULTS - P.LOW), DEFAULTS + a * (P.HIGH - DEFAULTS))
+    a = np.clip(np.asarray(action, dtype=float).reshape(len(param_table.NAMES)), -1.0, 1.0)
+    values = np.where(a < 0, DEFAULTS + a * (DEFAULTS - param_table.LOW), DEFAULTS + a * (param_table.HIGH - DEFAULTS))
     return {
         name: float(np.clip(v, lo, hi))
-        for name, v, lo, hi in zip(P.NAMES, values, P.LOW, P.HIGH, strict=True)
+        for name, v, lo, hi in zip(param_table.NAMES, values, param_table.LOW, param_table.HIGH, strict=True)
     }
 
 
 def to_action(params: dict[str, float]) -> np.ndarray:
     """Inverse of :func:`to_params` (missing names are the defaults, i.e. 0)."""
-    values = np.array([P.validate(params)[name] for name in P.NAMES])
+    values = np.array([param_table.validate(params)[name] for name in param_table.NAMES])
     scale = np.where(
-        values < DEFAULTS, DEFAULTS - P.LOW, P.HIGH - DEFAULTS
+        values < DEFAULTS, DEFAULTS - param_table.LOW, param_table.HIGH - DEFAULTS
     )  # every default lies inside its bounds
     return ((values - DEFAULTS) / scale).astype(np.float32)
 
@@ -55,8 +55,8 @@ class NumericParams(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not isinstance(env.unwrapped, RaceLLMEnv):
             raise ValueError(f"NumericParams wraps a RaceLLMEnv, got {type(env.unwrapped).__name__}")
         history = env.observation_space["history"].shape
-        size = len(behaviors.BEHAVIORS) + 1 + len(P.NAMES) + history[0] * history[1]
-        self.action_space = spaces.Box(-1.0, 1.0, (len(P.NAMES),), np.float32)
+        size = len(behaviors.BEHAVIORS) + 1 + len(param_table.NAMES) + history[0] * history[1]
+        self.action_space = spaces.Box(-1.0, 1.0, (len(param_table.NAMES),), np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):

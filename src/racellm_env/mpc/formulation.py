@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.tracks import Track
 
 HORIZON = 40
@@ -60,7 +60,7 @@ SLACK_WEIGHTS = ((1000.0, 1000.0), (100.0, 100.0))
 """(linear, quadratic) penalties of the track-bound and lateral-acceleration slacks. The linear weights
 exceed the multipliers the cost can produce, so bounds that can be met are met exactly (exact penalties)."""
 
-_INDEX = {name: i for i, name in enumerate(P.NAMES)}
+_INDEX = {name: i for i, name in enumerate(param_table.NAMES)}
 
 
 def param(p, name: str):
@@ -277,7 +277,7 @@ def guarded(iteration: ca.Function) -> ca.Function:
     QP and NLP solvers refuse NaN data (CasADi raises), and a run's state can become non-finite before
     the simulator notices the crash; the solver then sees a harmless placeholder problem instead.
     """
-    start, guess, p = ca.MX.sym("start", NX + 1), ca.MX.sym("guess", NPLAN), ca.MX.sym("p", len(P.NAMES))
+    start, guess, p = ca.MX.sym("start", NX + 1), ca.MX.sym("guess", NPLAN), ca.MX.sym("p", len(param_table.NAMES))
     total = ca.sum1(start) + ca.sum1(guess) + ca.sum1(p)
     finite = ca.logic_and(total == total, ca.fabs(total) < ca.inf)
     placeholder_start = ca.DM([0.0, 0.0, 0.0, 1.0, 0.0])

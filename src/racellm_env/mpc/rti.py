@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import casadi as ca
 
-from racellm_env import params as P
+from racellm_env import params as param_table
 from racellm_env.compiled import compiled
-from racellm_env.mpc import formulation as F
+from racellm_env.mpc import formulation
 
 REGULARISATION = 1e-6
 """Added to the Hessian diagonal so that the QP stays strictly convex when cost weights are zero."""
@@ -28,24 +28,24 @@ trajectories within a millimetre of it (``benchmarks/bench_sim.py`` compares aga
 QP = ("h", "g", "a", "lba", "uba", "lbx", "ubx")
 
 
-def qp_builder(tables: F.RacingLineTables, wheelbase: float) -> ca.Function:
+def qp_builder(tables: formulation.RacingLineTables, wheelbase: float) -> ca.Function:
     """``(start, guess, p) -> (h, g, a, lba, uba, lbx, ubx, z, arc, kappa)``.
 
     The delta-form QP ``min 0.5 dz'h dz + g'dz`` s.t. ``lba <= a dz <= uba``, ``lbx <= dz <= ubx`` is
     the Gauss-Newton linearisation of the MPC problem at ``z``: the warm start ``guess`` with its first
     state replaced by ``start``; ``arc`` and ``kappa`` are the stages' arc lengths and curvatures.
     """
-    start, guess, p = ca.SX.sym("start", F.NX + 1), ca.SX.sym("guess", F.NPLAN), ca.SX.sym("p", len(P.NAMES))
-    z = ca.vertcat(start[1:], guess[F.NX : F.NW])
-    arc = guess[F.NW :] + (start[0] - guess[F.NW])
-    kappa, v_ref, d_left, d_right = F.lookups(arc, tables)
+    start, guess, p = ca.SX.sym("start", formulation.NX + 1), ca.SX.sym("guess", formulation.NPLAN), ca.SX.sym("p", len(param_table.NAMES))
+    z = ca.vertcat(start[1:], guess[formulation.NX : formulation.NW])
+    arc = guess[formulation.NW :] + (start[0] - guess[formulation.NW])
+    kappa, v_ref, d_left, d_right = formulation.lookups(arc, tables)
     # Differentiate with respect to a fresh symbol, so the lookups stay constants of the QP.
-    w = ca.SX.sym("w", F.NW)
-    states, inputs = F.split(ca.vertcat(w, arc))
-    cost = F.objective(states, inputs, p, v_ref)
-    g, lower, upper = F.constraints(states, inputs, kappa, d_left, d_right, p, wheelbase)
-    lbx, ubx = F.box_bounds(start[1:], p)
-    hessian = ca.hessian(cost, w)[0] + REGULARISATION * ca.SX.eye(F.NW)
+    w = ca.SX.sym("w", formulation.NW)
+    states, inputs = formulation.split(ca.vertcat(w, arc))
+    cost = formulation.objective(states, inputs, p, v_ref)
+    g, lower, upper = formulation.constraints(states, inputs, kappa, d_left, d_right, p, wheelbase)
+    lbx, ubx = formulation.box_bounds(start[1:], p)
+    hessian = ca.hessian(cost, w)[0] + REGULARISATION * ca.SX.eye(formulation.NW)
     h_val, g_val, a_val, constraint = ca.substitute(
         [hessian, ca.gradient(cost, w), ca.jacobian(g, w), g], [w], [z]
     )
@@ -75,8 +75,8 @@ def step_applier(builder: ca.Function, wheelbase: float) -> ca.Function:
     Applies a QP step if it is finite and feasible (``check`` sums the solver's other outputs, so a NaN
     anywhere rejects it), then integrates the stages' arc lengths along the new plan.
     """
-    z, arc, kappa = ca.SX.sym("z", F.NW), ca.SX.sym("arc", F.HORIZON + 1), ca.SX.sym("kappa", F.HORIZON + 1)
-    s0, step, check = ca.SX.sym("s0"), ca.SX.sym("step", F.NW), ca.SX.sym("check")
+    z, arc, kappa = ca.SX.sym("z", formulation.NW), ca.SX.sym("arc", formulation.HORIZON + 1), ca.SX.sym("kappa", formulation.HORIZON + 1)
+    s0, step, check = ca.SX.sym("s0"), ca.SX.sym("step", formulation.NW), ca.SX.sym("check")
     a = ca.SX.sym("a", builder.sparsity_out("a"))
     lba, uba, lbx, ubx = (
         ca.SX.sym(name, builder.sparsity_out(name)) for name in ("lba", "uba", "lbx", "ubx")
@@ -95,8 +95,8 @@ def step_applier(builder: ca.Function, wheelbase: float) -> ca.Function:
         ca.logic_and(total == total, ca.fabs(total) < 1e12), violation < FEASIBILITY_TOLERANCE
     )
     new_z = ca.if_else(accepted, z + step, z)
-    kappas = [kappa[k] for k in range(F.HORIZON)]
-    plan = ca.vertcat(new_z, F.arc_lengths(ca.vertcat(new_z, arc), s0, kappas, wheelbase))
+    kappas = [kappa[k] for k in range(formulation.HORIZON)]
+    plan = ca.vertcat(new_z, formulation.arc_lengths(ca.vertcat(new_z, arc), s0, kappas, wheelbase))
     return ca.Function(
         "step_applier",
         [z, arc, kappa, s0, step, a, lba, uba, lbx, ubx, check],
@@ -104,7 +104,7 @@ def step_applier(builder: ca.Function, wheelbase: float) -> ca.Function:
     )
 
 
-def rti_iteration(tables: F.RacingLineTables, wheelbase: float) -> ca.Function:
+def rti_iteration(tables: formulation.RacingLineTables, wheelbase: float) -> ca.Function:
     """``(start, guess, p) -> (plan, failed)``: one SQP-RTI iteration from the warm-start plan ``guess``.
 
     ``start`` is the full state ``(s, n, alpha, v, delta)`` at which the plan begins.
@@ -117,15 +117,15 @@ def rti_iteration(tables: F.RacingLineTables, wheelbase: float) -> ca.Function:
         "hpipm",
         {"h": builder.sparsity_out("h"), "a": builder.sparsity_out("a")},
         {
-            "N": F.HORIZON,
-            "nx": [F.NX] * (F.HORIZON + 1),
-            "nu": [F.NU] * F.HORIZON + [0],
-            "ng": F.stage_constraint_counts(),
+            "N": formulation.HORIZON,
+            "nx": [formulation.NX] * (formulation.HORIZON + 1),
+            "nu": [formulation.NU] * formulation.HORIZON + [0],
+            "ng": formulation.stage_constraint_counts(),
             "error_on_fail": False,
             "hpipm": HPIPM_OPTIONS,
         },
     )
-    start, guess, p = ca.MX.sym("start", F.NX + 1), ca.MX.sym("guess", F.NPLAN), ca.MX.sym("p", len(P.NAMES))
+    start, guess, p = ca.MX.sym("start", formulation.NX + 1), ca.MX.sym("guess", formulation.NPLAN), ca.MX.sym("p", len(param_table.NAMES))
     built = builder(start, guess, p)
     qp = dict(zip(QP, built[:7], strict=True))
     z, arc, kappa = built[7:]
@@ -135,7 +135,7 @@ def rti_iteration(tables: F.RacingLineTables, wheelbase: float) -> ca.Function:
     plan, failed = applier(
         z, arc, kappa, start[0], solution["x"], qp["a"], qp["lba"], qp["uba"], qp["lbx"], qp["ubx"], check
     )
-    return F.guarded(
+    return formulation.guarded(
         ca.Function(
             "rti_iteration", [start, guess, p], [plan, failed], ["start", "guess", "p"], ["plan", "failed"]
         )
