@@ -1,7 +1,8 @@
 """Run configuration: one dataclass whose fields are the CLI flags, the YAML keys and the Python arguments.
 
 A run's settings come, each later one overriding, from the field defaults (the paper's setup, but for what
-attention loses: see the ``paper`` preset), a preset (:data:`PRESETS`), a YAML file and command-line flags.
+attention loses: see the ``paper`` preset), a preset (:data:`bpf_train.presets.PRESETS`), a YAML file and
+command-line flags.
 The pruning settings are :class:`bpf_prune.PruneConfig`'s own fields, nested as ``RunConfig.prune`` in
 Python and prefixed with ``prune_`` as flags and YAML keys (``--prune-importance magnitude``,
 ``prune_importance: magnitude``).
@@ -24,6 +25,7 @@ from transformers.integrations import INTEGRATION_TO_CALLBACK
 
 from bpf_prune import PruneConfig
 from bpf_train.models import EMBEDDED
+from bpf_train.presets import PRESETS
 from racellm_env.prompts import PROMPT_STYLES
 
 MODULES = ("mpc", "decision")
@@ -33,198 +35,266 @@ prune iteratively during RL, prune half during SFT and the rest during RL."""
 CONFIG_VERSION = 1
 """Version of the run-folder layout; a folder written by another version is refused."""
 
-PRESETS: dict[str, dict[str, Any]] = {
-    # the paper prunes like LLM-Pruner: whole KV groups and MLP channels, the same fraction in every layer
-    "paper": {"prune_attention": "kv_groups", "prune_allocation": "uniform"},
-    "cpu-quick": {
-        "sft_steps": 32,
-        "sft_batch_size": 4,
-        "sft_learning_rate": 1e-4,
-        "sft_examples": 128,
-        "rl_steps": 8,
-        "rl_prompts_per_step": 1,
-        "num_generations": 4,
-        "max_completion_length": 128,
-        "temperature": 0.7,
-        "rl_learning_rate": 1e-5,
-        "reward_duration": 6.0,
-        "calibration_samples": 4,
-        "sft_share": 0.9,
-        "history_samples": 3,
-        "prompt_style": "minimal",
-        "graded_form": True,
-        "train_track": "grand_tour",
-        "micro_batch_size": 4,
-        "save_steps": 8,
-        "eval_episodes": 2,
-        "eval_decision_cases": 16,
-    },
+SECTIONS: dict[str, str] = {
+    "run": "Parameters that choose what is trained: the module, the pruning recipe and its target, the seed",
+    "model": "Parameters that control the model",
+    "data": "Parameters that control the prompts and the SFT data",
+    "SFT": "Parameters that control the SFT stage",
+    "GRPO": "Parameters that control the GRPO stages (RL and ptp+r's recovery)",
+    "rewards": "Parameters that control the rewards' closed-loop simulations",
+    "training": "Parameters that both training stages share",
+    "pruning": "Parameters that control pruning (the --prune-* flags are bpf_prune.PruneConfig's fields)",
+    "evaluation": "Parameters that control the evaluation",
+    "output": "Parameters that control the run folder and its checkpoints",
+    "tracking": "Parameters that control experiment tracking",
 }
-PRESETS["cpu-study"] = {
-    **PRESETS["cpu-quick"],
-    "sft_steps": 64,
-    "calibration_samples": 16,
-    "sft_share": 0.5,
-    "rl_steps": 18,
-    "recovery_steps": 6,
-    "save_steps": 6,
-}
-"""Named bundles of settings. ``paper`` is the seed paper's setup (SFT 200 steps, RL 900, its pruning
-steps, LLM-Pruner's whole KV groups + MLP channels spread uniformly); ``cpu-quick`` runs end to end on a
-2-core CPU with the embedded model, with the same event structure scaled down but for BPF-SFT/RL's split:
-90% of the target during SFT, the last 10% over the RL events (at the 30% target, 1% of the prunable
-parameters per event: one or two GRPO steps of one prompt rebuild a 1% cut, not a 2.5% one; see the
-README); ``cpu-study`` is the schedule study's (benchmarks/study.py): the SFT of the recipe that kept a 20%
-BPF-SFT/RL controller within 10 points of its dense model on every seed (two epochs, the SFT event scored on
-16 SFT examples), RL a little longer, so that the RL events are two steps apart and each arm fits in 30
-minutes, and BPF-SFT/RL's target split half and half as the paper does. The CPU presets prune
-with :class:`bpf_prune.PruneConfig`'s defaults (see the README's bpf_prune section for the measurements
-behind them)."""
+"""Section -> its title: the headings of :class:`RunConfig`'s fields and of ``bpf-train run --help``."""
 
 
-def _help(text: str, choices: tuple | None = None) -> dict:
-    return {"help": text, "choices": choices} if choices else {"help": text}
+def _help(section: str, text: str, choices: tuple | None = None) -> dict:
+    """A field's metadata: its ``section`` (a key of :data:`SECTIONS`), help and allowed values."""
+    return {"section": section, "help": text, **({"choices": choices} if choices else {})}
 
 
 @dataclass
 class RunConfig:
-    """Everything a ``bpf-train`` run needs; see each field's help."""
+    """Everything a ``bpf-train`` run needs; each field's help is in its metadata (``bpf-train run --help``).
 
-    model: str = field(
-        default=EMBEDDED,
-        metadata=_help("Model: 'embedded:smollm2-135m-instruct', a local HF folder or a hub id."),
+    Parameters:
+        > Parameters that choose what is trained: the module, the pruning recipe and its target, the seed
+
+        module, recipe, target, preset, seed
+
+        > Parameters that control the model
+
+        model, dtype, lora, lora_r, lora_alpha
+
+        > Parameters that control the prompts and the SFT data
+
+        train_track, history_samples, prompt_style, decision_context, sft_examples, teacher_budget
+
+        > Parameters that control the SFT stage
+
+        sft_steps, sft_batch_size, sft_learning_rate, max_length
+
+        > Parameters that control the GRPO stages (RL and ptp+r's recovery)
+
+        rl_steps, rl_prompts_per_step, num_generations, max_completion_length, temperature, rl_learning_rate,
+        beta, scale_rewards, recovery_steps
+
+        > Parameters that control the rewards' closed-loop simulations
+
+        reward_workers, reward_duration, graded_form
+
+        > Parameters that both training stages share
+
+        micro_batch_size, max_grad_norm
+
+        > Parameters that control pruning (the --prune-* flags are bpf_prune.PruneConfig's fields)
+
+        prune, calibration_samples, rl_prune_events, sft_share
+
+        > Parameters that control the evaluation
+
+        eval_track, eval_episodes, eval_decision_cases
+
+        > Parameters that control the run folder and its checkpoints
+
+        run_dir, overwrite, save_steps
+
+        > Parameters that control experiment tracking
+
+        report_to
+    """
+
+    # Parameters that choose what is trained
+    module: str = field(default="mpc", metadata=_help("run", "Which LLM module to train.", MODULES))
+    recipe: str = field(
+        default="bpf-sft-rl", metadata=_help("run", "Pruning schedule (the paper's arms).", RECIPES)
     )
-    module: str = field(default="mpc", metadata=_help("Which LLM module to train.", MODULES))
-    recipe: str = field(default="bpf-sft-rl", metadata=_help("Pruning schedule (the paper's arms).", RECIPES))
     target: float = field(
         default=0.3,
-        metadata=_help("Final pruning ratio: fraction of the prunable parameters removed, in [0, 1)."),
+        metadata=_help("run", "Final pruning ratio: fraction of the prunable parameters removed, in [0, 1)."),
     )
     preset: str | None = field(
         default=None,
-        metadata=_help("Preset whose settings the run starts from (then YAML, then flags).", tuple(PRESETS)),
-    )
-    seed: int = field(default=0, metadata=_help("Seed of data, sampling and training."))
-    run_dir: str | None = field(
-        default=None, metadata=_help("Run folder; default runs/<module>-<recipe>-<target>-s<seed>.")
-    )
-    overwrite: bool = field(
-        default=False, metadata=_help("Replace a finished run in run_dir instead of refusing.")
-    )
-    report_to: str = field(
-        default="none",
         metadata=_help(
-            "Experiment tracker of losses, reward terms, pruning events and evaluation scores, as transformers "
-            "names them (TensorBoard: the tensorboard extra, logs under the stage folders' runs/).",
-            ("none", "all", *INTEGRATION_TO_CALLBACK),
+            "run", "Preset whose settings the run starts from (then YAML, then flags).", tuple(PRESETS)
         ),
+    )
+    seed: int = field(default=0, metadata=_help("run", "Seed of data, sampling and training."))
+
+    # Parameters that control the model
+    model: str = field(
+        default=EMBEDDED,
+        metadata=_help("model", "Model: 'embedded:smollm2-135m-instruct', a local HF folder or a hub id."),
     )
     dtype: str = field(
-        default="float32", metadata=_help("Weights' dtype.", ("float32", "bfloat16", "float16"))
+        default="float32", metadata=_help("model", "Weights' dtype.", ("float32", "bfloat16", "float16"))
     )
+    lora: bool = field(
+        default=False,
+        metadata=_help("model", "Train LoRA adapters instead of all weights (pruning slices them too)."),
+    )
+    lora_r: int = field(default=16, metadata=_help("model", "LoRA rank."))
+    lora_alpha: int = field(default=32, metadata=_help("model", "LoRA scaling numerator."))
 
-    sft_steps: int = field(default=200, metadata=_help("SFT optimizer steps."))
-    sft_batch_size: int = field(default=8, metadata=_help("SFT examples per step."))
-    sft_learning_rate: float = field(
-        default=2e-5, metadata=_help("SFT peak learning rate (cosine schedule).")
+    # Parameters that control the prompts and the SFT data
+    train_track: str = field(
+        default="training_ring",
+        metadata=_help("data", "Track of the training episodes (built-in name or CSV)."),
     )
-    teacher_budget: int = field(
-        default=40,
-        metadata=_help(
-            "Simulator trials of the teacher search per behaviour and target (cached); 0 = hand-tuned reference."
-        ),
-    )
-    sft_examples: int = field(
-        default=4000, metadata=_help("SFT examples generated (training commands only).")
-    )
-    max_length: int = field(default=4096, metadata=_help("Longest tokenized SFT example (prompt + answer)."))
-    micro_batch_size: int = field(
-        default=4,
-        metadata=_help("Sequences per forward/backward pass (gradient accumulation makes up the batch)."),
-    )
-
-    rl_steps: int = field(default=900, metadata=_help("GRPO optimizer steps."))
-    rl_prompts_per_step: int = field(default=2, metadata=_help("Distinct prompts per GRPO step."))
-    num_generations: int | None = field(
-        default=None, metadata=_help("GRPO group size; default 4 (mpc) or 8 (decision), as in the paper.")
-    )
-    max_completion_length: int | None = field(
-        default=None, metadata=_help("Longest completion in tokens; default 750 (mpc) or 250 (decision).")
-    )
-    temperature: float = field(default=1.0, metadata=_help("Sampling temperature of GRPO generations."))
-    rl_learning_rate: float = field(
-        default=5e-6, metadata=_help("GRPO peak learning rate (cosine schedule).")
-    )
-    beta: float = field(default=0.0, metadata=_help("KL coefficient of GRPO (0: no reference model)."))
-    scale_rewards: str = field(
-        default="group",
-        metadata=_help(
-            "GRPO advantage scaling: divide by the group's reward std ('group', the paper's), the batch's, or "
-            "not at all ('none': a group of near-equal rewards then moves the policy little).",
-            ("group", "batch", "none"),
-        ),
-    )
-    max_grad_norm: float = field(default=0.1, metadata=_help("Gradient clipping of both stages."))
-    recovery_steps: int | None = field(
-        default=None, metadata=_help("ptp+r: RL steps after pruning; default a third of rl_steps.")
-    )
-    reward_workers: int = field(
-        default=2, metadata=_help("Processes that run the closed-loop simulations of the rewards.")
-    )
-    reward_duration: float | None = field(
-        default=None, metadata=_help("Seconds driven per reward simulation; default: the env's.")
-    )
-    history_samples: int = field(default=10, metadata=_help("Rows of state history in the prompts."))
+    history_samples: int = field(default=10, metadata=_help("data", "Rows of state history in the prompts."))
     prompt_style: str = field(
         default="full",
         metadata=_help(
+            "data",
             "Prompt variant: 'full' (RobotxR1's), 'compact' or 'minimal' (about a quarter of full's tokens).",
             PROMPT_STYLES,
-        ),
-    )
-    graded_form: bool = field(
-        default=False,
-        metadata=_help(
-            "Partial credit in the env's form terms, so that a group of broken answers still has a reward "
-            "spread (False: RobotxR1's all-or-nothing terms)."
         ),
     )
     decision_context: bool = field(
         default=False,
         metadata=_help(
+            "data",
             "MPC module: every training and evaluation prompt holds the adherence rule's decision answer, so "
-            "the module learns with the text a cascade's decision module gives it (the paper's y_D)."
+            "the module learns with the text a cascade's decision module gives it (the paper's y_D).",
         ),
     )
-    train_track: str = field(
-        default="training_ring", metadata=_help("Track of the training episodes (built-in name or CSV).")
+    sft_examples: int = field(
+        default=4000, metadata=_help("data", "SFT examples generated (training commands only).")
+    )
+    teacher_budget: int = field(
+        default=40,
+        metadata=_help(
+            "data",
+            "Simulator trials of the teacher search per behaviour and target (cached); 0 = hand-tuned reference.",
+        ),
     )
 
+    # Parameters that control the SFT stage
+    sft_steps: int = field(default=200, metadata=_help("SFT", "SFT optimizer steps."))
+    sft_batch_size: int = field(default=8, metadata=_help("SFT", "SFT examples per step."))
+    sft_learning_rate: float = field(
+        default=2e-5, metadata=_help("SFT", "SFT peak learning rate (cosine schedule).")
+    )
+    max_length: int = field(
+        default=4096, metadata=_help("SFT", "Longest tokenized SFT example (prompt + answer).")
+    )
+
+    # Parameters that control the GRPO stages
+    rl_steps: int = field(default=900, metadata=_help("GRPO", "GRPO optimizer steps."))
+    rl_prompts_per_step: int = field(default=2, metadata=_help("GRPO", "Distinct prompts per GRPO step."))
+    num_generations: int | None = field(
+        default=None,
+        metadata=_help("GRPO", "GRPO group size; default 4 (mpc) or 8 (decision), as in the paper."),
+    )
+    max_completion_length: int | None = field(
+        default=None,
+        metadata=_help("GRPO", "Longest completion in tokens; default 750 (mpc) or 250 (decision)."),
+    )
+    temperature: float = field(
+        default=1.0, metadata=_help("GRPO", "Sampling temperature of GRPO generations.")
+    )
+    rl_learning_rate: float = field(
+        default=5e-6, metadata=_help("GRPO", "GRPO peak learning rate (cosine schedule).")
+    )
+    beta: float = field(
+        default=0.0, metadata=_help("GRPO", "KL coefficient of GRPO (0: no reference model).")
+    )
+    scale_rewards: str = field(
+        default="group",
+        metadata=_help(
+            "GRPO",
+            "GRPO advantage scaling: divide by the group's reward std ('group', the paper's), the batch's, or "
+            "not at all ('none': a group of near-equal rewards then moves the policy little).",
+            ("group", "batch", "none"),
+        ),
+    )
+    recovery_steps: int | None = field(
+        default=None, metadata=_help("GRPO", "ptp+r: RL steps after pruning; default a third of rl_steps.")
+    )
+
+    # Parameters that control the rewards' closed-loop simulations
+    reward_workers: int = field(
+        default=2, metadata=_help("rewards", "Processes that run the closed-loop simulations of the rewards.")
+    )
+    reward_duration: float | None = field(
+        default=None, metadata=_help("rewards", "Seconds driven per reward simulation; default: the env's.")
+    )
+    graded_form: bool = field(
+        default=False,
+        metadata=_help(
+            "rewards",
+            "Partial credit in the env's form terms, so that a group of broken answers still has a reward "
+            "spread (False: RobotxR1's all-or-nothing terms).",
+        ),
+    )
+
+    # Parameters that both training stages share
+    micro_batch_size: int = field(
+        default=4,
+        metadata=_help(
+            "training", "Sequences per forward/backward pass (gradient accumulation makes up the batch)."
+        ),
+    )
+    max_grad_norm: float = field(
+        default=0.1, metadata=_help("training", "Gradient clipping of both stages.")
+    )
+
+    # Parameters that control pruning
     prune: PruneConfig = field(
-        default_factory=PruneConfig, metadata=_help("Pruning settings (flags --prune-*).")
+        default_factory=PruneConfig, metadata=_help("pruning", "Pruning settings (flags --prune-*).")
     )
     calibration_samples: int = field(
         default=8,
         metadata=_help(
+            "pruning",
             "Importance scores' calibration: SFT examples for SFT-stage events; for RL-stage ones the most "
-            "recent GRPO batches, the best completion of each prompt group in them."
+            "recent GRPO batches, the best completion of each prompt group in them.",
         ),
     )
-    rl_prune_events: int = field(default=3, metadata=_help("Pruning events during RL (BPF-RL, BPF-SFT/RL)."))
+    rl_prune_events: int = field(
+        default=3, metadata=_help("pruning", "Pruning events during RL (BPF-RL, BPF-SFT/RL).")
+    )
     sft_share: float = field(
-        default=0.5, metadata=_help("BPF-SFT/RL: part of the target pruned during SFT (the paper: 0.5).")
+        default=0.5,
+        metadata=_help("pruning", "BPF-SFT/RL: part of the target pruned during SFT (the paper: 0.5)."),
     )
 
-    lora: bool = field(
-        default=False, metadata=_help("Train LoRA adapters instead of all weights (pruning slices them too).")
+    # Parameters that control the evaluation
+    eval_track: str = field(
+        default="grand_tour", metadata=_help("evaluation", "Track of the evaluation episodes.")
     )
-    lora_r: int = field(default=16, metadata=_help("LoRA rank."))
-    lora_alpha: int = field(default=32, metadata=_help("LoRA scaling numerator."))
+    eval_episodes: int = field(
+        default=2, metadata=_help("evaluation", "Episodes (seeds) per evaluation command.")
+    )
+    eval_decision_cases: int = field(
+        default=80, metadata=_help("evaluation", "Decision cases in the decision evaluation.")
+    )
 
-    eval_track: str = field(default="grand_tour", metadata=_help("Track of the evaluation episodes."))
-    eval_episodes: int = field(default=2, metadata=_help("Episodes (seeds) per evaluation command."))
-    eval_decision_cases: int = field(default=80, metadata=_help("Decision cases in the decision evaluation."))
-    save_steps: int = field(default=50, metadata=_help("Checkpoint every this many steps (resumable)."))
+    # Parameters that control the run folder and its checkpoints
+    run_dir: str | None = field(
+        default=None,
+        metadata=_help("output", "Run folder; default runs/<module>-<recipe>-<target>-s<seed>."),
+    )
+    overwrite: bool = field(
+        default=False, metadata=_help("output", "Replace a finished run in run_dir instead of refusing.")
+    )
+    save_steps: int = field(
+        default=50, metadata=_help("output", "Checkpoint every this many steps (resumable).")
+    )
+
+    # Parameters that control experiment tracking
+    report_to: str = field(
+        default="none",
+        metadata=_help(
+            "tracking",
+            "Experiment tracker of losses, reward terms, pruning events and evaluation scores, as transformers "
+            "names them (TensorBoard: the tensorboard extra, logs under the stage folders' runs/).",
+            ("none", "all", *INTEGRATION_TO_CALLBACK),
+        ),
+    )
 
     def __post_init__(self):
         if isinstance(self.prune, dict):
@@ -375,13 +445,19 @@ def resolve(
 
 
 def add_dataclass_arguments(
-    parser: argparse.ArgumentParser, cls, prefix: str = "", skip: tuple[str, ...] = ()
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    cls,
+    prefix: str = "",
+    skip: tuple[str, ...] = (),
+    groups: dict[str, argparse._ArgumentGroup] | None = None,
 ) -> None:
     """One flag per field of dataclass ``cls`` (``--<prefix><name>``, dashes for underscores), help from the
-    field's metadata. Flags default to 'not given', so what a preset or YAML file set is kept."""
+    field's metadata. Flags default to 'not given', so what a preset or YAML file set is kept. With ``groups``
+    (section -> argument group), each flag goes in the group of its field's ``section``."""
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
+        target = groups[f.metadata["section"]] if groups else parser
         name = prefix + f.name
         kind = _base_type(f.type)
         kwargs: dict[str, Any] = {
@@ -390,7 +466,7 @@ def add_dataclass_arguments(
             "help": f.metadata.get("help", ""),
         }
         if kind is bool:
-            parser.add_argument(
+            target.add_argument(
                 "--" + name.replace("_", "-"), action=argparse.BooleanOptionalAction, **kwargs
             )
             continue
@@ -402,13 +478,15 @@ def add_dataclass_arguments(
             kwargs.update(nargs="+", type=str)
         else:
             kwargs["type"] = kind
-        parser.add_argument("--" + name.replace("_", "-"), **kwargs)
+        target.add_argument("--" + name.replace("_", "-"), **kwargs)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags of :class:`RunConfig`, with the pruning fields as ``--prune-*``."""
-    add_dataclass_arguments(parser, RunConfig, skip=("prune",))
-    add_dataclass_arguments(parser, PruneConfig, prefix="prune_")
+    """The flags of :class:`RunConfig` in one argument group per section, with the pruning fields as
+    ``--prune-*`` in the pruning group."""
+    groups = {section: parser.add_argument_group(section, title) for section, title in SECTIONS.items()}
+    add_dataclass_arguments(parser, RunConfig, skip=("prune",), groups=groups)
+    add_dataclass_arguments(groups["pruning"], PruneConfig, prefix="prune_")
 
 
 def _layers(text: str):

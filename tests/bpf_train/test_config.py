@@ -1,12 +1,16 @@
 """RunConfig: presets, YAML and flags are one thing; bad input names the key and the allowed values."""
 
 import argparse
+import dataclasses
+import inspect
 
 import pytest
 import yaml
 
+from bpf_prune import PruneConfig
 from bpf_train.cli import main
-from bpf_train.config import PRESETS, RunConfig, add_arguments, resolve
+from bpf_train.config import SECTIONS, RunConfig, add_arguments, resolve
+from bpf_train.presets import PRESETS
 
 
 def test_sources_override_in_order(tmp_path):
@@ -77,3 +81,22 @@ def test_cli_reports_errors_without_a_traceback(capsys, tmp_path):
     assert "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["run", "--recipe", "magic"])
+
+
+def test_every_field_is_documented_and_listed_under_its_section():
+    sections = {
+        title: [f.name for f in dataclasses.fields(RunConfig) if f.metadata["section"] == section]
+        for section, title in SECTIONS.items()
+    }
+    documented = {}
+    for part in inspect.getdoc(RunConfig).split("> ")[1:]:
+        title, _, names = part.partition("\n")
+        documented[title] = [name.strip() for name in names.split(",") if name.strip()]
+    assert documented == sections
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    groups = {group.title: [action.dest for action in group._group_actions] for group in parser._action_groups}
+    for section, title in SECTIONS.items():
+        own = [name for name in sections[title] if name != "prune"]
+        expected = own + [f"prune_{f.name}" for f in dataclasses.fields(PruneConfig)] * (section == "pruning")
+        assert groups[section] == expected
