@@ -1,4 +1,5 @@
-"""What fast CPU decoding (``bpf_train.decoding``) saves: GEMM shapes, then a GRPO group's generation.
+"""What fast CPU decoding (``bpf_train.speedups.decoding``) saves: GEMM shapes, then a GRPO group's
+generation.
 
     python benchmarks/bench_decode.py                           # the embedded SmolLM2-135M, 2 threads
     python benchmarks/bench_decode.py --model runs/x/sft/final  # a (pruned) run's model
@@ -7,7 +8,7 @@ First ``x @ W.T`` (``nn.Linear``) against ``(W @ x.T).T`` (and the same with ``x
 output of a previous such product is) for the model's MLP up-projection shape at several row counts (60
 copies of the weight, so that it is read from memory as in a forward pass); then one GRPO group's generation,
 ``--rows`` copies of a training prompt sampled for ``--tokens`` tokens: plain ``generate``, with the shared
-prompt prefill (``bpf_train.generation``), and with fast decoding on top.
+prompt prefill (``bpf_train.speedups.generation``), and with fast decoding on top.
 Each variant runs ``--repeats`` times from the same seed (the tokens must be the same); figures are the lower
 quartile of the repeats' times (the best of 3), and that per decoded token, prefill included.
 """
@@ -23,9 +24,9 @@ from torch.nn import functional as F
 
 import racellm_env  # noqa: F401  (registers the envs)
 from bpf_prune import load_pruned
-from bpf_train.decoding import fast_decoding
-from bpf_train.generation import share_prompt_prefill
 from bpf_train.models import EMBEDDED, load_model_and_tokenizer, load_tokenizer
+from bpf_train.speedups.decoding import fast_decoding
+from bpf_train.speedups.generation import share_prompt_prefill
 
 
 def _seconds(fn, repeats: int) -> float:

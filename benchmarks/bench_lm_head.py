@@ -1,4 +1,5 @@
-"""What projecting only the labelled positions saves (``bpf_train.lm_head``): a training pass, both ways.
+"""What projecting only the labelled positions saves (``bpf_train.speedups.lm_head``): a training pass,
+both ways.
 
     python benchmarks/bench_lm_head.py                           # the embedded SmolLM2-135M, 2 threads
     python benchmarks/bench_lm_head.py --model runs/x/sft/final  # a (pruned) run's model
@@ -6,10 +7,11 @@
 Two batches, as the CPU presets train on them, each run forward and backward through TRL's fused LM head
 (``add_fused_lm_head``, what TRL's SFT and GRPO trainers call): one GRPO group (``--rows`` copies of a
 training prompt, each with a ``--tokens``-token answer, the prompt read once as in training:
-``bpf_train.generation.share_prompt_forward``) and one SFT micro-batch (``--rows`` different prompts with
-their answers, right-padded). Only the answers are labelled. Each batch runs with the head projecting every
-position (TRL's default on a CPU) and only the labelled ones, alternately, ``--repeats`` times; figures are
-the lower quartile of each one's times (the best of 3) and the largest difference of the log-probabilities.
+``bpf_train.speedups.generation.share_prompt_forward``) and one SFT micro-batch (``--rows`` different
+prompts with their answers, right-padded). Only the answers are labelled. Each batch runs with the head
+projecting every position (TRL's default on a CPU) and only the labelled ones, alternately, ``--repeats``
+times; figures are the lower quartile of each one's times (the best of 3) and the largest difference of the
+log-probabilities.
 """
 
 from __future__ import annotations
@@ -22,9 +24,9 @@ import torch
 from trl.trainer.utils import add_fused_lm_head
 
 from bench_decode import load_model, training_prompt_ids
-from bpf_train.generation import share_prompt_forward
-from bpf_train.lm_head import labelled_positions_only
 from bpf_train.models import EMBEDDED
+from bpf_train.speedups.generation import share_prompt_forward
+from bpf_train.speedups.lm_head import labelled_positions_only
 
 
 def _batch(prompts: list[list[int]], tokens: int, pad: int) -> dict[str, torch.Tensor]:

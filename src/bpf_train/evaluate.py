@@ -27,8 +27,8 @@ import torch
 
 import racellm_env  # noqa: F401  (registers the envs)
 from bpf_train.config import RunConfig
-from bpf_train.decoding import fast_decoding
 from bpf_train.progress import track
+from bpf_train.speedups.decoding import fast_decoding
 from racellm_env import behaviors, prompts
 from racellm_env.envs.decision import judge
 

@@ -23,10 +23,10 @@ from transformers import TrainerCallback
 
 from bpf_prune import BPFCallback, Schedule, load_pruned, save_uniform
 from bpf_train.config import RunConfig
-from bpf_train.decoding import fast_decoding
-from bpf_train.generation import share_prompt_forward, share_prompt_prefill
-from bpf_train.lm_head import labelled_positions_only
 from bpf_train.rewards import EnvRewards
+from bpf_train.speedups.decoding import fast_decoding
+from bpf_train.speedups.generation import share_prompt_forward, share_prompt_prefill
+from bpf_train.speedups.lm_head import labelled_positions_only
 
 FINAL = "final"
 """Sub-folder holding a finished stage's model and tokenizer."""
@@ -314,7 +314,7 @@ def _fit(trainer, prune: list[BPFCallback], resume: Path | None, tokenizer, fold
     off, e.g. by a full disk, leaves no ``final`` folder, so the stage resumes from its last checkpoint).
 
     Pruning callbacks are attached to the trainer: under DDP they re-build the wrapper after each event. TRL's
-    fused LM head projects only the answers' positions (:mod:`bpf_train.lm_head`).
+    fused LM head projects only the answers' positions (:mod:`bpf_train.speedups.lm_head`).
     """
     for callback in prune:
         callback.attach(trainer)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
-from bpf_train.generation import share_prompt_forward, share_prompt_prefill
+from bpf_train.speedups.generation import share_prompt_forward, share_prompt_prefill
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import pytest
 import torch
 from transformers import AutoModelForCausalLM
 
-from bpf_train.lm_head import labelled_positions_only
+from bpf_train.speedups.lm_head import labelled_positions_only
 
 trl_utils = pytest.importorskip("trl.trainer.utils")
 if not hasattr(trl_utils, "add_fused_lm_head"):

@@ -6,8 +6,8 @@ from torch import nn
 from transformers import AutoModelForCausalLM, AutoTokenizer
 from transformers.cache_utils import DynamicLayer
 
-from bpf_train.decoding import SKINNY_ROWS, GrowingLayer, fast_decoding
-from bpf_train.generation import share_prompt_prefill
+from bpf_train.speedups.decoding import SKINNY_ROWS, GrowingLayer, fast_decoding
+from bpf_train.speedups.generation import share_prompt_prefill
 
 
 @pytest.fixture(scope="module")

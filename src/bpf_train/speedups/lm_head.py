@@ -8,7 +8,7 @@ compiled, and every position means that the 49152-word head of SmolLM2 runs four
 forward recomputed in the backward, two gradient products) over the prompt as well as the answer: for a
 GRPO group, four copies of a ~270-token prompt under ~90-token answers. :func:`labelled_positions_only`
 makes the head take the labelled positions on a CPU as it does on CUDA; log-probabilities, entropies and
-gradients are the same to float rounding (``tests/bpf_train/test_lm_head.py``).
+gradients are the same to float rounding (``tests/bpf_train/speedups/test_lm_head.py``).
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ and generation continues from it. :func:`share_prompt_forward` does the same for
 batch whose rows begin alike (a group's prompt) runs that prefix once and the rest of every row on top of
 its cache, so the gradient of the prompt's part is computed once instead of once per completion. Both are
 exact: what is sampled is unchanged, and the log-probabilities and gradients agree with the plain pass to
-float rounding (tests/bpf_train/test_generation.py).
+float rounding (tests/bpf_train/speedups/test_generation.py).
 """
 
 from __future__ import annotations

@@ -7,8 +7,8 @@ result on in the usual layout), and transformers' ``DynamicCache`` appends a tok
 copying each layer's whole cache once per token. :func:`fast_decoding` wraps ``generate`` so that, for the call, every
 ``nn.Linear`` given at most :data:`SKINNY_ROWS` rows takes the second product and the cache appends in
 place. Both are exact up to float rounding (the products sum in another order; the generated tokens of
-``tests/bpf_train/test_decoding.py`` are identical); ``benchmarks/bench_decode.py`` measures what they save.
-On other devices ``generate`` is returned unchanged.
+``tests/bpf_train/speedups/test_decoding.py`` are identical); ``benchmarks/bench_decode.py`` measures what
+they save. On other devices ``generate`` is returned unchanged.
 """
 
 from __future__ import annotations
