@@ -49,8 +49,8 @@ CPU_STUDY: dict[str, Any] = {
     "recovery_steps": 6,
     "save_steps": 6,
 }
-"""The schedule study's runs (``benchmarks/study.py``): cpu-quick with two SFT epochs, RL events two steps apart,
-and BPF-SFT/RL's target split half and half as in the paper."""
+"""The schedule study's runs (``benchmarks/study.py``): cpu-quick with two SFT epochs, RL events two steps
+apart, and BPF-SFT/RL's target split half and half as in the paper."""
 
 PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "cpu-quick": CPU_QUICK, "cpu-study": CPU_STUDY}
 """Preset name -> settings; the names are ``--preset``'s choices."""

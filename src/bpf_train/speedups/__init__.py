@@ -1,9 +1,10 @@
 """Speed patches of the training and evaluation passes; each gives the plain path's results.
 
-:mod:`bpf_train.stages` applies all three to its trainers, and :mod:`bpf_train.evaluate` applies fast decoding.
-Each one changes where the time goes, not what is computed: the generated tokens are the same, and
-log-probabilities and gradients agree with the plain path up to float rounding. The tests under ``tests/bpf_train/speedups/`` check this, and ``benchmarks/bench_decode.py`` and
-``benchmarks/bench_lm_head.py`` measure the savings.
+:mod:`bpf_train.stages` applies all three to its trainers, and :mod:`bpf_train.evaluate` applies fast
+decoding. Each one changes where the time goes, not what is computed: the generated tokens are the same, and
+log-probabilities and gradients agree with the plain path up to float rounding. The tests under
+``tests/bpf_train/speedups/`` check this; ``benchmarks/bench_decode.py`` and ``benchmarks/bench_lm_head.py``
+measure the savings.
 
 ==========================  ==========================================================================
 module                      what it does
