@@ -1,40 +1,13 @@
 """How much, where: ``Pruner.prune_to(ratio)`` removes the lowest-scoring groups up to a cumulative ratio.
 
-The ratio is the fraction of *prunable* parameters removed since the dense model (the q/k/v/o and
-gate/up/down weights and biases of the prunable layers; in unstructured mode the weight matrices of those
-layers). Every report also gives it as a fraction of all parameters. Ratios are cumulative: ``prune_to(0.1)``
-then ``prune_to(0.2)`` removes 20% in total, re-scoring the model before the second event. The dense sizes
-are recorded in ``config.bpf_dense`` (see :mod:`bpf_prune.surgery`), so a model saved mid-way and pruned
-again by a new ``Pruner`` (SFT stage, then RL stage) keeps counting from the dense model.
-
-What attention loses (``attention``): ``none`` (MLP channels only), ``query_heads`` (the same number of
-query heads from every KV group, KV heads kept) or ``kv_groups`` (whole KV groups with their query heads); see
-:mod:`bpf_prune.groups`. Attention parameters count as prunable in every case, so a ratio means the same
-model size whatever is removed.
-
-Allocation of the structured ratio over the prunable layers:
-
-- ``uniform``: every prunable layer loses the same fraction of its prunable parameters. Attention loses
-  whole units (one KV group, or one query head from every KV group), the count nearest to the ratio, at least
-  one kept and never more than the MLP left by earlier events can make up for; the MLP makes up the rest,
-  rounded to the nearest channel (or multiple of ``mlp_align``). So the ratio lands within half an MLP channel
-  (half of ``mlp_align`` channels) per layer of the target, on either side, unless a layer is at its minimum;
-  all prunable layers keep equal shapes.
-- ``sensitivity``: layer ``l`` loses a fraction ``r_l`` proportional to ``1 / c_l``, where ``c_l`` is the
-  Taylor cost (the summed scores) of the groups a uniform cut of ``ratio`` would remove from it now; the
-  ``r_l`` are scaled so that the layers together lose ``ratio`` (each within what it has already lost and what
-  it can lose), and each layer is then cut like a uniform layer at its own ``r_l``. If a layer's cost grows
-  with the square of its cut, these fractions minimise the summed cost; the rounding of each layer's counts
-  may leave the total a little above or below the target.
-- ``global``: groups of all prunable layers are ranked together by score per parameter.
-
-``mlp_align`` rounds every kept intermediate size to the nearest multiple (e.g. 256 for llama.cpp k-quants,
-64 or 32 for small models), so a deployment needs no padding; the reached ratio can then miss the target on
-either side. A ``prune_to`` that ends more than :data:`RATIO_TOLERANCE` from its target warns.
-
-With more than one process (``torch.distributed`` initialised), ``prune_to`` is a collective: scores are
-averaged over the ranks, the ranks are checked to agree before and after the cut, and a DDP wrapper passed
-as the model gets a new reducer (see :mod:`bpf_prune.distributed`).
+``ratio`` is the fraction of the *prunable* parameters (q/k/v/o and gate/up/down of the prunable layers)
+removed since the dense model, whose sizes ``config.bpf_dense`` records (:mod:`bpf_prune.surgery`): a model
+saved and pruned again by a new :class:`Pruner` keeps counting from them. The options are
+:class:`PruneConfig`'s: ``importance`` and ``taylor`` (:mod:`bpf_prune.importance`), ``mode``, what
+``attention`` loses (:mod:`bpf_prune.groups`), the ``allocation`` of the ratio over the ``layers``
+(``uniform``, ``sensitivity``, ``global``) and ``mlp_align``. A ``prune_to`` that ends farther than
+:data:`RATIO_TOLERANCE` from its target warns; under ``torch.distributed`` it is a collective
+(:mod:`bpf_prune.distributed`). How each option decides, and its measurements: docs/pruning.md.
 """
 
 from __future__ import annotations
