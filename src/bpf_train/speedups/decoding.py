@@ -1,14 +1,10 @@
 """Decoding a few rows at a time on a CPU: the same tokens, sooner.
 
-Two costs of a CPU decoding step are not the model's arithmetic. PyTorch's GEMM multiplies a few rows by a
-weight (``x @ W.T``, what ``nn.Linear`` does) about half as fast as it multiplies the weight by the rows
-(``(W @ x.T).T``, with ``x`` contiguous: rows stored transposed are as slow again, so each product hands its
-result on in the usual layout), and transformers' ``DynamicCache`` appends a token by concatenation,
-copying each layer's whole cache once per token. :func:`fast_decoding` wraps ``generate`` so that, for the call, every
-``nn.Linear`` given at most :data:`SKINNY_ROWS` rows takes the second product and the cache appends in
-place. Both are exact up to float rounding (the products sum in another order; the generated tokens of
-``tests/bpf_train/speedups/test_decoding.py`` are identical); ``benchmarks/bench_decode.py`` measures what
-they save. On other devices ``generate`` is returned unchanged.
+:func:`fast_decoding` wraps ``generate`` so that, for the call, every ``nn.Linear`` given at most
+:data:`SKINNY_ROWS` rows computes ``(W @ x.T).T`` instead of ``x @ W.T``, and transformers' ``DynamicCache``
+appends each token in place instead of copying the layer's whole cache. The generated tokens are those of
+plain generation (the products agree to float rounding: ``tests/bpf_train/speedups/test_decoding.py``);
+``benchmarks/bench_decode.py`` measures the saving. On other devices ``generate`` is returned unchanged.
 """
 
 from __future__ import annotations
@@ -68,7 +64,8 @@ def _skinny_forward(linear: nn.Linear) -> Callable[[torch.Tensor], torch.Tensor]
     def forward(x: torch.Tensor) -> torch.Tensor:
         if x.numel() > SKINNY_ROWS * x.shape[-1]:
             return F.linear(x, linear.weight, linear.bias)
-        # fast only on contiguous rows (see the module docstring), so the result is made contiguous too
+        # W @ x.T is fast only with x contiguous (rows stored transposed are as slow as x @ W.T), so the
+        # result is handed on contiguous too
         rows = x.reshape(-1, x.shape[-1]).contiguous()
         if linear.bias is None:
             out = torch.mm(linear.weight, rows.t())
@@ -105,9 +102,9 @@ def _growing(cache: DynamicCache) -> DynamicCache:
 
 
 def fast_decoding(model: nn.Module, generate: Callable) -> Callable:
-    """``generate`` (``model``'s, or a wrapper of it) with in-place cache appends and, on a CPU, skinny
-    linear products (see the module docstring). A cache passed in is converted; without one, a
-    ``DynamicCache`` for ``model`` is made and passed."""
+    """On a CPU, ``generate`` (``model``'s, or a wrapper of it) with in-place cache appends and skinny linear
+    products ``(W @ x.T).T``; on other devices, ``generate`` itself. A cache passed in is converted; without
+    one, a ``DynamicCache`` for ``model`` is made and passed."""
     if next(model.parameters()).device.type != "cpu":
         return generate
 

@@ -1,14 +1,10 @@
 """TRL's fused LM head on a CPU: project only the positions that are scored.
 
-TRL (1.20 and later) trains SFT and GRPO through a fused LM head (``trl.trainer.utils.add_fused_lm_head``):
-each labelled token's log-probability without the (batch, length, vocabulary) logits. Where Triton runs
-(CUDA, XPU) the head projects only the labelled positions; elsewhere it projects every position and zeroes
-the rest, so that a compiling backend (Neuron) sees the same tile shapes in every batch. On a CPU nothing is
-compiled, and every position means that the 49152-word head of SmolLM2 runs four times (its forward, the
-forward recomputed in the backward, two gradient products) over the prompt as well as the answer: for a
-GRPO group, four copies of a ~270-token prompt under ~90-token answers. :func:`labelled_positions_only`
-makes the head take the labelled positions on a CPU as it does on CUDA; log-probabilities, entropies and
-gradients are the same to float rounding (``tests/bpf_train/speedups/test_lm_head.py``).
+TRL (1.20 and later) trains SFT and GRPO through a fused LM head (``trl.trainer.utils.add_fused_lm_head``)
+that projects only the labelled positions where Triton runs (CUDA, XPU) and every position elsewhere.
+:func:`labelled_positions_only` makes it project only the labelled positions on a CPU too: log-probabilities,
+entropies and gradients are the same to float rounding (``tests/bpf_train/speedups/test_lm_head.py``);
+``benchmarks/bench_lm_head.py`` measures the saving.
 """
 
 from __future__ import annotations
