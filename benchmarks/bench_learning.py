@@ -31,9 +31,10 @@ import numpy as np
 import yaml
 
 from bpf_train import data
-from bpf_train.config import PRESETS, resolve
+from bpf_train.config import resolve
 from bpf_train.evaluate import evaluate_mpc, evaluate_rule
 from bpf_train.models import load_model_and_tokenizer, load_tokenizer
+from bpf_train.presets import PRESETS
 from bpf_train.run import RESULTS, _versions, run
 from bpf_train.stages import FINAL, load_model, stage_seconds
 from racellm_env import behaviors
