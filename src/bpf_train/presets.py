@@ -3,7 +3,7 @@
 Each preset is a flat mapping of RunConfig's YAML keys (the pruning fields as ``prune_*``) over the field
 defaults; a YAML file and flags given with it override it (:func:`bpf_train.config.resolve`). Printing one
 gives a YAML file to start from: ``python -c "import yaml; from bpf_train.presets import PRESETS;
-print(yaml.safe_dump(PRESETS['cpu-quick']))"``. Why each holds what it holds: docs/learning.md, "Presets".
+print(yaml.safe_dump(PRESETS['cpu-quick']))"``. Why each holds what it holds: docs/training.md, "Presets".
 """
 
 from __future__ import annotations
