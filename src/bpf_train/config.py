@@ -24,6 +24,7 @@ import yaml
 from transformers.integrations import INTEGRATION_TO_CALLBACK
 
 from bpf_prune import PruneConfig
+from bpf_train.data import TEACHERS
 from bpf_train.models import EMBEDDED
 from bpf_train.presets import PRESETS
 from racellm_env.prompts import PROMPT_STYLES
@@ -71,7 +72,7 @@ class RunConfig:
 
         > Parameters that control the prompts and the SFT data
 
-        train_track, history_samples, prompt_style, decision_context, sft_examples, teacher_budget
+        train_track, history_samples, prompt_style, decision_context, sft_examples, teacher, teacher_budget
 
         > Parameters that control the SFT stage
 
@@ -164,11 +165,21 @@ class RunConfig:
     sft_examples: int = field(
         default=4000, metadata=_help("data", "SFT examples generated (training commands only).")
     )
+    teacher: str = field(
+        default="search",
+        metadata=_help(
+            "data",
+            "Who writes the SFT answers: the simulator 'search' (near the best; cached), the hand-tuned "
+            "'reference' rule, or a 'plausible' teacher (the reference's ideas, mis-sized, with missing and "
+            "extra changes, as an LLM's answers are: room for RL to improve).",
+            TEACHERS,
+        ),
+    )
     teacher_budget: int = field(
         default=40,
         metadata=_help(
             "data",
-            "Simulator trials of the teacher search per behaviour and target (cached); 0 = hand-tuned reference.",
+            "Simulator trials of the search teacher per behaviour (cached); 0 = the hand-tuned reference.",
         ),
     )
 

@@ -1,9 +1,11 @@
 """Training data from the simulator itself: teacher parameters, SFT pairs and RL prompts.
 
-- :func:`teacher_params`: for each behaviour a search over the 11 MPC parameters in the closed-loop
-  simulator, started from :func:`racellm_env.behaviors.reference_params` (for ``refvel`` the speed
-  bounds follow the command's target speed and the rest is searched); cached on disk per simulator
-  version.
+- :func:`teacher_rule`: what an SFT teacher answers a command with, one of :data:`TEACHERS`: ``search``
+  (:func:`teacher_params`: for each behaviour a search over the 11 MPC parameters in the closed-loop
+  simulator, started from :func:`racellm_env.behaviors.reference_params`; for ``refvel`` the speed bounds
+  follow the command's target speed and the rest is searched; cached on disk per simulator version),
+  ``reference`` (the hand-tuned rule itself) or ``plausible`` (:func:`plausible_params`: the reference's
+  ideas with mis-sized, missing and extra changes, as an LLM's answers, GPT-4o's in RobotxR1, are).
 - :func:`sft_examples`: prompt/completion pairs. MPC prompts are RaceLLM-v0 observations for training
   commands; completions are :func:`racellm_env.prompts.format_answer` of the teacher's parameters with a
   short reasoning built from the parameter table. Decision prompts are RaceLLMDecision-v0 observations,
@@ -46,6 +48,8 @@ PARSIMONY = 0.02
 and SFT answers stay short."""
 TEACHER_VERSION = 2
 """Version of the teacher's design, part of the cache's file name (2: one rule per behaviour)."""
+TEACHERS = ("search", "reference", "plausible")
+"""The SFT teachers :func:`teacher_rule` knows."""
 
 
 @dataclass(frozen=True)
@@ -97,54 +101,79 @@ def _rounded(params: dict[str, float], keep: tuple[str, ...] = ()) -> dict[str, 
     out = {}
     for name, value in params.items():
         spec = param_table.BY_NAME[name]
-        short = value if name in keep else (float(f"{value:.2g}") if value else 0.0)
-        short = min(max(short, spec.low), spec.high)
+        short = _bounded(name, value) if name in keep else _two_digits(name, value)
         if name in keep or abs(short - spec.default) > 0.01 * (spec.high - spec.low):
             out[name] = short
     return out
 
 
-def search_teacher(behavior: str, track: str, budget: int, duration: float = 8.0, seed: int = 0) -> Teacher:
-    """(1+1) evolution strategy over the parameters in normalised coordinates, from the reference.
+def _bounded(name: str, value: float) -> float:
+    spec = param_table.BY_NAME[name]
+    return min(max(value, spec.low), spec.high)
 
-    ``budget`` is the number of trials; 0 returns the hand-tuned reference unchanged (no simulation).
-    For ``refvel`` the speed bounds follow the command's target (the reference's rule) and the search
-    changes the other parameters, scored over :data:`TEACHER_SPEEDS`: a teacher is one regular rule per
-    behaviour, which a model can learn from a few examples, not a table of unrelated answers per speed.
 
-    Each trial perturbs one to three parameters of the best set so far (step size adapted by the 1/5th
-    rule) and keeps the change if the mean relative error (:func:`_relative_error`), plus
-    :data:`PARSIMONY` per changed parameter, drops.
+def _two_digits(name: str, value: float) -> float:
+    """``value`` at 2 significant digits, inside the parameter's bounds."""
+    return _bounded(name, float(f"{value:.2g}") if value else 0.0)
+
+
+def evolve(
+    start: dict[str, float],
+    cost: Callable[[dict[str, float]], float],
+    budget: int,
+    seed: int = 0,
+    pinned: tuple[str, ...] = (),
+) -> tuple[dict[str, float], float]:
+    """(1+1) evolution strategy over the parameter changes ``start``, in normalised coordinates: the best
+    changes found in ``budget`` trials, and their cost.
+
+    Each trial perturbs one to three parameters (not ``pinned``) of the best set so far (step size adapted by
+    the 1/5th rule), rounds it (:func:`_rounded`, ``pinned`` left out) and keeps it if ``cost`` drops.
     """
-    behaviors.check_behavior(behavior)
-    pinned = ("v_min", "v_max") if behavior == "refvel" else ()
-    start = {} if pinned else behaviors.reference_params(behavior)
-    best = Teacher(behavior, _rounded(start), math.nan)
-    if budget == 0:
-        return best
     rng = np.random.default_rng(seed)
     free = [i for i, name in enumerate(param_table.NAMES) if name not in pinned]
-
-    def cost(teacher: Teacher) -> tuple[float, float]:
-        error = _relative_error(teacher, track, duration)
-        return error * (1 + PARSIMONY * len(teacher.params(TEACHER_SPEEDS[0]))), error
-
-    best_cost, best_error = cost(best)
+    best, best_cost = start, cost(start)
     step = 0.15
     for _ in range(budget):
-        candidate = dict(param_table.validate(best.extra))
+        candidate = dict(param_table.validate(best))
         for i in rng.choice(free, size=int(rng.integers(1, 4)), replace=False):
             spec = param_table.PARAMETERS[i]
             unit = (candidate[spec.name] - spec.low) / (spec.high - spec.low)
             unit = float(np.clip(unit + step * rng.standard_normal(), 0.0, 1.0))
             candidate[spec.name] = spec.low + unit * (spec.high - spec.low)
-        trial = Teacher(behavior, _rounded({k: v for k, v in candidate.items() if k not in pinned}), math.nan)
-        trial_cost, error = cost(trial)
+        trial = _rounded({k: v for k, v in candidate.items() if k not in pinned})
+        trial_cost = cost(trial)
         if trial_cost < best_cost:
-            best, best_cost, best_error, step = trial, trial_cost, error, min(step * 1.5, 0.5)
+            best, best_cost, step = trial, trial_cost, min(step * 1.5, 0.5)
         else:
             step = max(step * 0.85, 0.02)
-    return Teacher(behavior, best.extra, best_error)
+    return best, best_cost
+
+
+def search_teacher(behavior: str, track: str, budget: int, duration: float = 8.0, seed: int = 0) -> Teacher:
+    """:func:`evolve` from the reference, scored by the mean relative error (:func:`_relative_error`) plus
+    :data:`PARSIMONY` per changed parameter.
+
+    ``budget`` is the number of trials; 0 returns the hand-tuned reference unchanged (no simulation).
+    For ``refvel`` the speed bounds follow the command's target (the reference's rule) and the search
+    changes the other parameters, scored over :data:`TEACHER_SPEEDS`: a teacher is one regular rule per
+    behaviour, which a model can learn from a few examples, not a table of unrelated answers per speed.
+    """
+    behaviors.check_behavior(behavior)
+    pinned = ("v_min", "v_max") if behavior == "refvel" else ()
+    start = _rounded({} if pinned else behaviors.reference_params(behavior))
+    if budget == 0:
+        return Teacher(behavior, start, math.nan)
+
+    def changes(extra: dict[str, float]) -> int:
+        return len(Teacher(behavior, extra, math.nan).params(TEACHER_SPEEDS[0]))
+
+    def cost(extra: dict[str, float]) -> float:
+        error = _relative_error(Teacher(behavior, extra, math.nan), track, duration)
+        return error * (1 + PARSIMONY * changes(extra))
+
+    best, best_cost = evolve(start, cost, budget, seed, pinned)
+    return Teacher(behavior, best, best_cost / (1 + PARSIMONY * changes(best)))
 
 
 def teacher_params(track: str, budget: int = 40, progress: Progress = None) -> dict[str, Teacher]:
@@ -171,6 +200,89 @@ def teacher_params(track: str, budget: int = 40, progress: Progress = None) -> d
             _write_atomically(path, json.dumps(entry, indent=1))
         found[behavior] = Teacher(behavior, entry["extra"], entry["error"])
     return found
+
+
+@dataclass(frozen=True)
+class PlausibleNoise:
+    """How far a plausible teacher's answers stray from :func:`racellm_env.behaviors.reference_params`.
+
+    Each of the reference's changes (the behaviour's key parameters) is kept, with probability ``resize`` at
+    its value times a log-normal factor (``size``: the standard deviation of its log), so it is mis-sized and,
+    past the default, moved the wrong way; with probability ``miss`` one of them is left out (of two or
+    more); every other parameter is changed too with probability ``extra``, its default times a log-normal
+    factor (``extra_size``).
+    """
+
+    resize: float = 0.5
+    size: float = 0.5
+    miss: float = 0.1
+    extra: float = 0.15
+    extra_size: float = 0.7
+
+
+PLAUSIBLE = PlausibleNoise()
+"""The ``plausible`` teacher's noise (benchmarks/teachers.py measures what its answers score)."""
+
+
+def plausible_params(
+    command: behaviors.Command, draw: int, noise: PlausibleNoise = PLAUSIBLE
+) -> dict[str, float]:
+    """One plausible answer to ``command`` (see :class:`PlausibleNoise`), the same for the same ``draw``.
+
+    Values have two significant digits and stay inside their bounds; ``v_min <= v_max``
+    (an answer asking for a minimum speed above its maximum is not plausible).
+    """
+    rng = np.random.default_rng([draw, list(behaviors.BEHAVIORS).index(command.behavior)])
+    reference = behaviors.reference_params(command.behavior, command.target_speed)
+    keys = list(reference)
+    if rng.random() < noise.miss and len(keys) > 1:  # an answer changes at least one parameter
+        keys.pop(int(rng.integers(len(keys))))
+    answer = {
+        name: reference[name]
+        * (math.exp(noise.size * rng.standard_normal()) if rng.random() < noise.resize else 1)
+        for name in keys
+    }
+    for name in param_table.NAMES:
+        if name not in reference and rng.random() < noise.extra:
+            answer[name] = param_table.DEFAULTS[name] * math.exp(noise.extra_size * rng.standard_normal())
+    answer = {
+        name: short
+        for name, value in answer.items()
+        if (short := _two_digits(name, value)) != param_table.DEFAULTS[name]
+    }
+    low, high = (answer.get(name, param_table.DEFAULTS[name]) for name in ("v_min", "v_max"))
+    if low > high:
+        answer.update(v_min=high, v_max=low)
+    return answer
+
+
+def moves_key_parameters(command: behaviors.Command, answer: dict[str, float]) -> bool:
+    """Whether ``answer`` moves every key parameter of the command's behaviour (those the reference rule
+    changes) from its default towards the reference's value."""
+    reference = behaviors.reference_params(command.behavior, command.target_speed)
+    for name, target in reference.items():
+        default = param_table.DEFAULTS[name]
+        if target != default and np.sign(answer.get(name, default) - default) != np.sign(target - default):
+            return False
+    return True
+
+
+Rule = Callable[[behaviors.Command, int], dict[str, float]]
+"""A teacher: ``rule(command, draw)`` gives its parameter changes for ``command``; ``draw`` numbers the
+answer (a plausible teacher answers each draw differently, the others ignore it)."""
+
+
+def teacher_rule(teacher: str, track: str, budget: int = 40, progress: Progress = None) -> Rule:
+    """The SFT teacher called ``teacher`` (one of :data:`TEACHERS`) for training on ``track``; ``budget``
+    is the search teacher's (see :func:`teacher_params`)."""
+    if teacher == "search":
+        found = teacher_params(track, budget, progress)
+        return lambda command, draw: found[command.behavior].params(command.target_speed)
+    if teacher == "reference":
+        return lambda command, draw: behaviors.reference_params(command.behavior, command.target_speed)
+    if teacher == "plausible":
+        return plausible_params
+    raise ValueError(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
 
 
 def _write_atomically(path: Path, text: str) -> None:
@@ -232,18 +344,22 @@ def sft_examples(
     seed: int = 0,
     teacher_budget: int = 40,
     progress: Progress = None,
+    teacher: str = "search",
 ) -> list[dict]:
     """``count`` conversational prompt/completion pairs for SFT of ``module`` ('mpc' or 'decision').
 
-    ``env_kwargs`` configure the env that makes the prompts (``split`` must be ``"train"``).
+    ``env_kwargs`` configure the env that makes the prompts (``split`` must be ``"train"``); MPC answers come
+    from ``teacher`` (see :func:`teacher_rule`), each example's env seed its draw.
     """
     _check_training_split(env_kwargs)  # before the teacher search, which can take minutes
+    if teacher not in TEACHERS:
+        raise ValueError(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
     examples = []
     if module == "mpc":
-        teachers = teacher_params(env_kwargs["track"], teacher_budget, progress)
-        for _, observation, info in _rows("RaceLLM-v0", count, seed, env_kwargs, progress):
+        rule = teacher_rule(teacher, env_kwargs["track"], teacher_budget, progress)
+        for env_seed, observation, info in _rows("RaceLLM-v0", count, seed, env_kwargs, progress):
             command = behaviors.Command(info["command"], info["behavior"], info["target_speed"])
-            params = teachers[command.behavior].params(command.target_speed)
+            params = rule(command, env_seed)
             answer = prompts.format_answer(params, reasoning(command, params))
             examples.append(_pair(observation["prompt"], answer))
     elif module == "decision":

@@ -3,11 +3,12 @@
 import re
 
 import gymnasium
+import numpy as np
 import pytest
 
 from bpf_train import data, recipes
 from bpf_train.config import resolve
-from racellm_env import behaviors, parsing
+from racellm_env import behaviors, parsing, prompts
 from racellm_env.behaviors import normalize_command
 
 ENV = {"split": "train", "track": "training_ring", "history_samples": 3}
@@ -111,3 +112,33 @@ def test_every_recipe_maps_to_the_papers_schedule(recipe):
     else:
         assert [(e.stage, e.step, pytest.approx(e.ratio)) for e in schedule.events] == expected
     assert recipes.stages(config) == (("sft", "rl", "recovery") if recipe == "ptp+r" else ("sft", "rl"))
+
+
+def test_a_plausible_teacher_answers_like_an_llm_right_in_direction_wrong_in_size():
+    answers = {name: [] for name in behaviors.BEHAVIORS}
+    for draw, command in enumerate(behaviors.commands("train")):
+        params = data.plausible_params(command, draw)
+        text = prompts.format_answer(params, data.reasoning(command, params))
+        parsed = parsing.parse_params(text)
+        assert parsing.check_format(text) is None and parsed.found and parsing.check_params(parsed).score == 1.0
+        assert params == data.plausible_params(command, draw)  # seeded by the draw
+        answers[command.behavior].append((command, params))
+    for name, pairs in answers.items():
+        reference = [behaviors.reference_params(c.behavior, c.target_speed) for c, _ in pairs]
+        assert len({tuple(sorted(p.items())) for _, p in pairs}) >= 3, name
+        assert np.mean([data.moves_key_parameters(c, p) for c, p in pairs]) >= 0.8, name
+        assert any(set(p) - set(r) for (_, p), r in zip(pairs, reference, strict=True)), f"{name}: no extra change"
+        assert sum(p != r for (_, p), r in zip(pairs, reference, strict=True)) > len(pairs) / 2, name
+
+
+def test_the_reference_teacher_answers_the_hand_tuned_rule_and_an_unknown_teacher_is_named():
+    kwargs = {**ENV, "prompt_style": "minimal"}
+    rows = data.rl_prompts("mpc", 4, kwargs, seed=0)  # the SFT rows of the same seed
+    for row, example in zip(rows, data.sft_examples("mpc", 4, kwargs, seed=0, teacher="reference"), strict=True):
+        command = data.env_options(row)["command"]
+        answer = parsing.parse_params(example["completion"][0]["content"]).values
+        assert answer == behaviors.reference_params(command.behavior, command.target_speed)
+    plausible = data.sft_examples("mpc", 4, kwargs, seed=0, teacher="plausible")
+    assert plausible == data.sft_examples("mpc", 4, kwargs, seed=0, teacher="plausible")
+    with pytest.raises(ValueError, match="unknown teacher 'gpt'; choose one of search, reference, plausible"):
+        data.sft_examples("mpc", 2, kwargs, teacher="gpt")
