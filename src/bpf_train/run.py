@@ -31,6 +31,7 @@ from bpf_train.config import CONFIG_VERSION, RunConfig
 from bpf_train.evaluate import evaluate_decision, evaluate_mpc
 from bpf_train.models import load_model_and_tokenizer
 from bpf_train.progress import RichProgress, console, summary_table, track
+from bpf_train.rewards import ZERO_STD
 from bpf_train.stages import FINAL, load_model, run_rl, run_sft, stage_seconds
 from bpf_train.tracking import report_evaluation
 
@@ -144,6 +145,11 @@ def run(config: RunConfig, until: str = "eval") -> dict | None:
             entry for log in logs.values() for entry in log if any(k.startswith("prune/") for k in entry)
         ],
         "eval": evaluation,
+        "frac_reward_zero_std": {  # per GRPO step, on the groups as generated (bpf_train.rewards)
+            stage: [entry[ZERO_STD] for entry in log if ZERO_STD in entry]
+            for stage, log in logs.items()
+            if stage != "sft"
+        },
         "seconds": seconds,
         "config": config.to_dict(),
         "config_version": CONFIG_VERSION,
@@ -170,6 +176,7 @@ def _train(stage: str, model, tokenizer, config: RunConfig, schedule, folder: Pa
                 config.seed,
                 config.teacher_budget,
                 progress=track,
+                teacher=config.teacher,
             )
         else:
             rows = grpo_rows(config, stage, state.num_processes, progress=track)
