@@ -17,7 +17,7 @@ delay-compensated start state: that is the realistic model mismatch.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 
@@ -81,6 +81,25 @@ class Car:
     """Time constant pulling lateral velocity and yaw rate to their kinematic values at low speed, s."""
     gravity: float = 9.81
     """Gravitational acceleration, m/s^2."""
+
+    def under(self, grip, mass) -> Car:
+        """This car on tyres ``grip`` times as grippy and ``mass`` times as heavy (numbers or CasADi symbols).
+
+        Grip scales both tyres' peak friction; the accelerations of the motor and the brakes are capped
+        at the longitudinal friction limit ``grip * gravity``. Mass scales the mass and the yaw inertia
+        (a load at the centre of gravity); the motor and brake forces stay, so their accelerations
+        scale as ``1 / mass``. The tyres' lateral forces grow with the normal load, so grip, not mass,
+        sets the cornering limit. ``under(1, 1)`` drives exactly like this car.
+        """
+        return replace(
+            self,
+            mass=self.mass * mass,
+            yaw_inertia=self.yaw_inertia * mass,
+            front_tyre=replace(self.front_tyre, peak=self.front_tyre.peak * grip),
+            rear_tyre=replace(self.rear_tyre, peak=self.rear_tyre.peak * grip),
+            max_drive_accel=ca.fmin(self.max_drive_accel / mass, grip * self.gravity),
+            max_brake_decel=ca.fmin(self.max_brake_decel / mass, grip * self.gravity),
+        )
 
     @property
     def wheelbase(self) -> float:

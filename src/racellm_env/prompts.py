@@ -131,10 +131,12 @@ def mpc_prompt(
     current: Mapping[str, float] | None = None,
     decision: str | None = None,
     style: str = "full",
+    conditions: str | None = None,
 ) -> str:
     """The MPC module's prompt in ``style`` (:data:`PROMPT_STYLES`): command, state history, current
     parameters, parameter table, MPC formulation and answer format, less of them in the shorter styles.
-    ``decision`` is the decision module's answer, when there is one."""
+    ``decision`` is the decision module's answer, when there is one; ``conditions`` the episode's
+    conditions in words, for an informed env (:func:`racellm_env.conditions.describe`)."""
     check_style(style)
     current = param_table.validate(current or {})
     answer_format = _blocks("your reasoning", f"{PARAMS_NAME} = {{'name': value, ...}}")
@@ -144,6 +146,7 @@ def mpc_prompt(
             [
                 _MINIMAL_MPC_ROLE,
                 f"Command: {command}",
+                *([f"Conditions: {conditions}"] if conditions is not None else []),
                 state_series(history, seconds),
                 *([f"Decision module: {' '.join(decision.split())}"] if decision is not None else []),
                 f"Parameters: {', '.join(param_table.NAMES)}; changed from their defaults: {changed}",
@@ -155,6 +158,7 @@ def mpc_prompt(
     sections = [
         _MPC_ROLE,
         f"## Human command\n{command}",
+        *([f"## Conditions\n{conditions}"] if conditions is not None else []),
         f"## Robot state history\n{history_table(history, seconds, legend=not compact)}",
     ]
     if decision is not None:
@@ -186,10 +190,13 @@ def adherence_rules() -> str:
     )
 
 
-def decision_prompt(command: str, history: np.ndarray, seconds: float, style: str = "full") -> str:
+def decision_prompt(
+    command: str, history: np.ndarray, seconds: float, style: str = "full", conditions: str | None = None
+) -> str:
     """The decision module's prompt in ``style`` (:data:`PROMPT_STYLES`): command, state history, the
     adherence rules and the answer format (``compact`` leaves out the history's column legend,
-    ``minimal`` shows the history as the three judged series and the rules in one line)."""
+    ``minimal`` shows the history as the three judged series and the rules in one line); ``conditions``
+    as in :func:`mpc_prompt`."""
     check_style(style)
     answer_format = _blocks("your reasoning", f"{VERDICT}: True or False")
     if style == "minimal":
@@ -200,6 +207,7 @@ def decision_prompt(command: str, history: np.ndarray, seconds: float, style: st
             [
                 _MINIMAL_DECISION_ROLE,
                 f"Command: {command}",
+                *([f"Conditions: {conditions}"] if conditions is not None else []),
                 state_series(history, seconds),
                 f"Rules (root mean square over the samples; V is the commanded speed): {rules}",
                 "Answer in this format:",
@@ -210,6 +218,7 @@ def decision_prompt(command: str, history: np.ndarray, seconds: float, style: st
         [
             _DECISION_ROLE,
             f"## Human command\n{command}",
+            *([f"## Conditions\n{conditions}"] if conditions is not None else []),
             f"## Robot state history\n{history_table(history, seconds, legend=style == 'full')}",
             f"## Rules\n{adherence_rules()}",
             "## Answer format\nThink about which behaviour the command asks for and whether the car meets "

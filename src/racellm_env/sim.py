@@ -25,6 +25,7 @@ from racellm_env import behaviors
 from racellm_env import params as param_table
 from racellm_env.car import Car
 from racellm_env.closed_loop import LOG, closed_loop
+from racellm_env.conditions import NOMINAL, Conditions
 from racellm_env.mpc.formulation import DT
 from racellm_env.tracks import load_track, track_source
 
@@ -156,13 +157,14 @@ class Trajectory:
         return behaviors.improvement(self.error, self.default_error)
 
 
-def start_state(track_name: str, seed: int) -> np.ndarray:
-    """The plant state a seed starts from: a random place on the racing line, at its planned speed."""
+def start_state(track_name: str, seed: int, speed_scale: float = 1.0) -> np.ndarray:
+    """The plant state a seed starts from: a random place on the racing line, at ``speed_scale`` times
+    its planned speed there."""
     line = load_track(track_name).racing_line
     rng = np.random.default_rng(seed)
     s0 = float(rng.uniform(0.0, line.path.length))
     n0 = float(rng.uniform(-START_OFFSET, START_OFFSET))
-    v0 = float(line.path.interp(line.speed, s0))
+    v0 = float(line.path.interp(line.speed, s0)) * speed_scale
     kappa = float(line.path.interp(line.path.curvature, s0))
     return np.array([s0, n0, 0.0, v0, 0.0, v0 * kappa, np.arctan(Car().wheelbase * kappa)])
 
@@ -170,7 +172,9 @@ def start_state(track_name: str, seed: int) -> np.ndarray:
 class Drive:
     """One car on one track, driven segment after segment with whatever parameters each segment gets.
 
-    The building block of :func:`simulate` and of multi-turn episodes. ``log`` holds one column per
+    The building block of :func:`simulate` and of multi-turn episodes. ``conditions``
+    (:class:`racellm_env.conditions.Conditions`, nominal by default) set the car's grip, mass, delay and
+    start speed. ``log`` holds one column per
     sample (rows :data:`racellm_env.closed_loop.LOG`), the start included. Once the car has left the
     track or crashed (``ended``), further segments drive nothing.
 
@@ -179,12 +183,23 @@ class Drive:
     process), so the copy drives on exactly as the original would.
     """
 
-    def __init__(self, track: str, seed: int, solver: str = "rti", params: Mapping[str, float] | None = None):
+    def __init__(
+        self,
+        track: str,
+        seed: int,
+        solver: str = "rti",
+        params: Mapping[str, float] | None = None,
+        conditions: Conditions = NOMINAL,
+    ):
         if not isinstance(seed, int | np.integer) or isinstance(seed, bool):
             raise ValueError(f"seed must be an integer, got {seed!r}")
-        self.loop_args = (track, solver)
-        self.loop = closed_loop(track, solver)
-        plant = start_state(track, int(seed))
+        if not isinstance(conditions, Conditions):
+            raise ValueError(f"conditions must be a racellm_env.conditions.Conditions, got {conditions!r}")
+        varied = conditions != NOMINAL  # nominal runs keep the nominal loop, bit for bit as before
+        self.loop_args = (track, solver, varied)
+        self.loop = closed_loop(*self.loop_args)
+        self.conditions, self._plant_conditions = conditions, conditions.plant() if varied else None
+        plant = start_state(track, int(seed), conditions.start_speed)
         self.carry = self.loop.initial_carry(plant, param_table.as_vector(param_table.validate(params or {})))
         self.log = np.concatenate([plant, [0.0, 0.0, plant[3], plant[6], 0.0]])[:, None]
         self.ended: str | None = None
@@ -212,7 +227,7 @@ class Drive:
         remaining, driven = round(seconds / DT), 0
         while remaining > 0 and self.ended is None:
             steps = min(CHUNK, remaining)
-            carry, log = self.loop.advance(self.carry, p, steps)
+            carry, log = self.loop.advance(self.carry, p, steps, self._plant_conditions)
             remaining -= steps
             stop, self.ended = _first_stop(log, self.loop.track)
             if stop is not None:
@@ -269,8 +284,9 @@ def simulate(
     warmup_params: Mapping[str, float] | None = None,
     solver: str = "rti",
     with_default: bool = True,
+    conditions: Conditions = NOMINAL,
 ) -> Trajectory:
-    """Drive ``task`` with ``params`` (a partial dict; missing names keep their defaults).
+    """Drive ``task`` with ``params`` (a partial dict; missing names keep their defaults) under ``conditions``.
 
     Raises ``ValueError`` for invalid parameters (unknown name, non-number, NaN/inf, out of bounds),
     naming the parameter, the value and the allowed range. ``with_default`` also fills
@@ -279,25 +295,26 @@ def simulate(
     if not isinstance(task, Task):
         raise ValueError(f"task must be a racellm_env.sim.Task, got {type(task).__name__}")
     tested = param_table.validate(params)
-    drive = Drive(task.track, seed, solver, warmup_params)
+    drive = Drive(task.track, seed, solver, warmup_params, conditions)
     drive.drive(warmup_params or {}, task.warmup)
     switch = drive.samples
     expected = max(round(task.tested_seconds / DT), 1)
     drive.drive(tested, task.tested_seconds)
     trajectory = drive.trajectory(task, tested, switch, expected)
     if with_default:
-        object.__setattr__(trajectory, "default_error", default_error(task, int(seed), solver))
+        object.__setattr__(trajectory, "default_error", default_error(task, int(seed), solver, conditions))
     return trajectory
 
 
-def default_error(task: Task, seed: int, solver: str = "rti") -> float:
-    """The error of the default parameters on ``task`` from ``seed`` (cached per track contents)."""
-    return _default_error(task, track_source(task.track), seed, solver)
+def default_error(task: Task, seed: int, solver: str = "rti", conditions: Conditions = NOMINAL) -> float:
+    """The error of the default parameters on ``task`` from ``seed`` under ``conditions`` (cached per
+    track contents)."""
+    return _default_error(task, track_source(task.track), seed, solver, conditions)
 
 
 @functools.lru_cache(maxsize=8192)
-def _default_error(task: Task, source: tuple[str, str], seed: int, solver: str) -> float:
-    return simulate(param_table.DEFAULTS, task, seed, solver=solver, with_default=False).error
+def _default_error(task: Task, source: tuple[str, str], seed: int, solver: str, conditions: Conditions) -> float:
+    return simulate(param_table.DEFAULTS, task, seed, solver=solver, with_default=False, conditions=conditions).error
 
 
 def _first_stop(log: np.ndarray, track) -> tuple[int | None, str | None]:

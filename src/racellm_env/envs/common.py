@@ -13,17 +13,20 @@ import numpy as np
 from gymnasium import spaces
 
 from racellm_env import behaviors
+from racellm_env import conditions as episode_conditions
 from racellm_env import params as param_table
 from racellm_env.envs.history import COLUMNS
 from racellm_env.envs.text_space import PromptText
 from racellm_env.mpc import SOLVERS
 from racellm_env.prompts import CHARSET, check_style
-from racellm_env.tracks import BUILTIN_TRACKS
+from racellm_env.tracks import BUILTIN_TRACKS, generator
 
 MAX_COMMAND_CHARS = 1000
 MAX_ANSWER_CHARS = 4096
 """Length of the action space's samples; any longer string is accepted as an action too."""
 RENDER_MODES = ("rgb_array", "ansi")
+RESET_OPTIONS = ("command", "behavior", "target_speed", "track", "params", "conditions")
+"""The ``reset`` options both envs take."""
 
 
 def _help(text: str) -> dict[str, str]:
@@ -58,6 +61,21 @@ class SharedConfig:
             "in reward; False = RobotxR1's all-or-nothing terms."
         ),
     )
+    conditions: str = field(
+        default="off",
+        metadata=_help(
+            "Episode conditions (racellm_env.conditions): 'off' = the nominal car on `track` (RobotxR1's "
+            "task); 'train' or 'held_out' = each reset draws tyre grip, mass, actuation delay, start speed "
+            "and a track (built-in or generated) from that split, and `track` is not used."
+        ),
+    )
+    informed: bool = field(
+        default=False,
+        metadata=_help(
+            "Name the episode's conditions in the prompt (the numeric wrapper appends them to its "
+            "observation); needs conditions on. Uninformed, they show only in the state history."
+        ),
+    )
     prompt_style: str = field(
         default="full",
         metadata=_help(
@@ -83,6 +101,15 @@ class SharedConfig:
             )
         check_seconds("history_seconds", self.history_seconds, positive=True)
         check_seconds("warmup", self.warmup)
+        if self.conditions != "off" and self.conditions not in episode_conditions.SPLITS:
+            raise ValueError(
+                f"config.conditions must be 'off' or one of {', '.join(episode_conditions.SPLITS)}, "
+                f"got {self.conditions!r}"
+            )
+        if not isinstance(self.informed, bool):
+            raise ValueError(f"config.informed must be True or False, got {self.informed!r}")
+        if self.informed and self.conditions == "off":
+            raise ValueError("config.informed names the episode's conditions: it needs conditions='train' or 'held_out'")
 
 
 def check_seconds(name: str, value: object, positive: bool = False) -> None:
@@ -99,14 +126,38 @@ def check_weight(name: str, value: object) -> None:
 
 
 def check_track(track: object) -> str:
-    """A built-in track name or an existing ``.csv`` path, else a ``ValueError``."""
+    """A built-in track name, ``generated-<seed>`` or an existing ``.csv`` path, else a ``ValueError``."""
     if not isinstance(track, str) or not (
-        track in BUILTIN_TRACKS or (track.endswith(".csv") and Path(track).is_file())
+        track in BUILTIN_TRACKS
+        or generator.seed_of(track) is not None
+        or (track.endswith(".csv") and Path(track).is_file())
     ):
         raise ValueError(
-            f"unknown track {track!r}: use one of {', '.join(BUILTIN_TRACKS)} or a TUMFTM .csv file"
+            f"unknown track {track!r}: use one of {', '.join(BUILTIN_TRACKS)}, generated-<seed> or a "
+            "TUMFTM .csv file"
         )
     return track
+
+
+def choose_conditions(
+    rng: np.random.Generator, config: SharedConfig, options: Mapping[str, Any]
+) -> tuple[episode_conditions.Conditions, str]:
+    """The episode's conditions and track: ``options["conditions"]`` (a
+    :class:`~racellm_env.conditions.Conditions` or a partial dict) and ``options["track"]`` where given,
+    else drawn from ``config.conditions``'s split (nominal on ``config.track`` when it is off). With
+    conditions off nothing is drawn, so the episode is RobotxR1's, bit for bit."""
+    if config.conditions == "off":
+        drawn, track = episode_conditions.NOMINAL, config.track
+    else:
+        drawn, track = episode_conditions.draw(rng, config.conditions)
+    if "conditions" in options:
+        drawn = episode_conditions.Conditions.of(options["conditions"])
+    return drawn, check_track(options.get("track", track))
+
+
+def conditions_text(config: SharedConfig, conditions: episode_conditions.Conditions, track: str) -> str | None:
+    """What an informed prompt says about the conditions (None when not informed)."""
+    return episode_conditions.describe(conditions, track) if config.informed else None
 
 
 def make_config(cls: type, config: Any, overrides: Mapping[str, Any]):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -81,10 +82,15 @@ class RaceLLMDecisionEnv(gym.Env):
     command's own reference parameters (:func:`racellm_env.behaviors.reference_params`, each value
     jittered by up to 15%), the defaults, another behaviour's reference, or 1-3 random parameter values,
     so that some runs match the command and some do not. Options: ``command``, ``behavior``,
-    ``target_speed``, ``track`` (as in RaceLLM-v0) and ``params`` (drive with these instead of a style).
+    ``target_speed``, ``track``, ``conditions`` (as in RaceLLM-v0) and ``params`` (drive with these
+    instead of a style).
+
+    **Conditions**: ``conditions="train"`` or ``"held_out"`` draws the car's grip, mass, delay, start
+    speed and track per episode exactly as RaceLLM-v0 does (its docstring has the ranges), and
+    ``informed=True`` names them in the prompt; off by default.
 
     **End**: every episode is one step (terminated). **Info**: the command, behaviour, target speed,
-    style, driven params, ``label``, ``history_error``, ``tolerance``; after the step also ``verdict``,
+    track, conditions, style, driven params, ``label``, ``history_error``, ``tolerance``; after the step also ``verdict``,
     ``correct``, ``reward_terms``, ``format_reason`` and ``verdict_reason``.
 
     **Arguments**: a :class:`DecisionConfig` or its fields as keywords, and ``render_mode``
@@ -102,16 +108,16 @@ class RaceLLMDecisionEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        options = common.check_options(options, ("command", "behavior", "target_speed", "track", "params"))
+        options = common.check_options(options, common.RESET_OPTIONS)
         config, rng = self.config, self.np_random
         self._command = command = common.choose_command(rng, config, options)
-        track = common.check_track(options.get("track", config.track))
+        self._conditions, track = common.choose_conditions(rng, config, options)
         if "params" in options:
             style, params = "given", common.check_params(options["params"])
         else:
             style, params = self._style_params(rng, command)
         sim_seed = int(rng.integers(2**31 - 1))
-        drive = sim.Drive(track, sim_seed, config.solver)
+        drive = sim.Drive(track, sim_seed, config.solver, conditions=self._conditions)
         drive.drive({}, config.warmup)
         switch = drive.samples
         drive.drive(params, config.settle + config.history_seconds)
@@ -128,6 +134,7 @@ class RaceLLMDecisionEnv(gym.Env):
             "behavior": command.behavior,
             "target_speed": command.target_speed,
             "track": track,
+            "conditions": dataclasses.asdict(self._conditions),
             "sim_seed": sim_seed,
             "style": style,
             "params": dict(params),
@@ -182,7 +189,11 @@ class RaceLLMDecisionEnv(gym.Env):
 
     def _observation(self) -> dict[str, Any]:
         prompt = prompts.decision_prompt(
-            self._command.text, self._history, self.config.history_seconds, self.config.prompt_style
+            self._command.text,
+            self._history,
+            self.config.history_seconds,
+            self.config.prompt_style,
+            common.conditions_text(self.config, self._conditions, self._info["track"]),
         )
         return {"prompt": prompt, "history": self._history.astype(np.float32)}
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -97,7 +98,25 @@ class RaceLLMEnv(gym.Env):
     places the car on the racing line at a seeded position and speed, and drives ``warmup`` seconds with
     the start parameters (the defaults, or ``options["params"]``). Options: ``command`` (a
     :class:`~racellm_env.behaviors.Command`, or text with ``behavior`` and, for refvel, ``target_speed``),
-    ``behavior``, ``target_speed``, ``track``, ``params``.
+    ``behavior``, ``target_speed``, ``track``, ``params``, ``conditions`` (a
+    :class:`~racellm_env.conditions.Conditions` or a partial dict of them).
+
+    **Conditions** (``conditions="train"`` or ``"held_out"``; off by default, which is RobotxR1's task
+    bit for bit): each reset draws the car's tyre grip, mass, actuation delay and start speed and the
+    track from that split (:mod:`racellm_env.conditions`; built-in and generated tracks, never shared
+    between the splits). The MPC keeps its nominal model, so the conditions show only in how the car
+    drives, i.e. in the state history; ``informed=True`` also names them in the prompt. Ranges:
+
+    ============  =======  ==============  ==========================  =====
+    condition     nominal  train           held_out                    unit
+    ============  =======  ==============  ==========================  =====
+    grip          1        [0.75, 1]       [0.65, 0.75], [1, 1.1]      x
+    mass          1        [0.9, 1.25]     [0.8, 0.9], [1.25, 1.4]     x
+    delay         0.125    [0.075, 0.15]   [0.05, 0.075], [0.15, 0.175] s
+    start_speed   1        [0.5, 1]        [0.3, 0.5]                  x
+    track         -        training_ring,  grand_tour, generated-101,  -
+                           generated-1..4  generated-102
+    ============  =======  ==============  ==========================  =====
 
     **Step**: the answer's parameters (missing names keep their current values) drive ``duration`` seconds
     (one lap by default) from where the car is; the next observation shows the end of that drive.
@@ -105,7 +124,8 @@ class RaceLLMEnv(gym.Env):
     **End**: terminated after ``max_turns`` answers, when the car leaves the track or crashes, or when an
     answer has no parameter dict. Never truncated.
 
-    **Info**: at reset the command, behaviour, target speed, track, simulator seed and start parameters;
+    **Info**: at reset the command, behaviour, target speed, track, conditions (a dict), simulator seed
+    and start parameters;
     at each step also ``error``, ``default_error``, ``improvement`` (``None`` when not driven), ``reward_terms``,
     ``parsed_params``, ``applied_params`` (the full set now in force), ``clipped``, ``parse_reason``,
     ``format_reason``, ``validity_issues``, ``events`` and ``driven``.
@@ -129,16 +149,16 @@ class RaceLLMEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        options = common.check_options(options, ("command", "behavior", "target_speed", "track", "params"))
+        options = common.check_options(options, common.RESET_OPTIONS)
         config = self.config
         self._command = common.choose_command(self.np_random, config, options)
-        track = common.check_track(options.get("track", config.track))
+        self._conditions, track = common.choose_conditions(self.np_random, config, options)
         self._task = sim.Task(
             self._command.behavior, self._command.target_speed, track, config.duration, config.warmup
         )
         self._start = common.check_params(options.get("params", {}))
         self._sim_seed = int(self.np_random.integers(2**31 - 1))
-        self._drive = sim.Drive(track, self._sim_seed, config.solver, self._start)
+        self._drive = sim.Drive(track, self._sim_seed, config.solver, self._start, self._conditions)
         self._drive.drive(self._start, config.warmup)
         self._params, self._turn, self._done = dict(self._start), 0, False
         self._trajectory = self._whole_drive(self._drive.samples, 1)
@@ -148,6 +168,7 @@ class RaceLLMEnv(gym.Env):
             "behavior": self._command.behavior,
             "target_speed": self._command.target_speed,
             "track": track,
+            "conditions": dataclasses.asdict(self._conditions),
             "sim_seed": self._sim_seed,
             "turn": 0,
             "params": dict(self._params),
@@ -224,7 +245,7 @@ class RaceLLMEnv(gym.Env):
     def _default_error(self, seconds: float, expected: int) -> float:
         """The default parameters' error over this turn, from the same state (cached for a fresh start)."""
         if self._turn == 0 and self._start == param_table.DEFAULTS:
-            return sim.default_error(self._task, self._sim_seed, self.config.solver)
+            return sim.default_error(self._task, self._sim_seed, self.config.solver, self._conditions)
         twin = self._drive.copy()
         switch = twin.samples
         twin.drive(param_table.DEFAULTS, seconds)
@@ -242,7 +263,13 @@ class RaceLLMEnv(gym.Env):
             error = history_error(history, command.behavior, command.target_speed)
             decision = prompts.rule_decision(command.behavior, error, command.target_speed)
         prompt = prompts.mpc_prompt(
-            command.text, history, config.history_seconds, self._params, decision, config.prompt_style
+            command.text,
+            history,
+            config.history_seconds,
+            self._params,
+            decision,
+            config.prompt_style,
+            common.conditions_text(config, self._conditions, self._task.track),
         )
         return {"prompt": prompt, "history": history.astype(np.float32)}
 

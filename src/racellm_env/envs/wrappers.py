@@ -10,6 +10,7 @@ from gymnasium import spaces
 
 from racellm_env import behaviors
 from racellm_env import params as param_table
+from racellm_env.conditions import CONDITIONS
 from racellm_env.envs.racellm import RaceLLMEnv
 from racellm_env.prompts import format_answer
 
@@ -43,7 +44,8 @@ class NumericParams(gym.Wrapper, gym.utils.RecordConstructorArgs):
     (:func:`to_params`). It is written as a well-formed answer, so only the driving term varies.
 
     **Observation**: ``Box(float32)`` of the behaviour as one-hot (4), the target speed (0 if none), the
-    current parameters as a normalised action (11), then the flattened state history.
+    current parameters as a normalised action (11), the flattened state history, and, if the env is
+    ``informed``, the episode's conditions (grip, mass, delay, start speed; the track is not given).
 
     **Reward**: the driving term ``clip((E_default - E) / E_default, -4, 4)`` alone. Start, end and info
     are the wrapped env's.
@@ -55,13 +57,16 @@ class NumericParams(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not isinstance(env.unwrapped, RaceLLMEnv):
             raise ValueError(f"NumericParams wraps a RaceLLMEnv, got {type(env.unwrapped).__name__}")
         history = env.observation_space["history"].shape
+        self._informed = env.unwrapped.config.informed
         size = len(behaviors.BEHAVIORS) + 1 + len(param_table.NAMES) + history[0] * history[1]
+        size += len(CONDITIONS) if self._informed else 0
         self.action_space = spaces.Box(-1.0, 1.0, (len(param_table.NAMES),), np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         observation, info = self.env.reset(seed=seed, options=options)
         self._behavior, self._speed = info["behavior"], info["target_speed"]
+        self._conditions = [info["conditions"][c.name] for c in CONDITIONS] if self._informed else []
         return self._numeric(observation, info["params"]), info
 
     def step(self, action: np.ndarray):
@@ -78,5 +83,5 @@ class NumericParams(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _numeric(self, observation: dict[str, Any], params: dict[str, float]) -> np.ndarray:
         one_hot = [float(name == self._behavior) for name in behaviors.BEHAVIORS]
         speed = 0.0 if self._speed is None else self._speed
-        parts = [one_hot, [speed], to_action(params), observation["history"].ravel()]
+        parts = [one_hot, [speed], to_action(params), observation["history"].ravel(), self._conditions]
         return np.concatenate(parts).astype(np.float32)

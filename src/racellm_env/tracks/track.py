@@ -225,16 +225,19 @@ _TRACKS: dict[tuple[str, str], Track] = {}
 
 def track_source(name: str | os.PathLike) -> tuple[str, str]:
     """What a track name stands for: ``(name, "")`` for a built-in track, ``(resolved path, SHA-256 of the
-    file)`` for a CSV, so that caches keyed on it reload an edited file."""
-    if isinstance(name, str) and name in BUILTIN_TRACKS:
+    file)`` for a CSV, so that caches keyed on it reload an edited file. A generated track
+    (``generated-<seed>``, :mod:`racellm_env.tracks.generator`) is ``(name, "")`` like a built-in one."""
+    from racellm_env.tracks import generator  # it builds on this module
+
+    if isinstance(name, str) and (name in BUILTIN_TRACKS or generator.seed_of(name) is not None):
         return name, ""
     if not isinstance(name, str | os.PathLike):
         raise TrackError(f"a track is a built-in name or a .csv path, got {name!r}")
     path = Path(name)
     if path.suffix != ".csv":
         raise TrackError(
-            f"unknown track {os.fspath(name)!r}: built-in tracks are {', '.join(BUILTIN_TRACKS)}, or give a "
-            ".csv path"
+            f"unknown track {os.fspath(name)!r}: built-in tracks are {', '.join(BUILTIN_TRACKS)}, or give "
+            "generated-<seed> or a .csv path"
         )
     if not path.is_file():
         raise TrackError(f"track file {path} does not exist")
@@ -242,11 +245,16 @@ def track_source(name: str | os.PathLike) -> tuple[str, str]:
 
 
 def load_track(name: str | os.PathLike) -> Track:
-    """A built-in track by name (see :data:`BUILTIN_TRACKS`), or a TUMFTM CSV file by path (``str`` or
-    ``pathlib.Path``); cached, a CSV per contents (an edited file is read again)."""
+    """A built-in track by name (see :data:`BUILTIN_TRACKS`), a generated one (``generated-<seed>``), or a
+    TUMFTM CSV file by path (``str`` or ``pathlib.Path``); cached, a CSV per contents (an edited file is
+    read again)."""
+    from racellm_env.tracks import generator
+
     source = track_source(name)
     if source not in _TRACKS:
-        if source[1]:
+        if generator.seed_of(source[0]) is not None and not source[1]:
+            track = generator.generate(generator.seed_of(source[0]))
+        elif source[1]:
             track = read_csv(source[0])
         else:
             with resources.as_file(resources.files("racellm_env.tracks") / "data" / f"{name}.csv") as csv:
