@@ -4,10 +4,10 @@ arm frees, the cascade and the deployment table."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -15,18 +15,9 @@ import pytest
 import torch
 
 from bpf_prune import load_pruned
+from bpf_train.study import arms, cascade, cli, deploy, plan, report, results, settings
 
-SCRIPT = Path(__file__).parents[2] / "benchmarks" / "study.py"
-
-
-@pytest.fixture(scope="module")
-def study():
-    spec = importlib.util.spec_from_file_location("study", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["study"] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    yield module
-    del sys.modules["study"]
+QUANT_FIDELITY = Path(__file__).parents[2] / "benchmarks" / "quant_fidelity.py"
 
 
 def arm(folder: Path, recipe: str, target: float, seed: int, score: float, *, module="mpc", model="big",
@@ -64,14 +55,14 @@ def tables(text: str) -> dict[str, dict[str, str]]:
     return found
 
 
-def test_removed_parameters_per_lost_point_and_the_smaller_model_baseline(tmp_path, study):
+def test_removed_parameters_per_lost_point_and_the_smaller_model_baseline(tmp_path):
     arm(tmp_path, "dense", 0.0, 0, 40.0)
     arm(tmp_path, "ptp", 0.2, 0, 28.0)
     arm(tmp_path, "ptp", 0.2, 1, 32.0)
     arm(tmp_path, "bpf-rl", 0.2, 0, 45.0)
     arm(tmp_path, "sft-stage", 0.2, 0, 39.9999)  # the dense answers, one float rounding lower
     arm(tmp_path, "dense", 0.0, 0, 20.0, model="small", params=50e6)
-    text = study.report(tmp_path, tmp_path / "figures")
+    text = report.report(tmp_path, tmp_path / "figures")
     rows = tables(text)
     assert "| 30.0 ± 2.8 | 2.00 |" in rows["big, 20%"]["ptp"]  # 20 M removed for 10 points lost
     assert "| no loss |" in rows["big, 20%"]["bpf-rl"]
@@ -83,7 +74,7 @@ def test_removed_parameters_per_lost_point_and_the_smaller_model_baseline(tmp_pa
         assert (tmp_path / "figures" / name).is_file()
 
 
-def test_paired_differences_decide_the_ordering_per_ratio(tmp_path, study):
+def test_paired_differences_decide_the_ordering_per_ratio(tmp_path):
     # At 20% the paper's ordering holds on 3 seeds; at 45% bpf-rl's gain over ptp+r is within its spread.
     at20 = {"ptp": [0, 1, 2], "ptp+r": [10, 11, 12], "sft-stage": [-5, -5, -6], "bpf-rl": [20, 22, 21],
             "bpf-sft-rl": [29, 31, 33]}  # fmt: skip
@@ -93,7 +84,7 @@ def test_paired_differences_decide_the_ordering_per_ratio(tmp_path, study):
             for seed, value in enumerate(values):
                 arm(tmp_path, recipe, target, seed, float(value))
     arm(tmp_path, "dense", 0.0, 0, 50.0)
-    text = study.report(tmp_path, tmp_path)
+    text = report.report(tmp_path, tmp_path)
     assert text.startswith("## MPC module")  # no study v1 label
     assert "- paired bpf-sft-rl - ptp+r: 20.0 ± 1.0 points (s0 +19.0, s1 +20.0, s2 +21.0)" in text
     assert "- paired bpf-rl - ptp+r: 10.0 ± 1.0 points (s0 +10.0, s1 +11.0, s2 +9.0)" in text
@@ -107,29 +98,29 @@ def test_paired_differences_decide_the_ordering_per_ratio(tmp_path, study):
     assert "| 21.0 ± 1.0 |" in tables(text)["big, 20%"]["bpf-rl"]
 
 
-def test_the_ordering_is_undecided_without_paired_seeds_or_arms(tmp_path, study):
+def test_the_ordering_is_undecided_without_paired_seeds_or_arms(tmp_path):
     for recipe in ("ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl"):
         arm(tmp_path, recipe, 0.2, 0, 10.0)
     arm(tmp_path, "bpf-rl", 0.45, 0, 10.0)
-    text = study.report(tmp_path, tmp_path)
+    text = report.report(tmp_path, tmp_path)
     assert "at 20%, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, sft-stage lowest) cannot be " \
         "decided yet: fewer than 2 seeds paired for some arms." in text  # fmt: skip
     assert "cannot be decided yet: no ptp, ptp+r, sft-stage, bpf-sft-rl result" in text
 
 
-def test_the_link_rule(study):
+def test_the_link_rule():
     def group(values):
         return [{"seed": s, "module": "mpc", "eval": {"avg_improve": v}} for s, v in enumerate(values)]
 
     zeros = group([0, 0, 0])
-    assert study.link(group([2, 2, 2]), zeros, strict=True)  # sd 0, mean 2 > 0
-    assert not study.link(zeros, zeros, strict=True) and study.link(zeros, zeros, strict=False)
-    assert not study.link(group([-3, -2, -4]), zeros, strict=False)  # clearly below
-    assert study.link(group([-1, 2, -3]), zeros, strict=False)  # below on average, within its spread
-    assert study.link(group([5]), zeros, strict=True) is None
+    assert report.link(group([2, 2, 2]), zeros, strict=True)  # sd 0, mean 2 > 0
+    assert not report.link(zeros, zeros, strict=True) and report.link(zeros, zeros, strict=False)
+    assert not report.link(group([-3, -2, -4]), zeros, strict=False)  # clearly below
+    assert report.link(group([-1, 2, -3]), zeros, strict=False)  # below on average, within its spread
+    assert report.link(group([5]), zeros, strict=True) is None
 
 
-def test_decision_arms_report_accuracy_format_and_tokens_and_old_files_read_as_mpc(tmp_path, study):
+def test_decision_arms_report_accuracy_format_and_tokens_and_old_files_read_as_mpc(tmp_path):
     for seed, accuracy in enumerate((80.0, 81.0, 79.0)):
         arm(tmp_path, "bpf-rl", 0.2, seed, accuracy, module="decision")
     dense = arm(tmp_path, "dense", 0.0, 0, 90.0, module="decision")
@@ -137,7 +128,7 @@ def test_decision_arms_report_accuracy_format_and_tokens_and_old_files_read_as_m
     del summary["eval"]["answers_adhering"]  # as a run before the field wrote it
     dense.write_text(json.dumps(summary))
     arm(tmp_path, "bpf-rl", 0.2, 0, -30.0, old=True, error=float("nan"))
-    text = study.report(tmp_path, tmp_path)
+    text = report.report(tmp_path, tmp_path)
     assert text.startswith("**Study v1** (results files without a 'kind'")  # the old file is labelled
     decision = text[text.index("## Decision module") :]
     assert "Accuracy on 200 held-out decision cases per run. 46.0% of them adhere" in decision
@@ -150,7 +141,7 @@ def test_decision_arms_report_accuracy_format_and_tokens_and_old_files_read_as_m
     assert (tmp_path / "study_decision_pareto.png").is_file()
 
 
-def test_cascade_and_deployment_tables(tmp_path, study):
+def test_cascade_and_deployment_tables(tmp_path):
     verdict = "<reasoning>\nr\n</reasoning>\n<answer>\nAdhering to Human: True\n</answer>"
     answer = "<reasoning>\nr\n</reasoning>\n<answer>\nnew_mpc_params = {'v_max': 3.0}\n</answer>"
     # llama.cpp's answers to four cases: the verdict kept three times, the parameters twice.
@@ -181,7 +172,7 @@ def test_cascade_and_deployment_tables(tmp_path, study):
     table = {"kind": "deploy", "module": "mpc", "seed": 0, "rows": rows, "load_average": [3.0, 4.0],
              "settings": {"n_prompt": 128, "n_gen": 64, "repetitions": 7, "threads": 1}, "seconds": {}}  # fmt: skip
     (tmp_path / "deploy-mpc-s0.json").write_text(json.dumps(table))
-    text = study.report(tmp_path, tmp_path)
+    text = report.report(tmp_path, tmp_path)
     assert (
         "| 30%/10% | 2 | 220.0 | 42.0 ± 2.8 | 50.0 ± 0.0 | 80.0 ± 0.0 | 20 | 90 | 3.20 ± 0.28 | 0.50 | 2.70 |"
         in text
@@ -199,18 +190,18 @@ def test_cascade_and_deployment_tables(tmp_path, study):
     assert "| bpf-sft-rl 20% (117.5 M, align 0) | 100.0 | 75.0 | 120 | 100 | 40.0 | 50.4 | 1.200 |" in text
 
 
-def test_the_plan_lists_what_is_left_in_the_issues_order_with_its_commands(tmp_path, study):
-    results, work = tmp_path / "results", tmp_path / "work"
-    results.mkdir()
-    plain = study.Study(results=results, work=work)
-    for recipe, ratio in study.arms((0.2, 0.45)):
-        study._write(plain.result("mpc", recipe, ratio, 0), {"kind": "arm", "module": "mpc", "model": plain.model,
+def test_the_plan_lists_what_is_left_in_the_issues_order_with_its_commands(tmp_path):
+    results_dir, work = tmp_path / "results", tmp_path / "work"
+    results_dir.mkdir()
+    plain = settings.Study(results=results_dir, work=work)
+    for recipe, ratio in settings.arms((0.2, 0.45)):
+        results.write(plain.result("mpc", recipe, ratio, 0), {"kind": "arm", "module": "mpc", "model": plain.model,
                      "recipe": recipe, "own_seconds": {"sft": 1800.0, "rl": 1800.0}})  # fmt: skip
     (work / "mpc-dense-0-s0").mkdir(parents=True)
     (work / "mpc-dense-0-s0" / "model.safetensors").write_bytes(bytes(3 * 10**8))
-    text = study.plan(study.Study(results=results, work=work, overrides={"temperature": 0.7}), [0, 1])
+    text = plan.plan(settings.Study(results=results_dir, work=work, overrides={"temperature": 0.7}), [0, 1])
     lines = text.splitlines()
-    flags = f"--work {work} --results {results} --set temperature=0.7"
+    flags = f"--work {work} --results {results_dir} --set temperature=0.7"
     run = "   python benchmarks/study.py run"
     everything = "dense ptp@0.2 ptp+r@0.2 sft-stage@0.2 bpf-rl@0.2 bpf-sft-rl@0.2 ptp@0.45 ptp+r@0.45 " \
         "sft-stage@0.45 bpf-rl@0.45 bpf-sft-rl@0.45"  # fmt: skip
@@ -257,10 +248,10 @@ def test_the_plan_lists_what_is_left_in_the_issues_order_with_its_commands(tmp_p
     assert len(lines) == 25
 
 
-def test_a_variant_of_the_mpc_recipe_reads_another_studys_decision_models(tmp_path, study):
-    args = study._parser().parse_args(["plan", "--work", str(tmp_path / "decided"), "--decision-work",
+def test_a_variant_of_the_mpc_recipe_reads_another_studys_decision_models(tmp_path):
+    args = cli._parser().parse_args(["plan", "--work", str(tmp_path / "decided"), "--decision-work",
                                        str(tmp_path / "study"), "--set", "decision_context=true"])  # fmt: skip
-    variant = study.Study(work=args.work, overrides=dict(args.set), decision_work=args.decision_work)
+    variant = settings.Study(work=args.work, overrides=dict(args.set), decision_work=args.decision_work)
     assert (
         variant.folder("decision", "bpf-sft-rl", 0.3, 1) == tmp_path / "study" / "decision-bpf-sft-rl-0.3-s1"
     )
@@ -273,7 +264,7 @@ def test_a_variant_of_the_mpc_recipe_reads_another_studys_decision_models(tmp_pa
     )
 
 
-def test_bad_arms_settings_and_pairs_are_refused_by_name(study, capsys):
+def test_bad_arms_settings_and_pairs_are_refused_by_name(capsys):
     for argv, message in (
         (["run", "--arms", "bpf-rl@1.5"], "arm 'bpf-rl@1.5'"),
         (["run", "--set", "temprature=0.7"], "unknown key 'temprature'; did you mean temperature"),
@@ -281,7 +272,7 @@ def test_bad_arms_settings_and_pairs_are_refused_by_name(study, capsys):
         (["cascade", "--pairs", "0.3-0.1"], "pair '0.3-0.1'"),
     ):
         with pytest.raises(SystemExit):
-            study.main(argv)
+            cli.main(argv)
         assert message in capsys.readouterr().err
 
 
@@ -301,21 +292,21 @@ def tiny_argv(action: str, work: Path, model: Path, *extra: str) -> list[str]:
             "--mlp-align", "1", "--decision-cases", "4", *sets, *extra]  # fmt: skip
 
 
-def tiny_study(study, work: Path, model: Path):
+def tiny_study(work: Path, model: Path):
     """The :class:`Study` that :func:`tiny_argv` gives."""
-    return study.Study(model=str(model), work=work, results=work / "results", decision_cases=4, mlp_align=1,
+    return settings.Study(model=str(model), work=work, results=work / "results", decision_cases=4, mlp_align=1,
                        overrides=dict(TINY))  # fmt: skip
 
 
-def run_arms(study, work: Path, model: Path, module: str, *arms: str) -> None:
-    study.main(tiny_argv("run", work, model, "--module", module, "--seeds", "0", "--arms", *arms))
+def run_arms(work: Path, model: Path, module: str, *chosen: str) -> None:
+    cli.main(tiny_argv("run", work, model, "--module", module, "--seeds", "0", "--arms", *chosen))
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory, tiny_model_dir, study):
+def tiny(tmp_path_factory, tiny_model_dir):
     """A study folder with the dense decision arm of seed 0, trained through the study."""
     work = tmp_path_factory.mktemp("study")
-    run_arms(study, work, tiny_model_dir, "decision", "dense")
+    run_arms(work, tiny_model_dir, "decision", "dense")
     return work
 
 
@@ -324,8 +315,8 @@ def steps(folder: Path) -> dict[int, dict]:
     return {e["step"]: e for e in json.loads((folder / "log.json").read_text()) if "loss" in e}
 
 
-def test_an_arm_is_summarised_once_with_what_reproduces_it(tiny, tiny_model_dir, study, capsys):
-    plain = tiny_study(study, tiny, tiny_model_dir)
+def test_an_arm_is_summarised_once_with_what_reproduces_it(tiny, tiny_model_dir, capsys):
+    plain = tiny_study(tiny, tiny_model_dir)
     path = plain.result("decision", "dense", 0.0, 0)
     summary = json.loads(path.read_text())
     assert (summary["kind"], summary["module"], summary["recipe"], summary["seed"]) == (
@@ -350,20 +341,20 @@ def test_an_arm_is_summarised_once_with_what_reproduces_it(tiny, tiny_model_dir,
     assert (folder / "rl" / "checkpoint-3" / "rollouts.json").is_file()
     # A finished arm is found done; a lost summary is rebuilt from the run folder, without training again.
     before = path.read_text()
-    run_arms(study, tiny, tiny_model_dir, "decision", "dense")
+    run_arms(tiny, tiny_model_dir, "decision", "dense")
     assert f"{path.name}: done" in capsys.readouterr().out
     path.unlink()
-    run_arms(study, tiny, tiny_model_dir, "decision", "dense")
+    run_arms(tiny, tiny_model_dir, "decision", "dense")
     assert path.read_text() == before
 
 
 def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_exactly_and_ptp_r_from_ptp_after_a_stop(
-    tiny, tiny_model_dir, study, tmp_path
+    tiny, tiny_model_dir, tmp_path
 ):
     from bpf_train.config import resolve
     from bpf_train.run import prepare_folder, run
 
-    plain = tiny_study(study, tiny, tiny_model_dir)
+    plain = tiny_study(tiny, tiny_model_dir)
     dense = plain.folder("decision", "dense", 0.0, 0)
     config = plain.config("decision", "ptp", 0.3, 0)
     ptp = config.folder
@@ -371,7 +362,7 @@ def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_exactly_and_ptp_r_from_pt
     cut_off = ptp / "rl.partial" / "checkpoint-3"  # a copy that was stopped half-way
     cut_off.mkdir(parents=True)
     (cut_off / "model.safetensors").write_bytes(b"half")
-    run_arms(study, tiny, tiny_model_dir, "decision", "ptp@0.3")
+    run_arms(tiny, tiny_model_dir, "decision", "ptp@0.3")
     assert not (ptp / "rl.partial").exists()
     summary = json.loads(plain.result("decision", "ptp", 0.3, 0).read_text())
     assert {stage: (s["from"], s["steps"]) for stage, s in summary["shared"].items()} == {
@@ -392,10 +383,10 @@ def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_exactly_and_ptp_r_from_pt
     # ptp+r stopped after its RL stage (copied from ptp's): the study goes on with the recovery.
     config = plain.config("decision", "ptp+r", 0.3, 0)
     prepare_folder(config)
-    study.share(plain, config)
+    arms.share(plain, config)
     run(config, until="rl")
     assert not (config.folder / "recovery").exists()
-    run_arms(study, tiny, tiny_model_dir, "decision", "ptp+r@0.3")
+    run_arms(tiny, tiny_model_dir, "decision", "ptp+r@0.3")
     summary = json.loads(plain.result("decision", "ptp+r", 0.3, 0).read_text())
     assert summary["shared"]["rl"]["from"] == ptp.name and summary["shared"]["sft"]["from"] == dense.name
     assert summary["own_seconds"]["sft"] == summary["own_seconds"]["rl"] == 0
@@ -405,14 +396,14 @@ def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_exactly_and_ptp_r_from_pt
     assert len(json.loads((config.folder / "results.json").read_text())["eval"]["cases"]) == 4
 
 
-def test_an_arm_sharing_a_lost_dense_arms_steps_names_the_rebuild_first(tmp_path, tiny_model_dir, study):
-    plain = tiny_study(study, tmp_path, tiny_model_dir)
-    study._write(plain.result("mpc", "dense", 0.0, 0), {"kind": "arm"})  # committed, from another machine
+def test_an_arm_sharing_a_lost_dense_arms_steps_names_the_rebuild_first(tmp_path, tiny_model_dir):
+    plain = tiny_study(tmp_path, tiny_model_dir)
+    results.write(plain.result("mpc", "dense", 0.0, 0), {"kind": "arm"})  # committed, from another machine
     ptp = plain.folder("mpc", "ptp", 0.3, 0)
     with pytest.raises(SystemExit, match=rf"{ptp.name} shares the dense arm's steps, but {tmp_path} no longer "
                        r"holds its models; train them again first: .* run --module mpc --seeds 0 --arms dense "
                        r"--rebuild"):  # fmt: skip
-        run_arms(study, tmp_path, tiny_model_dir, "mpc", "ptp@0.3")
+        run_arms(tmp_path, tiny_model_dir, "mpc", "ptp@0.3")
     assert not ptp.exists()  # nothing trained
 
 
@@ -425,11 +416,11 @@ def assert_same_model(actual_dir, expected_dir):
 
 
 @pytest.mark.slow
-def test_cascade_and_deployment_of_the_trained_models(tiny, tiny_model_dir, study, capsys):
+def test_cascade_and_deployment_of_the_trained_models(tiny, tiny_model_dir, capsys):
     work = tiny
-    run_arms(study, work, tiny_model_dir, "decision", "bpf-sft-rl@0.3")
-    run_arms(study, work, tiny_model_dir, "mpc", "dense")
-    plain = tiny_study(study, work, tiny_model_dir)
+    run_arms(work, tiny_model_dir, "decision", "bpf-sft-rl@0.3")
+    run_arms(work, tiny_model_dir, "mpc", "dense")
+    plain = tiny_study(work, tiny_model_dir)
     argv = tiny_argv("cascade", work, tiny_model_dir, "--pairs", "0/0", "0.3/0", "--seeds", "0",
                      "--latency-cases", "2")  # fmt: skip
     # The MPC model's folder is lost (its results are in, from another machine): the cascade says how to
@@ -437,22 +428,22 @@ def test_cascade_and_deployment_of_the_trained_models(tiny, tiny_model_dir, stud
     shutil.rmtree(plain.folder("mpc", "dense", 0.0, 0))
     committed = plain.result("mpc", "dense", 0.0, 0).read_text()
     capsys.readouterr()
-    study.main(argv)
+    cli.main(argv)
     printed = capsys.readouterr().out
     assert f"{work} no longer holds the models of mpc dense; train them again with: python benchmarks/study.py " \
         "run --module mpc --seeds 0 --arms dense --rebuild --model" in printed  # fmt: skip
-    assert not study.cascade_result(plain, 0, 0, 0).exists()
-    run_arms(study, work, tiny_model_dir, "mpc", "dense", "--rebuild")
+    assert not cascade.cascade_result(plain, 0, 0, 0).exists()
+    run_arms(work, tiny_model_dir, "mpc", "dense", "--rebuild")
     printed = capsys.readouterr().out
     score = json.loads(committed)["eval"]["avg_improve"]
     assert f"mpc-dense-0-s0: models trained again; scores {score:.1f} now, {score:.1f} in" in printed
     assert plain.result("mpc", "dense", 0.0, 0).read_text() == committed
-    run_arms(study, work, tiny_model_dir, "mpc", "dense", "--rebuild")  # now found done
+    run_arms(work, tiny_model_dir, "mpc", "dense", "--rebuild")  # now found done
     assert "mpc-dense-0-s0.json: done" in capsys.readouterr().out
-    study.main(argv)
-    study.main(tiny_argv("deploy", work, tiny_model_dir, "--modules", "decision", "--ratios", "0.3",
+    cli.main(argv)
+    cli.main(tiny_argv("deploy", work, tiny_model_dir, "--modules", "decision", "--ratios", "0.3",
                          "--align-mlp", "0", "--repetitions", "1", "--n-prompt", "8", "--n-gen", "4"))  # fmt: skip
-    pair = json.loads(study.cascade_result(plain, 0.3, 0.0, 0).read_text())
+    pair = json.loads(cascade.cascade_result(plain, 0.3, 0.0, 0).read_text())
     assert pair["runs"] == {"decision": plain.folder("decision", "bpf-sft-rl", 0.3, 0).name,
                             "mpc": plain.folder("mpc", "dense", 0.0, 0).name}  # fmt: skip
     assert math.isfinite(pair["eval"]["avg_improve"]) and pair["eval"]["decision_tokens"] > 0
@@ -464,34 +455,35 @@ def test_cascade_and_deployment_of_the_trained_models(tiny, tiny_model_dir, stud
     )
     assert (
         pair["params"]["decision"]
-        < json.loads(study.cascade_result(plain, 0, 0, 0).read_text())["params"]["decision"]
+        < json.loads(cascade.cascade_result(plain, 0, 0, 0).read_text())["params"]["decision"]
     )
-    table = json.loads(study.deploy_result(plain, "decision", 0).read_text())
+    table = json.loads(deploy.deploy_result(plain, "decision", 0).read_text())
     assert [(r["recipe"], r["target"]) for r in table["rows"]] == [("dense", 0.0), ("bpf-sft-rl", 0.3)]
     assert table["rows"][1]["weights_mib"] < table["rows"][0]["weights_mib"]
-    text = study.report(work / "results", work / "figures")
+    text = report.report(work / "results", work / "figures")
     assert "## The cascade" in text and "## Deployment of the trained models" in text
     assert "| 30%/0% | 1 |" in text
     # Done parts are skipped on a second call.
-    before = study.cascade_result(plain, 0.3, 0.0, 0).read_text()
-    study.main(argv)
-    assert study.cascade_result(plain, 0.3, 0.0, 0).read_text() == before
+    before = cascade.cascade_result(plain, 0.3, 0.0, 0).read_text()
+    cli.main(argv)
+    assert cascade.cascade_result(plain, 0.3, 0.0, 0).read_text() == before
 
 
 @pytest.mark.slow
-def test_an_f32_export_answers_what_the_trained_model_answers(tiny, tiny_model_dir, study, tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("quant_fidelity", SCRIPT.with_name("quant_fidelity.py"))
-    fidelity = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fidelity)
-    run = tiny_study(study, tiny, tiny_model_dir).folder("decision", "dense", 0.0, 0)
-    with pytest.raises(SystemExit):
-        fidelity.main([str(tmp_path)])
-    assert "not a bpf-train run folder (no config.yaml)" in capsys.readouterr().err
-    fidelity.main(
-        [str(run), "--quants", "F32", "--cases", "3", "--gguf", str(tmp_path), "--results", str(tmp_path)]
+def test_an_f32_export_answers_what_the_trained_model_answers(tiny, tiny_model_dir, tmp_path):
+    def fidelity(*argv: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(QUANT_FIDELITY), *argv], capture_output=True, text=True)
+
+    run = tiny_study(tiny, tiny_model_dir).folder("decision", "dense", 0.0, 0)
+    refused = fidelity(str(tmp_path))
+    assert refused.returncode != 0
+    assert "not a bpf-train run folder (no config.yaml)" in refused.stderr
+    done = fidelity(
+        str(run), "--quants", "F32", "--cases", "3", "--gguf", str(tmp_path), "--results", str(tmp_path)
     )
+    assert done.returncode == 0, done.stderr
     result = json.loads((tmp_path / f"{run.name}.json").read_text())
     assert [row["export"] for row in result["rows"]] == ["transformers fp32", "F32 align 0"]
     assert result["answers"]["F32 align 0"] == result["answers"]["transformers fp32"]
     assert result["rows"][1]["same"] == 3 and result["versions"]["llama-cpp-python"] != "not installed"
-    assert f"| {run.name} | F32 align 0 | 3/3 |" in capsys.readouterr().out
+    assert f"| {run.name} | F32 align 0 | 3/3 |" in done.stdout
