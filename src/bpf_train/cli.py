@@ -3,9 +3,10 @@
     bpf-train run --preset cpu-quick --recipe bpf-sft-rl --target 0.3   # the whole pipeline
     bpf-train sft ... / bpf-train rl ...                                # stop after SFT / after RL
     bpf-train eval runs/<name> [--decision-run runs/<decision>]         # AvgImprove (and the cascade)
+    bpf-train eval runs/<name> --gguf model.gguf                        # the same, of an export on llama.cpp
     bpf-train plot runs/* --out pareto.png                              # Pareto figure + reward curves
     bpf-train export runs/<name> --quant Q5_K_M                         # GGUF for llama.cpp
-    bpf-train bench a.gguf b.gguf                                       # prefill/decode tok/s, memory
+    bpf-train bench a.gguf b.gguf [--run runs/<name>]                   # tok/s, memory (and the score)
 
 Every flag of run/sft/rl is a field of :class:`bpf_train.config.RunConfig` (and a YAML key of --config).
 """
@@ -42,6 +43,12 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument(
         "--decision-run", type=Path, help="A decision run whose model feeds the MPC run (the cascade)."
     )
+    evaluate.add_argument(
+        "--gguf", type=Path, nargs="+", metavar="FILE",
+        help="Evaluate these GGUF exports of the run on llama.cpp instead (the same episodes or cases); each "
+        "result goes to results.json's eval_gguf under its file name, the fp32 eval stays as it is.",
+    )  # fmt: skip
+    evaluate.add_argument("--threads", type=int, default=1, help="llama.cpp threads of --gguf evaluations.")
     plot = sub.add_parser(
         "plot", help="Pareto figure of runs (parameters vs AvgImprove) and their reward curves."
     )
@@ -50,11 +57,20 @@ def _parser() -> argparse.ArgumentParser:
     export = sub.add_parser("export", help="Export a run's final model (or any model) to GGUF.")
     export.add_argument("source", help="A run folder, or a model spec (embedded:..., HF folder, hub id).")
     add_dataclass_arguments(export, ExportConfig, skip=("model",))
+    export.add_argument(
+        "--eval", action="store_true",
+        help="Then evaluate the written file as bpf-train eval RUN --gguf does (a run folder's export only).",
+    )  # fmt: skip
     bench = sub.add_parser(
         "bench", help="llama.cpp benchmark of GGUF files: size, memory, prefill and decode tok/s."
     )
     bench.add_argument("models", nargs="+", help="GGUF files; the first is the baseline of the ratios.")
     add_dataclass_arguments(bench, BenchConfig, skip=("models",))
+    bench.add_argument(
+        "--run", type=Path,
+        help="The run these files export: its deployed score beside the speeds (files not yet evaluated are "
+        "evaluated first, as bpf-train eval RUN --gguf does).",
+    )  # fmt: skip
     return parser
 
 
@@ -95,6 +111,36 @@ def _evaluate(run_dir: Path, decision_run: Path | None) -> None:
     console.print_json(json.dumps(shown, default=str))
 
 
+def _evaluate_gguf(run_dir: Path, files: list[Path], threads: int) -> None:
+    """Evaluate each GGUF export of the run on llama.cpp, keep it in results.json and print the table."""
+    from bpf_train.deploy.fidelity import evaluate_gguf, format_fidelity_table, record
+
+    for path in files:
+        record(run_dir, evaluate_gguf(run_dir, path, threads=threads))
+    print(format_fidelity_table(run_dir, [path.name for path in files]))
+
+
+def _deployed_columns(run_dir: Path, models: list[str]) -> dict[str, dict[str, str]]:
+    """The run's deployed score of each file, by file name (files not yet evaluated are evaluated first)."""
+    from bpf_train.deploy.fidelity import deployed_results, evaluate_gguf, fidelity_columns, record
+
+    known = deployed_results(run_dir)
+    for model in models:
+        if Path(model).name not in known:
+            record(run_dir, evaluate_gguf(run_dir, model, threads=1))
+    return fidelity_columns(run_dir, [Path(model).name for model in models])
+
+
+def _task_imatrix(source: Path, is_run: bool, output: Path) -> Path:
+    """The importance matrix of a run's final model on its own training prompts, beside ``output``."""
+    from bpf_train.deploy.config import TASK_IMATRIX
+    from bpf_train.deploy.imatrix import task_imatrix
+
+    if not is_run:
+        raise ValueError(f"--imatrix {TASK_IMATRIX} needs a run folder (with config.yaml); {source} is not one")
+    return task_imatrix(source, output.with_name(output.name + ".imatrix.gguf"))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = vars(_parser().parse_args(argv))
     command = args.pop("command")
@@ -110,6 +156,10 @@ def main(argv: list[str] | None = None) -> int:
                     command
                 ],
             )
+        elif command == "eval" and args["gguf"]:
+            if args["decision_run"]:
+                raise ValueError("--gguf evaluates one module's files; it takes no --decision-run")
+            _evaluate_gguf(args["run_dir"], args["gguf"], args["threads"])
         elif command == "eval":
             _evaluate(args["run_dir"], args["decision_run"])
         elif command == "plot":
@@ -123,17 +173,26 @@ def main(argv: list[str] | None = None) -> int:
             print(pareto(results, args["out"]))
         elif command == "export":
             from bpf_train.deploy.commands import export_model
-            from bpf_train.deploy.config import ExportConfig
+            from bpf_train.deploy.config import TASK_IMATRIX, ExportConfig
 
-            source = Path(args.pop("source"))
-            model = str(final_model(source)) if (source / "config.yaml").is_file() else str(source)
-            print(export_model(ExportConfig(model=model, **args)).summary())
+            source, evaluate = Path(args.pop("source")), args.pop("eval")
+            is_run = (source / "config.yaml").is_file()
+            if evaluate and not is_run:
+                raise ValueError(f"--eval needs a run folder (with config.yaml) to evaluate on; {source} is not one")
+            config = ExportConfig(model=str(final_model(source)) if is_run else str(source), **args)
+            if config.imatrix == TASK_IMATRIX:
+                config.imatrix = str(_task_imatrix(source, is_run, Path(config.output)))
+            print(export_model(config).summary())
+            if evaluate:
+                _evaluate_gguf(source, [Path(config.output)], threads=1)
         elif command == "bench":
             from bpf_train.deploy.bench import format_bench_table
             from bpf_train.deploy.commands import bench
             from bpf_train.deploy.config import BenchConfig
 
-            print(format_bench_table(bench(BenchConfig(**args))))
+            run_dir = args.pop("run")
+            results = bench(BenchConfig(**args))
+            print(format_bench_table(results, _deployed_columns(run_dir, args["models"]) if run_dir else None))
     except (ValueError, FileNotFoundError, TypeError, MissingExtraError) as error:
         print(f"bpf-train {command}: error: {error}", file=sys.stderr)
         return 2

@@ -35,6 +35,10 @@ from racellm_env.envs.decision import judge
 EVAL_SEED = 10_000
 """First env seed of the evaluation episodes (training prompts use other seeds)."""
 
+Answerer = Callable[[list[str]], list[tuple[str, int]]]
+"""Greedy answers to user prompts: (text, generated tokens, the end-of-sequence token included) per prompt.
+The scoring functions take one, so that a model in transformers and its llama.cpp export are scored alike."""
+
 
 @torch.no_grad()
 def generate(
@@ -173,16 +177,27 @@ def evaluation_prompts(config: RunConfig) -> list[EvalPrompts]:
 
 def evaluate_mpc(model, tokenizer, config: RunConfig, decision_model=None) -> dict:
     """AvgImprove of the MPC module on the evaluation commands (through the decision module if given)."""
+    decide = None if decision_model is None else transformers_answerer(decision_model, tokenizer, config)
+    return score_mpc(config, transformers_answerer(model, tokenizer, config), decide)
+
+
+def transformers_answerer(model, tokenizer, config: RunConfig) -> Answerer:
+    """:func:`generate`'s greedy answers, at most ``config.completion_tokens`` tokens each."""
+    return lambda prompts_: generate(model, tokenizer, prompts_, config.completion_tokens)
+
+
+def score_mpc(config: RunConfig, answer: Answerer, decide: Answerer | None = None) -> dict:
+    """:func:`evaluate_mpc`'s result for any answerer (and, for the cascade, a decision module's answerer)."""
     cases = evaluation_prompts(config)
     started = time.perf_counter()
     stages = {}
-    if decision_model is None:
+    if decide is None:
         mpc_prompts = [case.mpc for case in cases]
     else:
-        decisions = generate(decision_model, tokenizer, [c.decision for c in cases], config.completion_tokens)
+        decisions = decide([c.decision for c in cases])
         stages["decision_tokens"] = float(np.mean([n for _, n in decisions]))
         mpc_prompts = [c.with_decision(text) for c, (text, _) in zip(cases, decisions, strict=True)]
-    answers = generate(model, tokenizer, mpc_prompts, config.completion_tokens)
+    answers = answer(mpc_prompts)
     generation_seconds = time.perf_counter() - started
     rows = _drive(config, _mpc_episodes(config), [text for text, _ in answers])
     summary = _summary(rows, [n for _, n in answers])
@@ -213,8 +228,13 @@ def decision_cases(config: RunConfig, n: int | None = None) -> list[tuple[str, d
 
 def evaluate_decision(model, tokenizer, config: RunConfig) -> dict:
     """Verdict accuracy of the decision module on decision-env cases of the evaluation commands."""
+    return score_decision(config, transformers_answerer(model, tokenizer, config))
+
+
+def score_decision(config: RunConfig, answer: Answerer) -> dict:
+    """:func:`evaluate_decision`'s result for any answerer."""
     cases = decision_cases(config)
-    answers = generate(model, tokenizer, [p for p, _ in cases], config.completion_tokens)
+    answers = answer([p for p, _ in cases])
     rows = []
     for (_, info), (text, tokens) in zip(cases, answers, strict=True):
         result = judge(text, info["label"])

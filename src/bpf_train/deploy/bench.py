@@ -95,27 +95,30 @@ def bench_models(
     return results
 
 
-def format_bench_table(results: list[BenchResult]) -> str:
+def format_bench_table(results: list[BenchResult], extra: dict[str, dict[str, str]] | None = None) -> str:
     """A Markdown table; ratios are against the first result (the dense baseline).
 
     ``bytes ratio`` = baseline weight bytes / these weight bytes (the ideal decode speedup if decode is
     memory-bound); ``speedup`` = decode rate / baseline decode rate, by wall clock and by CPU time;
-    ``of ideal`` = CPU-time speedup / bytes ratio (target >= 0.9).
+    ``of ideal`` = CPU-time speedup / bytes ratio (target >= 0.9). ``extra`` adds columns: model name ->
+    {column: cell} (e.g. the deployed score, :func:`bpf_train.deploy.fidelity.fidelity_columns`).
     """
     base = results[0]
+    columns = list(next(iter(extra.values()))) if extra else []
     lines = [
         "| model | file MiB | weights MiB | RSS MiB | prefill tok/s | decode tok/s | decode tok/CPU-s "
-        "| bytes ratio | speedup (wall) | speedup (CPU) | of ideal |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| bytes ratio | speedup (wall) | speedup (CPU) | of ideal |" + "".join(f" {c} |" for c in columns),
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + "---:|" * len(columns),
     ]
     for r in results:
         ratio = base.weights_mib / r.weights_mib
         wall = r.decode_tok_s / base.decode_tok_s
         cpu = r.decode_tok_cpu_s / base.decode_tok_cpu_s
+        cells = (extra or {}).get(r.name, {})
         lines.append(
             f"| {r.name} | {r.file_mib:.1f} | {r.weights_mib:.1f} | {r.rss_mib:.0f} | {r.prefill_tok_s:.0f} "
             f"| {r.decode_tok_s:.1f} | {r.decode_tok_cpu_s:.1f} | {ratio:.3f} | {wall:.3f} | {cpu:.3f} "
-            f"| {cpu / ratio:.2f} |"
+            f"| {cpu / ratio:.2f} |" + "".join(f" {cells.get(c, '')} |" for c in columns)
         )
     return "\n".join(lines)
 

@@ -21,7 +21,10 @@ class Completion:
     text: str
     prompt_tokens: int
     generated_tokens: int
+    """Tokens of the text; an end-of-sequence token that ended it is not counted (see ``ended``)."""
     seconds: float
+    ended: bool = False
+    """The model ended the answer itself (an end-of-sequence token), rather than reaching ``max_tokens``."""
 
 
 class LlamaCppRunner:
@@ -105,6 +108,7 @@ class LlamaCppRunner:
             prompt_tokens=usage["prompt_tokens"],
             generated_tokens=usage["completion_tokens"],
             seconds=seconds,
+            ended=response["choices"][0]["finish_reason"] == "stop",
         )
 
     def timed_eval(self, tokens: list[int], *, one_by_one: bool) -> tuple[float, float]:
