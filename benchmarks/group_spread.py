@@ -25,9 +25,9 @@ import racellm_env  # noqa: F401  (registers the envs)
 from bpf_train import data
 from bpf_train.config import RunConfig
 from bpf_train.models import load_tokenizer
-from bpf_train.rewards import ENV_IDS
 from bpf_train.run import grpo_rows
 from bpf_train.stages import FINAL, load_model
+from racellm_env.episodes import ENV_IDS
 
 DICT = re.compile(r"\{.*\}", re.S)
 

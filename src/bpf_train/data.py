@@ -11,7 +11,8 @@
   short reasoning built from the parameter table. Decision prompts are RaceLLMDecision-v0 observations,
   completions :func:`racellm_env.prompts.format_verdict` of the rule-based label.
 - :func:`rl_prompts`: GRPO prompts with the env seed and options that rebuild each observation exactly,
-  so a reward can drive the very situation the model saw.
+  so a reward can drive the very situation the model saw (the rows of :mod:`racellm_env.episodes`,
+  which ``racellm_env.trl.dataset`` makes too).
 
 Only the ``train`` command split is used here; the evaluation phrasings never reach any training set.
 """
@@ -23,21 +24,18 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-import gymnasium
 import numpy as np
 
 import racellm_env  # noqa: F401  (registers the envs)
 from bpf_train.models import cache_dir
-from racellm_env import behaviors, prompts, sim
+from racellm_env import behaviors, episodes, prompts, sim
 from racellm_env import params as param_table
-
-Progress = Callable[[Iterable, int, str], Iterable] | None
-"""An optional wrapper that shows progress over an iterable: ``progress(items, total, description)``."""
+from racellm_env.episodes import Progress, env_options  # noqa: F401  (data.env_options(row): a row's reset options)
 
 TEACHER_SEEDS = (0, 1, 2)
 """Simulator seeds a teacher candidate is scored on."""
@@ -317,24 +315,10 @@ def _check_training_split(env_kwargs: dict) -> None:
 def _rows(
     env_id: str, count: int, seed: int, env_kwargs: dict, progress: Progress
 ) -> list[tuple[int, dict, dict]]:
-    """``(env_seed, observation, info)`` of ``count`` resets with explicit training commands.
-
-    The command is drawn here and passed as a reset option, so resetting with the same seed and options
-    rebuilds the very same observation (a reset that samples its own command draws differently).
-    """
+    """``(env_seed, observation, info)`` of ``count`` resets with explicit training commands
+    (:func:`racellm_env.episodes.resets`)."""
     _check_training_split(env_kwargs)
-    env = gymnasium.make(env_id, **env_kwargs)
-    rng = np.random.default_rng(seed)
-    behaviors_ = env.unwrapped.config.behaviors
-    rows = []
-    indices = range(count) if progress is None else progress(range(count), count, f"{env_id} episodes")
-    for i in indices:
-        behavior = behaviors_[int(rng.integers(len(behaviors_)))]
-        options = {"command": behaviors.sample_command(rng, "train", behavior)}
-        env_seed = seed * 1_000_003 + i
-        rows.append((env_seed, *env.reset(seed=env_seed, options=options)))
-    env.close()
-    return rows
+    return episodes.resets(env_id, count, seed, env_kwargs, progress)
 
 
 def sft_examples(
@@ -381,25 +365,8 @@ def _pair(prompt: str, completion: str) -> dict:
 def rl_prompts(
     module: str, count: int, env_kwargs: dict, seed: int = 1, progress: Progress = None
 ) -> list[dict]:
-    """GRPO rows: the conversational prompt plus the env seed and command that rebuild its observation."""
-    env_id = "RaceLLM-v0" if module == "mpc" else "RaceLLMDecision-v0"
-    rows = []
-    for env_seed, observation, info in _rows(env_id, count, seed, env_kwargs, progress):
-        speed = info["target_speed"]
-        rows.append(
-            {
-                "prompt": [{"role": "user", "content": observation["prompt"]}],
-                "env_seed": env_seed,
-                "command": info["command"],
-                "behavior": info["behavior"],
-                "target_speed": math.nan if speed is None else float(speed),
-            }
-        )
-    return rows
-
-
-def env_options(row: dict) -> dict:
-    """The reset options of a row made by :func:`rl_prompts` (or of its reward keyword arguments)."""
-    speed = row["target_speed"]
-    command = behaviors.Command(row["command"], row["behavior"], None if math.isnan(speed) else float(speed))
-    return {"command": command}
+    """GRPO rows of training commands: the conversational prompt plus the env seed and command that rebuild
+    its observation (:func:`racellm_env.episodes.prompt_rows`; :func:`racellm_env.episodes.env_options`
+    turns a row into its reset options)."""
+    _check_training_split(env_kwargs)
+    return episodes.prompt_rows(module, count, env_kwargs, seed, progress)

@@ -1,10 +1,14 @@
-"""Scoring completions with the text envs in worker processes: the reward side of any LLM trainer.
+"""Scoring answers with the text envs in worker processes: the reward side of any LLM trainer.
 
 A completion is scored by resetting the env with the seed and options of its prompt's row (the same
 observation the model saw, see :mod:`racellm_env.episodes`) and stepping it with the completion's text. All
 completions of one prompt go to one worker, so the default-parameter run they are compared with is simulated
-once. Each reward term of the env is one reward function with TRL's signature, so a trainer logs every term;
-the env is stepped once per completion and the terms are shared between the functions.
+once. A worker that dies is replaced and its groups scored again (:class:`EnvPool`).
+
+:class:`RewardFunctions` turns a pool into TRL reward functions: each reward term of the env (RaceLLM-v0:
+driving, format, extraction, validity; RaceLLMDecision-v0: correctness, format) is one function, so a trainer
+logs every term; the env is stepped once per completion and the terms are shared between the functions.
+``bpf_train.rewards.EnvRewards`` builds on it (recent batches, group spread, the rollout loss of pruning).
 """
 
 from __future__ import annotations
@@ -14,22 +18,26 @@ import multiprocessing
 from collections import defaultdict
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 import gymnasium
 
-from racellm_env.episodes import ROW_KEYS, TERMS, env_id, env_options
+from racellm_env.episodes import TERMS, env_id, env_options
 
 _worker_env = None
 
+Job = tuple[int, dict, str]
+"""One answer to score: the env's reset seed and options (those of the answer's prompt) and the answer."""
 
-def _start_worker(env_id_: str, env_config: dict) -> None:
+
+def _start_worker(env_id: str, env_config: dict) -> None:
     global _worker_env
     import racellm_env  # noqa: F401  (registers the envs in the worker)
 
-    _worker_env = gymnasium.make(env_id_, **env_config)
+    _worker_env = gymnasium.make(env_id, **env_config)
 
 
-def _score_group(jobs: list[tuple[int, dict, str]]) -> list[dict]:
+def _score_group(jobs: list[Job]) -> list[dict]:
     """Reset and step the worker's env once per (seed, options, completion)."""
     results = []
     for seed, options, text in jobs:
@@ -47,15 +55,118 @@ def _score_group(jobs: list[tuple[int, dict, str]]) -> list[dict]:
     return results
 
 
+def _started() -> bool:
+    """Whether the worker's env was built (a task that needs no simulation)."""
+    return _worker_env is not None
+
+
+class SimulationCrash(RuntimeError):
+    """An answer whose simulation killed its env worker every time it was scored."""
+
+
+class EnvPool:
+    """Env worker processes, one env each, that score groups of jobs (a group: one prompt's answers, scored
+    by one worker, so the default-parameter run they are compared with is simulated once).
+
+    A worker that dies (the OOM killer, a crash in compiled MPC code), during a call or between calls, breaks
+    the whole executor: :meth:`score` starts a fresh one (``restarts`` counts them) and scores the lost groups
+    again. The simulations are deterministic, so the results are those of an undisturbed call. Lost groups are
+    scored again side by side ``attempts - 1`` times, then one answer at a time; an answer lost ``attempts``
+    times in a row, the last one alone, raises :class:`SimulationCrash` naming its prompt, seed and text.
+    Depends on gymnasium and the env package only.
+    """
+
+    def __init__(self, env_id: str, workers: int = 2, env_config: dict | None = None, attempts: int = 3):
+        if attempts < 2:
+            raise ValueError(f"attempts={attempts}: at least 2 (one side by side, one alone)")
+        self.env_id, self.workers, self.attempts = env_id, workers, attempts
+        self.env_config = env_config or {}
+        self.restarts = 0
+        self._executor = self._start()
+
+    def _start(self) -> ProcessPoolExecutor:
+        # forkserver where there is one: workers fork from a server that imported only this module, not from
+        # the trainer. A worker forked from the trainer keeps the trainer's memory at the fork (model, optimizer,
+        # activations: ~4.5 GB each on the embedded model) as the trainer rewrites it; two runs side by side
+        # with fork ran out of 24 GB.
+        forkserver = "forkserver" in multiprocessing.get_all_start_methods()
+        context = multiprocessing.get_context("forkserver" if forkserver else "spawn")
+        if forkserver:
+            context.set_forkserver_preload([__name__, "racellm_env"])  # before the server starts; then no-op
+        start = (self.env_id, self.env_config)
+        return ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker, initargs=start)
+
+    def _restart(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)  # a broken executor has ended its workers
+        self._executor = self._start()
+        self.restarts += 1
+
+    def pids(self) -> list[int]:
+        """The process ids of the workers started so far (workers start with the first calls)."""
+        return list(self._executor._processes or {})
+
+    def _side_by_side(self, groups: list[list[Job]], indices: list[int], results: list) -> list[int]:
+        """Score the groups ``indices`` in parallel into ``results``; returns those lost to a dead worker."""
+        try:
+            futures = {index: self._executor.submit(_score_group, groups[index]) for index in indices}
+        except BrokenProcessPool:  # a worker died since the last call
+            return indices
+        lost = []
+        for index, future in futures.items():
+            try:
+                results[index] = future.result()
+            except BrokenProcessPool:
+                lost.append(index)
+        return lost
+
+    def _alone(self, job: Job, prompt: str) -> dict:
+        try:
+            return self._executor.submit(_score_group, [job]).result()[0]
+        except BrokenProcessPool:
+            self._restart()
+        try:
+            self._executor.submit(_started).result()
+        except BrokenProcessPool:
+            raise SimulationCrash(
+                f"the workers of {self.env_id} die before they score anything (their traceback is above); "
+                f"env settings: {self.env_config}"
+            ) from None
+        seed, options, text = job
+        raise SimulationCrash(
+            f"an answer killed its env worker {self.attempts} times in a row, the last time scored alone "
+            f"(a crash in the simulation, or the OOM killer); the run stops here and resumes from its last "
+            f"checkpoint once the cause is gone.\n  prompt: {prompt!r}\n  seed: {seed}, options: {options}\n"
+            f"  answer: {text!r}"
+        )
+
+    def score(self, groups: list[list[Job]], prompts: list[str] | None = None) -> list[list[dict]]:
+        """The env results of every job, group by group; ``prompts`` (one per group) only name a crash."""
+        results: list = [None] * len(groups)
+        lost = list(range(len(groups)))
+        for _ in range(self.attempts - 1):
+            lost = self._side_by_side(groups, lost, results)
+            if not lost:
+                return results
+            self._restart()
+        for index in lost:  # lost every time side by side: one answer at a time, to find the one that crashes
+            prompt = prompts[index] if prompts else ""
+            results[index] = [self._alone(job, prompt) for job in groups[index]]
+        return results
+
+    def close(self) -> None:
+        self._executor.shutdown(cancel_futures=True)
+
+
 def completion_text(completion) -> str:
     """The text of a TRL completion (a string, or a conversational list of messages)."""
     if isinstance(completion, str):
         return completion
-    return "".join(message.get("content") or "" for message in completion)
+    return "".join(message.get("content") or "" for message in completion)  # a tool call's is None
 
 
-class EnvPool:
-    """Reward functions of one module (``"mpc"`` or ``"decision"``), backed by ``workers`` env processes.
+class RewardFunctions:
+    """TRL reward functions of one module (``"mpc"`` or ``"decision"``), backed by an :class:`EnvPool` of
+    ``workers`` env processes.
 
     ``functions`` are the reward functions, one per term of :data:`racellm_env.episodes.TERMS` (each named
     after its term): ``f(prompts, completions, env_seed, command, behavior, target_speed, **kwargs) ->
@@ -65,19 +176,8 @@ class EnvPool:
     """
 
     def __init__(self, module: str, workers: int = 2, **env_config):
-        env_id_ = env_id(module)
+        self.pool = EnvPool(env_id(module), workers, env_config)
         self.module, self.terms = module, TERMS[module]
-        # forkserver where there is one: workers fork from a server that imported only this module, not from
-        # the trainer. A worker forked from the trainer keeps the trainer's memory at the fork (model, optimizer,
-        # activations: ~4.5 GB each on the embedded model) as the trainer rewrites it; two runs side by side
-        # with fork ran out of 24 GB.
-        forkserver = "forkserver" in multiprocessing.get_all_start_methods()
-        context = multiprocessing.get_context("forkserver" if forkserver else "spawn")
-        if forkserver:
-            context.set_forkserver_preload([__name__, "racellm_env"])  # before the server starts; then no-op
-        self.pool = ProcessPoolExecutor(
-            workers, mp_context=context, initializer=_start_worker, initargs=(env_id_, env_config)
-        )
         self._key = None
         self._results: list[dict] = []
         self.functions = [self._term_function(term) for term in self.terms]
@@ -99,17 +199,23 @@ class EnvPool:
         groups: dict[int, list[int]] = defaultdict(list)
         for i, seed in enumerate(env_seed):
             groups[int(seed)].append(i)
-        columns = dict(zip(ROW_KEYS[1:], (command, behavior, target_speed), strict=True))
-        futures = {
-            seed: self.pool.submit(
-                _score_group,
-                [(seed, env_options({k: v[i] for k, v in columns.items()}), texts[i]) for i in members],
-            )
+        jobs = [
+            [
+                (
+                    seed,
+                    env_options(
+                        {"command": command[i], "behavior": behavior[i], "target_speed": target_speed[i]}
+                    ),
+                    texts[i],
+                )
+                for i in members
+            ]
             for seed, members in groups.items()
-        }
+        ]
+        group_prompts = [completion_text(prompts[members[0]]) for members in groups.values()]
         results: list[dict] = [{}] * len(texts)
-        for seed, members in groups.items():
-            for i, result in zip(members, futures[seed].result(), strict=True):
+        for members, scored in zip(groups.values(), self.pool.score(jobs, group_prompts), strict=True):
+            for i, result in zip(members, scored, strict=True):
                 results[i] = result
         self._key, self._results = key, results
         self.scored({"prompts": list(prompts), "completions": texts, "results": results}, list(groups.values()))
@@ -120,5 +226,4 @@ class EnvPool:
         each prompt's group; does nothing here (a subclass keeps what it needs)."""
 
     def close(self) -> None:
-        self.pool.shutdown(cancel_futures=True)
-
+        self.pool.close()

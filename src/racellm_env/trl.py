@@ -13,8 +13,8 @@ Single-turn GRPO in a few lines (``examples/trl_grpo.py`` is the whole script)::
 
 - :func:`dataset`: a ``datasets.Dataset`` of conversational prompts with the columns that rebuild each
   episode (:data:`racellm_env.episodes.ROW_KEYS`); TRL hands those columns to the reward functions.
-- :func:`reward_functions`: one function per reward term (TRL's signature), backed by the worker pool of
-  :class:`racellm_env.pool.EnvPool` (the one ``bpf_train`` trains with).
+- :func:`reward_functions`: one function per reward term (TRL's signature), on the env worker pool
+  ``bpf_train`` trains with (:class:`racellm_env.pool.RewardFunctions`: a dead worker is replaced).
 - :class:`RaceLLMToolEnv`: an ``environment_factory`` over ``max_turns`` episodes. Its tool
   ``set_mpc_params`` drives the car with the parameters the model passes and returns the driving report
   (:func:`driving_report`); ``get_reward`` returns the episode's return.
@@ -32,7 +32,7 @@ import gymnasium
 
 from racellm_env import prompts
 from racellm_env.episodes import env_options, prompt_rows
-from racellm_env.pool import EnvPool
+from racellm_env.pool import RewardFunctions
 
 DATASET_SEEDS = {"train": 1, "eval": 2}
 """The default row seed of each split's :func:`dataset` (its env seeds start at ``seed * 1_000_003``)."""
@@ -57,11 +57,11 @@ def reward_functions(module: str = "mpc", workers: int = 2, **env_config) -> lis
 
     Each is ``f(prompts, completions, env_seed, command, behavior, target_speed, **kwargs) -> list[float]``:
     every completion is driven in the episode its row rebuilds, by ``workers`` env processes that live as
-    long as the functions (:class:`racellm_env.pool.EnvPool`; use it directly to close them earlier). Any text
-    is a legal answer: one without a parameter dict earns the env's floor (driving -4) and zero form terms.
+    long as the functions (:class:`racellm_env.pool.RewardFunctions`; use it directly to close them
+    earlier). Any text is a legal answer: one without a parameter dict earns the env's floor (driving -4) and zero form terms.
     ``env_config`` must be the one :func:`dataset` made the prompts with.
     """
-    return EnvPool(module, workers, **env_config).functions
+    return RewardFunctions(module, workers, **env_config).functions
 
 
 TOOL_INSTRUCTIONS = (
