@@ -89,3 +89,44 @@ def test_tool_env_without_a_tool_call_scores_an_answer_without_parameters():
     env = gymnasium.make("RaceLLM-v0", graded_form=True, **ENV)
     env.reset(seed=row["env_seed"], options=env_options(row))
     assert tool_env.get_reward() == env.step("")[1]
+
+
+@pytest.mark.slow  # a real GRPOTrainer step (generation and backward) on a tiny model
+def test_trl_runs_tool_env_episodes_and_takes_their_reward(tmp_path, embedded_model_dir, monkeypatch):
+    from pathlib import Path
+
+    import torch
+    import trl
+    from transformers import AutoTokenizer, LlamaConfig, LlamaForCausalLM
+
+    monkeypatch.setenv("TRL_EXPERIMENTAL_SILENCE", "1")
+    tokenizer = AutoTokenizer.from_pretrained(embedded_model_dir)
+    # SmolLM2's own template has no tools; TRL's Qwen2.5 template (the same ChatML tokens) has.
+    tokenizer.chat_template = (Path(trl.__file__).parent / "chat_templates" / "qwen2_5.jinja").read_text()
+    torch.manual_seed(0)
+    model = LlamaForCausalLM(
+        LlamaConfig(
+            vocab_size=len(tokenizer), hidden_size=16, num_attention_heads=2, num_key_value_heads=1,
+            num_hidden_layers=1, intermediate_size=32, eos_token_id=tokenizer.eos_token_id,
+            pad_token_id=tokenizer.pad_token_id,
+        )
+    )  # fmt: skip
+    args = trl.GRPOConfig(
+        output_dir=str(tmp_path), use_cpu=True, bf16=False, gradient_checkpointing=False, max_steps=1,
+        per_device_train_batch_size=4, num_generations=4, max_completion_length=8, report_to="none",
+        logging_steps=1, save_strategy="no",
+    )  # fmt: skip
+    trainer = trl.GRPOTrainer(
+        model=model,
+        args=args,
+        processing_class=tokenizer,
+        train_dataset=racellm.dataset("train", count=2, **ENV),
+        reward_funcs=[],
+        environment_factory=racellm.RaceLLMToolEnv.factory(max_turns=2, **ENV),
+    )
+    trainer.train()
+    logged = trainer.state.log_history[0]
+    environments = trainer._environment_pool[None]
+    assert len(environments) == 4 and all(env.env.unwrapped._command is not None for env in environments)
+    # An untrained model calls no tool: every episode scores the env's answer without parameters.
+    assert logged["rewards/RaceLLMToolEnv/mean"] == -4.0 == environments[0].get_reward()
