@@ -8,6 +8,7 @@ The run folder holds everything, so an interrupted run resumes where it stopped:
     runs/<name>/recovery/            ptp+r only
     runs/<name>/results.json         evaluation, sizes, pruning reports, timings, versions
     runs/<name>/reward_curve.png     RL reward with the pruning events marked
+    runs/<name>/run.lock             while a process trains there: its PID, host, start, command
 
 A finished stage (its ``final/`` exists) is skipped, and so is every stage before the last finished one (a
 stage copied from another run needs none of them); a stage with checkpoints resumes from the newest.
@@ -16,6 +17,7 @@ Nothing finished is overwritten unless ``config.overwrite`` is set.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.metadata
 import json
 import shutil
@@ -29,6 +31,7 @@ from bpf_prune import count_parameters
 from bpf_train import data, recipes
 from bpf_train.config import CONFIG_VERSION, RunConfig
 from bpf_train.evaluate import evaluate_decision, evaluate_mpc
+from bpf_train.lock import LOCK, run_lock
 from bpf_train.models import load_model_and_tokenizer
 from bpf_train.progress import RichProgress, console, summary_table, track
 from bpf_train.rewards import ZERO_STD
@@ -42,30 +45,47 @@ STAGE_ORDER = ("sft", "rl", "recovery", "eval")
 
 
 def prepare_folder(config: RunConfig) -> Path:
-    """Create or check the run folder: refuse another config's or version's folder, and finished results."""
+    """Create or check the run folder: refuse another config's or version's folder, and finished results.
+
+    Holds the folder's lock (:func:`bpf_train.lock.run_lock`) while it checks and, with ``overwrite``,
+    empties the folder; refused at once while another process trains there.
+    """
     folder = config.folder
-    saved = folder / "config.yaml"
-    if saved.is_file():
-        previous = RunConfig.load(saved)  # raises on another version
-        finished = (folder / RESULTS).is_file()
-        old, new = previous.to_dict(), config.to_dict()
-        changed = sorted(k for k in new if k not in LOCAL_KEYS and old.get(k) != new[k])
-        if config.overwrite:
-            shutil.rmtree(folder)
-        elif changed:
-            raise ValueError(
-                f"{folder} holds a run with another configuration (differs in {', '.join(changed)}); "
-                "choose another --run-dir, or pass --overwrite to replace it"
-            )
-        elif finished:
-            raise ValueError(f"{folder} holds a finished run ({RESULTS}); pass --overwrite to train it again")
-    elif folder.exists() and any(folder.iterdir()):
-        if not config.overwrite:
-            raise ValueError(f"{folder} exists and is not a bpf-train run folder; choose another --run-dir")
-        shutil.rmtree(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    config.save(saved)
+    with run_lock(folder):
+        saved = folder / "config.yaml"
+        if saved.is_file():
+            previous = RunConfig.load(saved)  # raises on another version
+            finished = (folder / RESULTS).is_file()
+            old, new = previous.to_dict(), config.to_dict()
+            changed = sorted(k for k in new if k not in LOCAL_KEYS and old.get(k) != new[k])
+            if config.overwrite:
+                _empty(folder)
+            elif changed:
+                raise ValueError(
+                    f"{folder} holds a run with another configuration (differs in {', '.join(changed)}); "
+                    "choose another --run-dir, or pass --overwrite to replace it"
+                )
+            elif finished:
+                raise ValueError(
+                    f"{folder} holds a finished run ({RESULTS}); pass --overwrite to train it again"
+                )
+        elif any(path.name != LOCK for path in folder.iterdir()):
+            if not config.overwrite:
+                raise ValueError(f"{folder} exists and is not a bpf-train run folder; choose another --run-dir")
+            _empty(folder)
+        config.save(saved)
     return folder
+
+
+def _empty(folder: Path) -> None:
+    """Delete everything in ``folder`` but its lock file."""
+    for path in folder.iterdir():
+        if path.name == LOCK:
+            continue
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
 
 
 def _versions() -> dict[str, str]:
@@ -89,10 +109,19 @@ def _versions() -> dict[str, str]:
 
 
 def run(config: RunConfig, until: str = "eval") -> dict | None:
-    """Run (or resume) ``config`` up to and including stage ``until`` ('sft', 'rl', 'recovery', 'eval')."""
+    """Run (or resume) ``config`` up to and including stage ``until`` ('sft', 'rl', 'recovery', 'eval').
+
+    The main process holds the run folder's lock throughout (:func:`bpf_train.lock.run_lock`): a second
+    run on the folder is refused at once, naming this one.
+    """
     if until not in STAGE_ORDER:
         raise ValueError(f"until={until!r}: choose one of {', '.join(STAGE_ORDER)}")
     state = PartialState()  # one process, or one of the ranks of `accelerate launch`
+    with run_lock(config.folder) if state.is_main_process else contextlib.nullcontext():
+        return _run(config, until, state)
+
+
+def _run(config: RunConfig, until: str, state: PartialState) -> dict | None:
     with state.main_process_first():
         folder = prepare_folder(config) if state.is_main_process else config.folder
     schedule = recipes.schedule(config)

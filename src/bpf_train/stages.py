@@ -2,24 +2,32 @@
 
 Each stage trains in its own folder with checkpoints every ``save_steps``; an interrupted stage resumes
 from its last checkpoint, pruned architecture and optimizer state included (the model is rebuilt from
-the checkpoint's config with :func:`bpf_prune.load_pruned` before TRL restores the optimizer).
+the checkpoint's config with :func:`bpf_prune.load_pruned` before TRL restores the optimizer). A checkpoint
+that cannot be read is set aside and the one before it resumed from (:func:`resume_point`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
+import json
 import math
+import pickle
+import re
 import shutil
 import tempfile
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
 from accelerate import PartialState
 from datasets import Dataset
+from safetensors import SafetensorError
 from transformers import TrainerCallback
+from transformers.trainer_pt_utils import safe_globals
 
 from bpf_prune import BPFCallback, Schedule, load_pruned, save_uniform
 from bpf_train.config import RunConfig
@@ -101,17 +109,68 @@ class KeepRollouts(TrainerCallback):
             self.rewards.save_recent(Path(args.output_dir) / f"checkpoint-{state.global_step}")
 
 
-def last_checkpoint(folder: Path) -> Path | None:
-    """The newest complete ``checkpoint-N`` in ``folder``, if any.
+def _checkpoints(folder: Path) -> list[Path]:
+    """The ``checkpoint-N`` folders in ``folder``, newest first."""
+    found = [path for path in folder.glob("checkpoint-*") if re.fullmatch(r"checkpoint-\d+", path.name)]
+    return sorted(found, key=lambda path: int(path.name.split("-")[1]), reverse=True)
 
-    The trainer writes ``trainer_state.json`` last, so a checkpoint without it was cut off while saving (a
-    full disk, a kill): it is skipped with a warning, and the run resumes from the one before.
-    """
-    checkpoints = sorted(folder.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]), reverse=True)
+
+def _complete(checkpoints: list[Path]) -> Iterator[Path]:
+    """The complete ones of ``checkpoints``. The trainer writes ``trainer_state.json`` last, so a checkpoint
+    without it was cut off while saving (a full disk, a kill): it is skipped with a warning."""
     for checkpoint in checkpoints:
         if (checkpoint / "trainer_state.json").is_file():
-            return checkpoint
-        warnings.warn(f"{checkpoint} is incomplete (no trainer_state.json): skipped", stacklevel=2)
+            yield checkpoint
+        else:
+            warnings.warn(f"{checkpoint} is incomplete (no trainer_state.json): skipped", stacklevel=3)
+
+
+def last_checkpoint(folder: Path) -> Path | None:
+    """The newest complete ``checkpoint-N`` in ``folder``, if any (one cut off while saving is skipped)."""
+    return next(_complete(_checkpoints(folder)), None)
+
+
+UNREADABLE = (OSError, EOFError, ValueError, RuntimeError, pickle.UnpicklingError, SafetensorError)
+"""What reading a damaged checkpoint raises (truncated or missing files, a broken JSON, zip or pickle)."""
+
+
+def _load_checkpoint(checkpoint: Path, config: RunConfig):
+    """The model of ``checkpoint``, once every state the trainer restores from it has been read: each JSON
+    file (trainer state, rollouts) and each ``.pt``/``.pth`` (optimizer, scheduler, RNG; an optimizer state a
+    study deleted on purpose is simply absent). Raises one of :data:`UNREADABLE`."""
+    for path in sorted(checkpoint.glob("*.json")):
+        json.loads(path.read_text())
+    with safe_globals():  # what the trainer allows in them (numpy's RNG state)
+        for path in sorted([*checkpoint.glob("*.pt"), *checkpoint.glob("*.pth")]):
+            torch.load(path, map_location="cpu", mmap=True, weights_only=True)  # mmap: reads the index only
+    return load_model(checkpoint, config)
+
+
+def resume_point(folder: Path, config: RunConfig):
+    """The newest checkpoint of a stage that can be resumed from and its model, or None: start at step 0.
+
+    A checkpoint that does not load is renamed ``unreadable-checkpoint-N`` (out of the trainer's checkpoint
+    rotation) with a warning naming it and the reason, and the one before is tried; when checkpoints were
+    there but none loads, a warning says that the stage starts over.
+    """
+    found = _checkpoints(folder)
+    for checkpoint in _complete(found):
+        try:
+            return checkpoint, _load_checkpoint(checkpoint, config)
+        except UNREADABLE as error:
+            aside = folder / f"unreadable-{checkpoint.name}"
+            for number in itertools.count(2):
+                if not aside.exists():
+                    break
+                aside = folder / f"unreadable-{checkpoint.name}-{number}"
+            checkpoint.rename(aside)
+            warnings.warn(
+                f"{checkpoint} cannot be resumed from ({type(error).__name__}: {error}); moved to "
+                f"{aside.name}, trying the checkpoint before it",
+                stacklevel=2,
+            )
+    if found:
+        warnings.warn(f"{folder} has no readable checkpoint: the stage starts over from step 0", stacklevel=2)
     return None
 
 
@@ -183,9 +242,7 @@ def run_sft(
     """SFT for ``config.sft_steps`` steps; returns the trained (and maybe pruned) model and the log."""
     from trl import SFTConfig, SFTTrainer
 
-    resume = last_checkpoint(folder)
-    if resume is not None:
-        model = load_model(resume, config)
+    resume, model = _resume(folder, config, model)
     calibration = completion_loss(tokenizer, examples[: config.calibration_samples], config.max_length)
     micro = min(config.micro_batch_size, config.sft_batch_size)
     args = SFTConfig(
@@ -220,13 +277,12 @@ def run_rl(
     """GRPO for ``steps`` steps against the env's rewards; returns the model and the log."""
     from trl import GRPOConfig, GRPOTrainer
 
-    resume = last_checkpoint(folder)
     reference = _kl_reference(model, config, folder)
+    resume, model = _resume(folder, config, model)
     rewards = EnvRewards(
         config.module, config.reward_workers, config.calibration_samples, **config.env_kwargs("train")
     )
     if resume is not None:
-        model = load_model(resume, config)
         rewards.load_recent(resume)
     if reference is not None:
         model.config.name_or_path = str(reference)  # where TRL loads its reference model from
@@ -275,6 +331,15 @@ def run_rl(
         rewards.close()
         vars(model).pop("generate", None)  # the timing wrapper
         unshare_forward()
+
+
+def _resume(folder: Path, config: RunConfig, model):
+    """The checkpoint to resume from (None: step 0) and the model to train: the checkpoint's, or ``model``.
+    The main process looks first, so it alone sets unreadable checkpoints aside."""
+    state = PartialState()
+    with state.main_process_first():
+        found = resume_point(folder, config)
+    return found if found is not None else (None, model)
 
 
 def _kl_reference(model, config: RunConfig, folder: Path) -> Path | None:
