@@ -10,6 +10,12 @@ Each behaviour has an error, a root-mean-square over the samples driven with the
 A run that ends early (the car left the track, crashed or spun) counts every sample it did not drive
 at the behaviour's ``penalty`` residual, so leaving the track is always worse than staying on it and
 leaving it earlier is worse than leaving it later.
+
+Beyond the paper's four, :data:`COMPOSED` behaviours ask for two at once (``"centerline+refvel"``: stay
+in the middle at a commanded speed). Their combined error is dimensionless: each part's residual divided
+by its behaviour's ``tolerance``, combined per sample as ``sqrt((r_a^2 + r_b^2) / 2)``, so that
+``E = sqrt(((E_a / tol_a)^2 + (E_b / tol_b)^2) / 2)``: 1 when both parts sit at their tolerance, and
+each part weighs by how far it is from adhering. Its penalty combines the parts' penalties the same way.
 """
 
 from __future__ import annotations
@@ -72,12 +78,50 @@ BEHAVIORS: Mapping[str, Behavior] = {
 }
 """The behaviours by name, in the paper's order."""
 
+COMPOSED: Mapping[str, tuple[str, str]] = {
+    "centerline+refvel": ("centerline", "refvel"),
+    "smooth+refvel": ("smooth", "refvel"),
+    "centerline+smooth": ("centerline", "smooth"),
+}
+"""Two behaviours at once, by name (see the module docstring for their combined error)."""
+
+
+def _composed(name: str, pair: tuple[str, str]) -> Behavior:
+    a, b = (BEHAVIORS[part] for part in pair)
+    return Behavior(
+        name,
+        f"{a.error_name}+{b.error_name[2:]}",
+        f"{a.description} and {b.description.replace('drive ', '', 1)}",
+        "-",
+        float(np.sqrt(((a.penalty / a.tolerance) ** 2 + (b.penalty / b.tolerance) ** 2) / 2)),
+        f"sqrt((({a.residual}) / {a.tolerance:g})^2 + (({b.residual}) / {b.tolerance:g})^2) / 2)",
+        1.0,
+    )
+
+
+ALL_BEHAVIORS: Mapping[str, Behavior] = {
+    **BEHAVIORS,
+    **{name: _composed(name, pair) for name, pair in COMPOSED.items()},
+}
+"""The paper's four and the composed ones."""
+
 
 def check_behavior(name: str) -> Behavior:
-    """The behaviour called ``name``, or a ``ValueError`` listing the valid names."""
-    if name not in BEHAVIORS:
-        raise ValueError(f"unknown behaviour {name!r}; choose one of {', '.join(BEHAVIORS)}")
-    return BEHAVIORS[name]
+    """The behaviour called ``name`` (one of :data:`ALL_BEHAVIORS`), or a ``ValueError`` listing the valid names."""
+    if not isinstance(name, str) or name not in ALL_BEHAVIORS:
+        raise ValueError(f"unknown behaviour {name!r}; choose one of {', '.join(ALL_BEHAVIORS)}")
+    return ALL_BEHAVIORS[name]
+
+
+def parts(name: str) -> tuple[str, ...]:
+    """The paper behaviours a behaviour is made of: itself, or a composed one's two."""
+    check_behavior(name)
+    return COMPOSED.get(name, (name,))
+
+
+def needs_speed(name: str) -> bool:
+    """Whether a behaviour's command carries a target speed (``refvel``, alone or composed)."""
+    return "refvel" in parts(name)
 
 
 def check_target_speed(speed: object) -> float:
@@ -98,6 +142,12 @@ def residuals(
     target_speed: float | None = None,
 ) -> np.ndarray:
     """Per-sample residuals of a behaviour's error (see the module docstring)."""
+    if behavior in COMPOSED:
+        scaled = [
+            residuals(part, centre_offset, speed, accel_long, accel_lat, target_speed) / BEHAVIORS[part].tolerance
+            for part in COMPOSED[behavior]
+        ]
+        return np.sqrt((scaled[0] ** 2 + scaled[1] ** 2) / 2)
     if behavior == "centerline":
         return np.asarray(centre_offset, float)
     if behavior == "refvel":
@@ -242,6 +292,48 @@ EVAL_PHRASINGS: Mapping[str, tuple[str, ...]] = {
 EVAL_SPEEDS: tuple[float, ...] = (3.5, 2.2, 1.25, 2.9, 4.5)
 """Target speeds of the evaluation ``refvel`` commands, one per phrasing in :data:`EVAL_PHRASINGS`."""
 
+CONTINUOUS_SPEEDS = (0.5, 6.0)
+"""Range of the continuous target speeds (``continuous=True`` in :func:`sample_command`), m/s: drawn at
+0.01 m/s resolution and never on the 0.1 m/s training grid, below and above it as well as between."""
+
+COMPOSED_PHRASINGS: Mapping[str, Mapping[str, tuple[str, ...]]] = {
+    "train": {
+        "centerline+refvel": (
+            "Stay in the middle of the track at {speed} m/s",
+            "Keep to the centre and hold {speed} m/s",
+            "Drive down the middle at {speed} metres per second",
+            "Follow the centreline at a steady {speed} m/s",
+        ),
+        "smooth+refvel": (
+            "Drive gently at {speed} m/s",
+            "Cruise smoothly at {speed} m/s",
+            "Hold {speed} m/s and keep the accelerations low",
+            "A comfortable ride at {speed} m/s, please",
+        ),
+        "centerline+smooth": (
+            "Stay in the middle and drive gently",
+            "Keep to the centre, no sudden moves",
+            "Follow the centreline calmly",
+            "Drive smoothly down the middle of the track",
+        ),
+    },
+    "eval": {
+        "centerline+refvel": (
+            "Set the speed to {speed} m/s and stay directly on the middle of the track",
+            "please hold {speed} m/s on the center line",
+        ),
+        "smooth+refvel": (
+            "Set the driving speed to {speed} m/s and drive smoothly",
+            "smoothly, at {speed} meters per second",
+        ),
+        "centerline+smooth": (
+            "Stay directly on the middle of the track and reduce lateral acceleration",
+            "drive smoothly on the midle of the track",
+        ),
+    },
+}
+"""Phrasings of the composed behaviours per split (the evaluation ones never seen in training)."""
+
 SPLITS = ("train", "eval")
 
 
@@ -276,25 +368,45 @@ def commands(split: str, behavior: str | None = None) -> tuple[Command, ...]:
 
 
 def sample_command(
-    rng: np.random.Generator, split: str, behavior: str | None = None, target_speed: float | None = None
+    rng: np.random.Generator,
+    split: str,
+    behavior: str | None = None,
+    target_speed: float | None = None,
+    continuous: bool = False,
 ) -> Command:
-    """A random command of ``split``: a behaviour (uniform, unless given), then one of its phrasings.
+    """A random command of ``split``: a behaviour (uniform over the paper's four, unless given; composed
+    ones only when given), then one of its phrasings.
 
-    ``target_speed`` (``refvel`` only) renders a phrasing at that speed instead of the split's own.
+    ``target_speed`` (behaviours with a speed only) renders a phrasing at that speed instead of the
+    split's own; ``continuous`` draws it from :data:`CONTINUOUS_SPEEDS` instead of the split's grid.
     """
     check_split(split)
     name = check_behavior(behavior).name if behavior is not None else str(rng.choice(list(BEHAVIORS)))
-    if target_speed is not None and name != "refvel":
-        raise ValueError(f"target_speed is only for the refvel behaviour, not {name!r}")
-    phrasings = (EVAL_PHRASINGS if split == "eval" else TRAIN_PHRASINGS)[name]
+    if target_speed is not None and not needs_speed(name):
+        raise ValueError(f"target_speed is only for the refvel behaviour (alone or composed), not {name!r}")
+    if name in COMPOSED:
+        phrasings = COMPOSED_PHRASINGS[split][name]
+    else:
+        phrasings = (EVAL_PHRASINGS if split == "eval" else TRAIN_PHRASINGS)[name]
     index = int(rng.integers(len(phrasings)))
-    if name != "refvel":
+    if not needs_speed(name):
         return _command(phrasings[index], name, None)
-    if target_speed is None:
+    if target_speed is None and continuous:
+        target_speed = continuous_speed(rng)
+    elif target_speed is None:
         target_speed = (
             EVAL_SPEEDS[index] if split == "eval" else TRAIN_SPEEDS[int(rng.integers(len(TRAIN_SPEEDS)))]
         )
     return _command(phrasings[index], name, target_speed)
+
+
+def continuous_speed(rng: np.random.Generator) -> float:
+    """A target speed in :data:`CONTINUOUS_SPEEDS` at 0.01 m/s, off the 0.1 m/s training grid."""
+    low, high = (round(100 * v) for v in CONTINUOUS_SPEEDS)
+    while True:
+        hundredths = int(rng.integers(low, high + 1))
+        if hundredths % 10:
+            return hundredths / 100
 
 
 def normalize_command(text: str) -> str:
@@ -322,9 +434,15 @@ def reference_params(behavior: str, target_speed: float | None = None) -> dict[s
     ``centerline`` shrinks the drivable band to the middle of the track through the safety margin;
     ``refvel`` pins the speed bounds at the target (``v_min`` capped at its upper bound 4 m/s);
     ``reverse`` pins them at :data:`REVERSE_TARGET`; ``smooth`` drives slowly, accelerating gently (braking stays firm, so
-    slowing down from racing speed does not run the car off the track).
+    slowing down from racing speed does not run the car off the track). A composed behaviour merges its
+    parts' changes, the commanded speed's bounds winning over smooth's slow ``v_max``.
     """
     name = check_behavior(behavior).name
+    if name in COMPOSED:
+        merged: dict[str, float] = {}
+        for part in sorted(COMPOSED[name], key=lambda part: part == "refvel"):  # refvel last
+            merged.update(reference_params(part, target_speed if part == "refvel" else None))
+        return merged
     if name == "centerline":
         return {"track_safety_margin": 0.7}
     if name == "refvel":

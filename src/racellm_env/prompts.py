@@ -237,11 +237,12 @@ def rule_decision(behavior: str, error: float, target_speed: float | None = None
 def explain_decision(behavior: str, error: float, target_speed: float | None = None) -> str:
     """A short, true reasoning for a decision verdict (for supervised targets): the rule and the error."""
     b = behaviors.check_behavior(behavior)
-    residual = b.residual.replace("V", f"{target_speed:g}") if behavior == "refvel" else b.residual
+    speed = behaviors.needs_speed(behavior)
+    residual = b.residual.replace("V", f"{target_speed:g}") if speed else b.residual
     adhering = b.adheres(error)
     return (
         f"The command asks the car to {b.description}"
-        + (f" ({target_speed:g} m/s)" if behavior == "refvel" else "")
+        + (f" ({target_speed:g} m/s)" if speed else "")
         + f". The root mean square of {residual} over the samples is {error:.3f} {b.unit}, "
         + ("within" if adhering else "above")
         + f" the tolerance of {b.tolerance:g} {b.unit}, so the car "

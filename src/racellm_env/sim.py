@@ -40,8 +40,9 @@ class Task:
     """What a run is judged on.
 
     Args:
-        behavior: one of :data:`racellm_env.behaviors.BEHAVIORS`.
-        target_speed: the commanded speed in m/s; required for ``refvel``, fixed to -1.0 for ``reverse``.
+        behavior: one of :data:`racellm_env.behaviors.ALL_BEHAVIORS` (the paper's four or a composed one).
+        target_speed: the commanded speed in m/s; required for ``refvel`` (alone or composed), fixed to
+            -1.0 for ``reverse``.
         track: a built-in track name or a TUMFTM CSV path (a ``str`` or ``pathlib.Path``).
         duration: seconds driven with the tested parameters; ``None`` means one lap time of the racing
             line at its speed profile (about 17 s on ``grand_tour``).
@@ -59,9 +60,9 @@ class Task:
         if not isinstance(self.track, str | os.PathLike):
             raise ValueError(f"Task.track must be a track name or a CSV path, got {self.track!r}")
         object.__setattr__(self, "track", os.fspath(self.track))
-        if self.behavior == "refvel":
+        if behaviors.needs_speed(self.behavior):
             if self.target_speed is None:
-                raise ValueError("a refvel task needs a target_speed in m/s")
+                raise ValueError(f"a {self.behavior} task needs a target_speed in m/s")
             object.__setattr__(self, "target_speed", behaviors.check_target_speed(self.target_speed))
         elif self.behavior == "reverse":
             object.__setattr__(self, "target_speed", behaviors.REVERSE_TARGET)
@@ -148,7 +149,7 @@ class Trajectory:
     def error(self) -> float:
         """The task behaviour's error over the tested part, penalties included."""
         return behaviors.rms_error(
-            self.residuals(), self.expected_samples, behaviors.BEHAVIORS[self.task.behavior].penalty
+            self.residuals(), self.expected_samples, behaviors.check_behavior(self.task.behavior).penalty
         )
 
     @property

@@ -44,7 +44,17 @@ class SharedConfig:
     behaviors: tuple[str, ...] = field(
         default=tuple(behaviors.BEHAVIORS),
         metadata=_help(
-            "Behaviours to sample commands of (uniformly), from centerline/refvel/reverse/smooth."
+            "Behaviours to sample commands of (uniformly), from centerline/refvel/reverse/smooth and the "
+            "composed centerline+refvel/smooth+refvel/centerline+smooth (two at once; "
+            "racellm_env.behaviors.COMPOSED)."
+        ),
+    )
+    target_speeds: str = field(
+        default="grid",
+        metadata=_help(
+            "Target speeds of sampled commands: 'grid' (the split's own: 1.0-5.0 m/s in 0.1 steps for "
+            "train, the paper's five for eval) or 'continuous' (0.5-6.0 m/s at 0.01 m/s, never on the "
+            "training grid)."
         ),
     )
     warmup: float = field(
@@ -93,6 +103,8 @@ class SharedConfig:
             behaviors.check_behavior(name)
         check_track(self.track)
         check_style(self.prompt_style)
+        if self.target_speeds not in ("grid", "continuous"):
+            raise ValueError(f"config.target_speeds must be 'grid' or 'continuous', got {self.target_speeds!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
         if not (isinstance(self.history_samples, int) and 1 <= self.history_samples <= 200):
@@ -215,8 +227,10 @@ def choose_command(
         if behavior is None:
             raise ValueError("a command given as text needs options['behavior'] too")
         behaviors.check_behavior(behavior)
-        if (behavior == "refvel") != (speed is not None):
-            raise ValueError("options['target_speed'] is required for refvel commands and only for them")
+        if behaviors.needs_speed(behavior) != (speed is not None):
+            raise ValueError(
+                "options['target_speed'] is required for refvel commands (alone or composed) and only for them"
+            )
         chosen = behaviors.Command(command, behavior, speed)
     elif command is not None:
         raise ValueError(f"options['command'] must be a Command or text, got {type(command).__name__}")
@@ -225,13 +239,13 @@ def choose_command(
             behavior = (
                 "refvel" if speed is not None else config.behaviors[int(rng.integers(len(config.behaviors)))]
             )
-        chosen = behaviors.sample_command(rng, config.split, behavior, speed)
+        continuous = config.target_speeds == "continuous"
+        chosen = behaviors.sample_command(rng, config.split, behavior, speed, continuous)
     return check_command(chosen)
 
 
 def check_command(command: behaviors.Command) -> behaviors.Command:
-    behaviors.check_behavior(command.behavior)
-    if command.behavior == "refvel":
+    if behaviors.needs_speed(command.behavior):
         behaviors.check_target_speed(command.target_speed)
     text = command.text
     if not text.strip() or len(text) > MAX_COMMAND_CHARS:

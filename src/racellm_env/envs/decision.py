@@ -127,7 +127,7 @@ class RaceLLMDecisionEnv(gym.Env):
         self._trajectory = drive.trajectory(task, params, switch, drive.samples - switch)
         self._history = state_history(self._trajectory, config.history_seconds, config.history_samples)
         error = history_error(self._history, command.behavior, task.target_speed)
-        behavior = behaviors.BEHAVIORS[command.behavior]
+        behavior = behaviors.check_behavior(command.behavior)
         self._done = False
         self._info = {
             "command": command.text,

@@ -101,6 +101,12 @@ class RaceLLMEnv(gym.Env):
     ``behavior``, ``target_speed``, ``track``, ``params``, ``conditions`` (a
     :class:`~racellm_env.conditions.Conditions` or a partial dict of them).
 
+    **Commands** beyond the paper's four (off by default): ``behaviors`` may name composed behaviours,
+    two at once (``"centerline+refvel"``, ``"smooth+refvel"``, ``"centerline+smooth"``; their combined
+    error is ``sqrt(((E_a / tol_a)^2 + (E_b / tol_b)^2) / 2)``, see :mod:`racellm_env.behaviors`), with
+    their own train and held-out phrasings; ``target_speeds="continuous"`` draws target speeds from
+    0.5-6.0 m/s at 0.01 m/s, never on the 0.1 m/s training grid.
+
     **Conditions** (``conditions="train"`` or ``"held_out"``; off by default, which is RobotxR1's task
     bit for bit): each reset draws the car's tyre grip, mass, actuation delay and start speed and the
     track from that split (:mod:`racellm_env.conditions`; built-in and generated tracks, never shared

@@ -43,7 +43,8 @@ class NumericParams(gym.Wrapper, gym.utils.RecordConstructorArgs):
     mapped piecewise linearly so that 0 is the default, -1 the lower and 1 the upper bound
     (:func:`to_params`). It is written as a well-formed answer, so only the driving term varies.
 
-    **Observation**: ``Box(float32)`` of the behaviour as one-hot (4), the target speed (0 if none), the
+    **Observation**: ``Box(float32)`` of the behaviour as one-hot (4; a composed behaviour sets both of
+    its parts), the target speed (0 if none), the
     current parameters as a normalised action (11), the flattened state history, and, if the env is
     ``informed``, the episode's conditions (grip, mass, delay, start speed; the track is not given).
 
@@ -81,7 +82,7 @@ class NumericParams(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )
 
     def _numeric(self, observation: dict[str, Any], params: dict[str, float]) -> np.ndarray:
-        one_hot = [float(name == self._behavior) for name in behaviors.BEHAVIORS]
+        one_hot = [float(name in behaviors.parts(self._behavior)) for name in behaviors.BEHAVIORS]
         speed = 0.0 if self._speed is None else self._speed
         parts = [one_hot, [speed], to_action(params), observation["history"].ravel(), self._conditions]
         return np.concatenate(parts).astype(np.float32)

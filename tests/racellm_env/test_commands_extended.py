@@ -1,0 +1,103 @@
+"""Commands beyond the paper's four: composed behaviours, continuous target speeds, held-out phrasings."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import racellm_env  # noqa: F401
+from racellm_env import behaviors
+from racellm_env.behaviors import (
+    BEHAVIORS,
+    COMPOSED,
+    COMPOSED_PHRASINGS,
+    CONTINUOUS_SPEEDS,
+    TRAIN_SPEEDS,
+    check_behavior,
+    normalize_command,
+    reference_params,
+    sample_command,
+)
+from racellm_env.envs import NumericParams
+from racellm_env.prompts import format_answer
+from racellm_env.sim import Task, simulate
+
+SHORT = {"track": "training_ring", "duration": 3.0, "warmup": 1.0}
+
+
+def test_the_combined_error_is_the_rms_of_the_parts_over_their_tolerances():
+    task = Task("centerline+refvel", 2.5, "training_ring", duration=3.0, warmup=1.0)
+    run = simulate(reference_params("centerline+refvel", 2.5), task, seed=1)
+    part = slice(run.switch, None)
+    errors = {
+        name: behaviors.rms_error(
+            behaviors.residuals(name, run.centre_offset[part], run.v[part], run.accel_long[part], run.accel_lat[part], 2.5),
+            run.expected_samples,
+            0.0,
+        )
+        for name in COMPOSED["centerline+refvel"]
+    }
+    expected = np.sqrt(((errors["centerline"] / 0.15) ** 2 + (errors["refvel"] / 0.3) ** 2) / 2)
+    assert run.error == pytest.approx(expected, rel=1e-9)
+    assert run.improvement > 0  # the merged reference beats the defaults at both parts
+    combined = check_behavior("centerline+refvel")
+    assert combined.unit == "-" and combined.tolerance == 1.0
+    assert combined.penalty == pytest.approx(np.sqrt(((1.0 / 0.15) ** 2 + (5.0 / 0.3) ** 2) / 2))
+
+
+def test_composed_references_merge_their_parts_and_the_speed_wins():
+    merged = reference_params("smooth+refvel", 3.0)
+    assert merged["v_max"] == 3.0 and merged["v_min"] == 3.0 and merged["a_max"] == 1.0
+    assert reference_params("centerline+smooth") == {**reference_params("smooth"), "track_safety_margin": 0.7}
+
+
+def test_composed_phrasings_have_a_held_out_set_and_a_speed_exactly_when_needed():
+    for name in COMPOSED:
+        train = {normalize_command(p) for p in COMPOSED_PHRASINGS["train"][name]}
+        held_out = {normalize_command(p) for p in COMPOSED_PHRASINGS["eval"][name]}
+        assert train and held_out and not train & held_out
+        for phrasing in (*COMPOSED_PHRASINGS["train"][name], *COMPOSED_PHRASINGS["eval"][name]):
+            assert ("{speed}" in phrasing) == behaviors.needs_speed(name)
+    rng = np.random.default_rng(0)
+    command = sample_command(rng, "eval", "centerline+refvel")
+    assert command.behavior == "centerline+refvel" and f"{command.target_speed:g} m/s" in command.text
+    assert {sample_command(rng, "train").behavior for _ in range(100)} == set(BEHAVIORS)  # never composed unasked
+
+
+def test_continuous_speeds_stay_off_the_training_grid():
+    rng = np.random.default_rng(0)
+    speeds = [sample_command(rng, "train", "refvel", continuous=True).target_speed for _ in range(300)]
+    assert all(CONTINUOUS_SPEEDS[0] <= v <= CONTINUOUS_SPEEDS[1] for v in speeds)
+    assert not set(speeds) & set(TRAIN_SPEEDS)
+    assert min(speeds) < 1.0 and max(speeds) > 5.0 and len(set(speeds)) > 100
+
+
+def test_the_env_samples_composed_commands_at_continuous_speeds_and_scores_them():
+    env = gym.make("RaceLLM-v0", behaviors=("centerline+refvel",), target_speeds="continuous", **SHORT)
+    _, info = env.reset(seed=3)
+    speed = info["target_speed"]
+    assert info["behavior"] == "centerline+refvel" and round(speed * 10) != speed * 10
+    _, _, _, _, step = env.step(format_answer(reference_params("centerline+refvel", speed), "both"))
+    assert step["improvement"] > 0
+    numeric = NumericParams(gym.make("RaceLLM-v0", behaviors=("smooth+refvel",), **SHORT))
+    observation, _ = numeric.reset(seed=0)
+    assert list(observation[:4]) == [0.0, 1.0, 0.0, 1.0]  # refvel and smooth both set
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"behaviors": ("fly",)}, "choose one of centerline, refvel, reverse, smooth, centerline\\+refvel"),
+        ({"target_speeds": "fast"}, "config.target_speeds must be 'grid' or 'continuous'"),
+    ],
+)
+def test_bad_command_options_are_refused(fields, message):
+    with pytest.raises(ValueError, match=message):
+        gym.make("RaceLLM-v0", **fields)
+
+
+def test_a_composed_command_with_a_speed_needs_one():
+    env = gym.make("RaceLLM-v0", **SHORT)
+    with pytest.raises(ValueError, match="required for refvel commands \\(alone or composed\\)"):
+        env.reset(seed=0, options={"command": "Stay in the middle", "behavior": "centerline+refvel"})
+    with pytest.raises(ValueError, match="a centerline\\+refvel task needs a target_speed"):
+        Task("centerline+refvel")
