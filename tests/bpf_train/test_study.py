@@ -190,6 +190,41 @@ def test_cascade_and_deployment_tables(tmp_path):
     assert "| bpf-sft-rl 20% (117.5 M, align 0) | 100.0 | 75.0 | 120 | 100 | 40.0 | 50.4 | 1.200 |" in text
 
 
+def test_report_writes_its_tables_into_the_page_between_their_markers(tmp_path, capsys):
+    results_dir = tmp_path / "study"
+    results_dir.mkdir()
+    arm(results_dir, "dense", 0.0, 0, 40.0)
+    arm(results_dir, "ptp", 0.2, 0, 28.0)
+    page = tmp_path / "study.md"
+    page.write_text(
+        "# The study\n\n<!-- study-report:mpc:begin -->\nold\n<!-- study-report:mpc:end -->\n\nFindings.\n"
+    )
+    argv = [
+        "report",
+        "--results",
+        str(results_dir),
+        "--figures",
+        str(tmp_path / "figures"),
+        "--page",
+        str(page),
+    ]
+    cli.main(argv)
+    printed = capsys.readouterr().out
+    assert printed.startswith("## MPC module (AvgImprove %)\n\n### big, 20%\n")
+    written = page.read_text()
+    # The page's own headings hold the block's, one level down; text outside the blocks stays.
+    assert written.startswith("# The study\n\n<!-- study-report:mpc:begin -->\n### MPC module (AvgImprove %)\n\n"
+                              "#### big, 20%\n")  # fmt: skip
+    assert "old" not in written and "| 28.0 ± - | 1.67 |" in written  # 20 M removed for 12 points lost
+    assert (
+        "<!-- study-report:mpc:end -->\n\nFindings.\n\n<!-- study-report:time:begin -->\n### Time" in written
+    )
+    cli.main(argv)
+    assert page.read_text() == written  # regenerated from the same results: the same page
+    cli.main([*argv, "--no-page"])
+    assert page.read_text() == written and capsys.readouterr().out.startswith("## MPC module")
+
+
 def test_the_plan_lists_what_is_left_in_the_issues_order_with_its_commands(tmp_path):
     results_dir, work = tmp_path / "results", tmp_path / "work"
     results_dir.mkdir()

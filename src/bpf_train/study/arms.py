@@ -1,5 +1,4 @@
-"""The study's arms: train one (sharing the steps it has in common with arms already trained), free what no
-later part reads, and find the arms whose models are gone."""
+"""The study's arms: train one, sharing steps with arms already trained, free what no later part reads."""
 
 from __future__ import annotations
 

@@ -1,5 +1,4 @@
-"""The study's cascade: trained decision -> MPC pairs scored end to end, each seed's pairs timed side by side
-on llama.cpp."""
+"""The study's cascade: trained decision -> MPC pairs scored end to end and timed side by side on llama.cpp."""
 
 from __future__ import annotations
 

@@ -14,7 +14,6 @@ skipped; an interrupted arm resumes from its newest checkpoint (``bpf-train``'s 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import yaml
@@ -25,7 +24,7 @@ from bpf_train.study.arms import run_arm
 from bpf_train.study.cascade import run_pair, time_pairs
 from bpf_train.study.deploy import run_deploy
 from bpf_train.study.plan import plan
-from bpf_train.study.report import sections, write_page
+from bpf_train.study.report import report
 from bpf_train.study.settings import (
     CASCADE_PAIRS,
     DECISION_CASES,
@@ -130,11 +129,7 @@ def main(argv: list[str] | None = None) -> None:
     study = Study(args.preset, args.model, args.work, args.results, args.decision_cases, args.mlp_align,
                   dict(args.set), getattr(args, "keep_all", False), args.decision_work)  # fmt: skip
     if args.action == "report":
-        parts = sections(study.results, args.figures)
-        print("\n\n".join(parts.values()) or f"no results in {study.results}")
-        if parts and not args.no_page:
-            names = write_page(args.page, study.results, parts)
-            print(f"wrote {', '.join(names)} into {args.page}", file=sys.stderr)
+        print(report(study.results, args.figures, page=None if args.no_page else args.page))
         return
     try:
         study.config("mpc", "bpf-sft-rl", 0.2, 0)  # bad settings fail here, before any work

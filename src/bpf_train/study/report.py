@@ -1,5 +1,4 @@
-"""The study's report: every table (Markdown) and figure from its results JSONs, and the rule that decides
-the paper's ordering of the arms."""
+"""The study's report: every table (Markdown) and figure from its results JSONs, and the ordering rule."""
 
 from __future__ import annotations
 
@@ -251,9 +250,7 @@ def _latency_cells(timed: list[dict]) -> str:
 
 def _deployed_format(latency: dict) -> str:
     """How often the timed llama.cpp answers keep the format the evaluation scores (a decision answer's one
-    reasoning and one answer block, an MPC parameter dict that parses): the end-to-end AvgImprove is measured
-    on the trained models in transformers, the latency on their Q5_K_M exports, whose greedy answers can
-    differ."""
+    reasoning and one answer block, an MPC parameter dict that parses), in percent: decision | MPC."""
     cases = latency["cases"]
     decision = np.mean([check_format(case["decision_text"]) is None for case in cases])
     mpc = np.mean([parse_params(case["mpc_text"]).found for case in cases])
@@ -317,21 +314,16 @@ def sections(results_dir: Path, figures: Path) -> dict[str, str]:
     return parts
 
 
-def report(results_dir: Path, figures: Path) -> str:
-    """Every table (Markdown) and figure of the study from the results JSONs in ``results_dir``."""
-    return "\n\n".join(sections(results_dir, figures).values()) or f"no results in {results_dir}"
+def report(results_dir: Path, figures: Path, page: Path | None = None) -> str:
+    """Every table (Markdown) and figure of the study from the results JSONs in ``results_dir``; with ``page``,
+    each section is also written into that page between its markers (:func:`block_name`), its headings one
+    level down (the page's own ``##`` headings hold them)."""
+    parts = sections(results_dir, figures)
+    for section, markdown in parts.items() if page else ():
+        write_block(page, block_name(results_dir, section), re.sub(r"^(#+) ", r"#\1 ", markdown, flags=re.M))
+    return "\n\n".join(parts.values()) or f"no results in {results_dir}"
 
 
 def block_name(results_dir: Path, section: str) -> str:
     """The name of a section's marked block in the study's page: ``<results folder>-report:<section>``."""
     return f"{Path(results_dir).name}-report:{section}"
-
-
-def write_page(page: Path, results_dir: Path, parts: dict[str, str]) -> list[str]:
-    """Write each section into ``page`` between its markers (:func:`block_name`), its headings one level down
-    (the page's own ``##`` headings hold them); returns the block names."""
-    names = []
-    for section, markdown in parts.items():
-        names.append(block_name(results_dir, section))
-        write_block(page, names[-1], re.sub(r"^(#+) ", r"#\1 ", markdown, flags=re.MULTILINE))
-    return names
