@@ -71,12 +71,17 @@ class Teacher:
         return _rounded({**self.extra, **speed_rule}, keep=tuple(speed_rule))
 
 
+NOT_SIMULATOR = frozenset({"envs", "episodes.py", "pool.py", "trl.py", "openenv.py", "verifiers.py"})
+"""The parts of racellm_env outside the simulator (the text envs, and the rows, worker pool and adapters
+trainers use): :func:`simulator_fingerprint` leaves them out."""
+
+
 def simulator_fingerprint() -> str:
     """A hash of the simulator's code and track data: cached teacher results are valid for one version."""
     digest = hashlib.sha256()
     root = resources.files("racellm_env")
     for path in sorted(Path(str(root)).rglob("*")):
-        if path.suffix in (".py", ".csv") and "envs" not in path.parts:
+        if path.suffix in (".py", ".csv") and not NOT_SIMULATOR.intersection(path.parts):
             digest.update(path.read_bytes())
     return digest.hexdigest()[:16]
 
