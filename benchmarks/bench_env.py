@@ -1,6 +1,6 @@
 """Reward evaluations per second of RaceLLM-v0: one process and an async vector env on both cores.
 
-    python benchmarks/bench_env.py [--repeats 3] [--track grand_tour]
+    python benchmarks/bench_env.py [--repeats 3] [--track grand_tour] [--only-conditions]
 
 One reward evaluation is ``env.step(answer)`` for an evaluation command: a full lap (``duration=None``)
 driven with the reference parameters of the command's behaviour, at every behaviour's speeds (refvel at
@@ -10,6 +10,12 @@ lap too. Target: warm median <= 0.3 s on one core (wall and CPU time are printed
 busy machine the CPU time is the one core's share). The side columns compare reset + warm step with
 the bare simulator (``sim.simulate`` of the same warm-up and lap: the env's own overhead), with a
 2-worker ``AsyncVectorEnv`` and with RobotxR1's ~7 s per reward in its ROS simulator.
+
+The conditions table measures the same evaluations per second on one core with conditions off and
+with ``conditions="held_out"`` (grip, mass, delay and start speed drawn per seed, the varied closed
+loop) on the same track, side by side in one run, interleaved seed by seed so that load changes hit
+both alike; target: on / off >= 0.9. A last column gives the rate on the held-out split's own drawn
+tracks (laps of other lengths, so not a like-for-like ratio).
 """
 
 from __future__ import annotations
@@ -23,11 +29,13 @@ import gymnasium as gym
 import racellm_env  # noqa: F401  (registers RaceLLM-v0)
 from racellm_env import sim
 from racellm_env.behaviors import commands, reference_params
+from racellm_env.conditions import TRACKS
 from racellm_env.parsing import parse_params
 from racellm_env.prompts import format_answer
 
 ROBOTXR1_SECONDS = 7.0
 TARGET_SECONDS = 0.3
+CONDITIONS_TARGET = 0.9
 
 
 def answer(command) -> str:
@@ -93,13 +101,60 @@ def async_vector(track: str, repeats: int, chosen: list) -> dict:
     return results
 
 
+def _warm_rate(env, command, seed: int, options: dict) -> float:
+    """Reward evaluations per second of reset + warm step (the default lap cached by a first step)."""
+    options = {"command": command, **options}
+    env.reset(seed=seed, options=options)
+    env.step(answer(command))
+    start = time.process_time()
+    env.reset(seed=seed, options=options)
+    env.step(answer(command))
+    return 1.0 / (time.process_time() - start)
+
+
+def conditions_rates(track: str, repeats: int) -> dict:
+    """Per command: median CPU-time rates with conditions off, on (same track) and on (drawn tracks)."""
+    off = gym.make("RaceLLM-v0", track=track, split="eval")
+    on = gym.make("RaceLLM-v0", conditions="held_out", split="eval")
+    results = {}
+    for command in commands("eval"):
+        if command.behavior == "refvel" or command.text == commands("eval", command.behavior)[0].text:
+            rates = [[], [], []]
+            for seed in range(repeats):
+                rates[0].append(_warm_rate(off, command, seed, {}))
+                rates[1].append(_warm_rate(on, command, seed, {"track": track}))
+                rates[2].append(_warm_rate(on, command, seed, {}))
+            results[command] = tuple(statistics.median(r) for r in rates)
+    return results
+
+
+def print_conditions(track: str, repeats: int) -> None:
+    rates = conditions_rates(track, repeats)
+    print(f"\nconditions off vs held-out conditions, evals/s per core (CPU time), median of {repeats} seeds")
+    print(f"{'command':<42}{'off':>9}{'on':>9}{'on/off':>9}{'on, drawn tracks':>18}")
+    ratios = []
+    for command, (off, on, drawn) in rates.items():
+        ratios.append(on / off)
+        print(f"{command.text[:41]:<42}{off:>9.2f}{on:>9.2f}{on / off:>9.2f}{drawn:>18.2f}")
+    ratio = statistics.median(ratios)
+    verdict = "meets" if ratio >= CONDITIONS_TARGET else "misses"
+    print(f"median on/off over all commands: {ratio:.3f} ({verdict} the {CONDITIONS_TARGET}x target)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3, help="seeds per command")
     parser.add_argument("--track", default="grand_tour")
+    parser.add_argument("--only-conditions", action="store_true", help="print the conditions table only")
     args = parser.parse_args()
 
     gym.make("RaceLLM-v0", track=args.track).reset(seed=0)  # build the closed loop once, outside the timings
+    on = gym.make("RaceLLM-v0", conditions="held_out")
+    for track in {args.track, *TRACKS["held_out"]}:  # and the varied loops
+        on.reset(seed=0, options={"track": track})
+    if args.only_conditions:
+        print_conditions(args.track, args.repeats)
+        return
     single = single_process(args.track, args.repeats)
     vector = async_vector(args.track, args.repeats, list(single))
 
@@ -131,6 +186,7 @@ def main() -> None:
     start = time.perf_counter()
     parse_params(text)
     print(f"parsing a 10 MB answer: {time.perf_counter() - start:.3f} s")
+    print_conditions(args.track, args.repeats)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,204 @@
+"""The headroom table of the adaptive benchmark: what reading the state is worth on held-out conditions.
+
+    python benchmarks/headroom.py                      # the full benchmark (hours on 2 busy cores)
+    python benchmarks/headroom.py --episodes 6 --train-episodes 4 --candidates 12 --sb3-timesteps 256
+
+Every row answers the same held-out episodes: RaceLLM-v0 with ``conditions="held_out"`` (grip, mass,
+delay, start speed and track drawn per episode) and the evaluation commands (``split="eval"``), episode
+``i`` of behaviour ``b`` being ``reset(seed=HELD_OUT_SEED + i, options={"behavior": b})``. Rows:
+
+- ``default``: the default MPC (improvement 0 by definition; its completion rate is the drivability check);
+- ``reference``: :func:`racellm_env.behaviors.reference_params`, the hand-written rule;
+- ``single_answer``: per behaviour, the candidate with the best mean improvement on training episodes
+  (``conditions="train"``, training commands), then driven on the held-out ones;
+- ``oracle``: per held-out episode, the best of the same candidates (one drive each, as in the search);
+- ``sb3``: stable-baselines3 PPO trained on the numeric wrapper under the training conditions
+  (:mod:`examples.sb3_tune_mpc`), reading the state history and writing all 11 parameters.
+
+The candidates are the reference rule, the defaults, and ``--candidates - 2`` seeded random edits of
+the reference rule (1 to 4 parameters each scaled by a log-uniform factor in [1/3, 3]; for refvel the
+speed bounds scale the commanded speed), the same for every behaviour and episode. No LLM row: no
+LLM controller of this project has been trained on the conditions yet.
+
+AvgImprove as in the paper and ``bpf_train.evaluate``: the mean over behaviours of the mean
+``(E_default - E) / E_default`` over episodes, in percent, with its standard error over episodes.
+Writes ``benchmarks/results/adaptive/headroom.json`` (a list of rows ``{name, kind, avg_improve,
+avg_improve_se, per_behavior}``, ``per_behavior`` in fractions) and the table, with the conditions'
+ranges, into ``docs/adaptive.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import racellm_env  # noqa: F401  (registers RaceLLM-v0)
+from bpf_train.pages import write_block
+from racellm_env import behaviors, conditions
+from racellm_env import params as param_table
+from racellm_env.prompts import format_answer
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+import sb3_tune_mpc
+
+ROOT = Path(__file__).resolve().parents[1]
+HELD_OUT_SEED = 100_000
+TRAIN_SEED = 0
+TARGET_GAP = 15.0
+"""The oracle must beat the best single answer by this many AvgImprove points."""
+TARGET_COMPLETION = 0.8
+"""Share of held-out episodes the default MPC must finish on the track."""
+SCALE = 3.0
+EDITABLE = ("qv", "qn", "qalpha", "qac", "qddelta", "alat_max", "a_min", "a_max", "v_min", "v_max", "track_safety_margin")
+
+
+def candidates(count: int, seed: int = 0) -> list[dict[str, float] | None]:
+    """``None`` (the defaults), ``{}`` (the reference rule), then seeded random edits: name -> factor."""
+    rng = np.random.default_rng(seed)
+    found: list[dict[str, float] | None] = [None, {}]
+    while len(found) < count:
+        names = rng.choice(EDITABLE, size=int(rng.integers(1, 5)), replace=False)
+        found.append({str(n): float(np.exp(rng.uniform(-np.log(SCALE), np.log(SCALE)))) for n in names})
+    return found
+
+
+def answer(candidate: dict[str, float] | None, behavior: str, speed: float | None) -> dict[str, float]:
+    """The parameters a candidate answers for a command."""
+    if candidate is None:
+        return dict(param_table.DEFAULTS)
+    base = {**param_table.DEFAULTS, **behaviors.reference_params(behavior, speed)}
+    edited = {n: base[n] * f for n, f in candidate.items()}
+    clipped = {
+        n: float(np.clip(v, param_table.BY_NAME[n].low, param_table.BY_NAME[n].high)) for n, v in edited.items()
+    }
+    return {**behaviors.reference_params(behavior, speed), **clipped}
+
+
+def drive(env, seed: int, behavior: str, params_of) -> tuple[float, bool]:
+    """Improvement and completion of one episode answered by ``params_of(target_speed)``."""
+    _, info = env.reset(seed=seed, options={"behavior": behavior})
+    _, _, _, _, info = env.step(format_answer(params_of(info["target_speed"]), "headroom search"))
+    events = info["events"]
+    return float(info["improvement"]), events["left_track_at"] is None and events["crashed_at"] is None
+
+
+def score_matrix(env, seeds, behavior: str, pool) -> tuple[np.ndarray, np.ndarray]:
+    """Improvements and completions, shape (candidates, episodes)."""
+    gains, done = np.zeros((len(pool), len(seeds))), np.zeros((len(pool), len(seeds)), bool)
+    for j, seed in enumerate(seeds):
+        for k, candidate in enumerate(pool):
+            gains[k, j], done[k, j] = drive(env, seed, behavior, lambda v, c=candidate: answer(c, behavior, v))
+    return gains, done
+
+
+def row(name: str, kind: str, gains: dict[str, np.ndarray], done: dict[str, np.ndarray] | None = None) -> dict:
+    """A table row: per behaviour mean, SE and (if known) completion share; AvgImprove as bpf_train.evaluate."""
+    per = {}
+    for b, g in gains.items():
+        per[b] = {"improvement": float(np.mean(g)), "improvement_se": float(np.std(g, ddof=1) / np.sqrt(len(g)))}
+        if done is not None:
+            per[b]["completed"] = float(np.mean(done[b]))
+    spread = [v["improvement_se"] for v in per.values()]
+    return {
+        "name": name,
+        "kind": kind,
+        "avg_improve": behaviors.avg_improve({b: v["improvement"] for b, v in per.items()}),
+        "avg_improve_se": 100 * float(np.sqrt(np.sum(np.square(spread)))) / len(spread),
+        "per_behavior": per,
+    }
+
+
+def markdown(rows: list[dict], note: str) -> str:
+    names = list(behaviors.BEHAVIORS)
+    lines = [
+        "| row | kind | AvgImprove % | " + " | ".join(names) + " |",
+        "|---|---|---|" + "---|" * len(names),
+    ]
+    for r in rows:
+        cells = [
+            f"{100 * r['per_behavior'][b]['improvement']:+.1f} ± {100 * r['per_behavior'][b]['improvement_se']:.1f}"
+            for b in names
+        ]
+        lines.append(f"| {r['name']} | {r['kind']} | {r['avg_improve']:+.1f} ± {r['avg_improve_se']:.1f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n\n" + note
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=25, help="held-out episodes per behaviour")
+    parser.add_argument("--train-episodes", type=int, default=25, help="training episodes per behaviour for the single-answer search")
+    parser.add_argument("--candidates", type=int, default=48, help="candidates per behaviour (defaults and reference included)")
+    parser.add_argument("--duration", type=float, default=6.0, help="seconds driven with the answer")
+    parser.add_argument("--warmup", type=float, default=2.0, help="seconds driven with the defaults before the prompt")
+    parser.add_argument("--sb3-timesteps", type=int, default=8192, help="PPO training steps (0 skips the row)")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/adaptive/headroom.json")
+    parser.add_argument("--page", type=Path, default=ROOT / "docs/adaptive.md")
+    args = parser.parse_args()
+    started = time.time()
+    common = {"duration": args.duration, "warmup": args.warmup}
+    held_out = gym.make("RaceLLM-v0", conditions="held_out", split="eval", **common)
+    train = gym.make("RaceLLM-v0", conditions="train", split="train", **common)
+    pool = candidates(args.candidates)
+    held_seeds = range(HELD_OUT_SEED, HELD_OUT_SEED + args.episodes)
+    train_seeds = range(TRAIN_SEED, TRAIN_SEED + args.train_episodes)
+
+    gains: dict[str, dict[str, np.ndarray]] = {k: {} for k in ("default", "reference", "single", "oracle")}
+    done: dict[str, dict[str, np.ndarray]] = {k: {} for k in gains}
+    chosen = {}
+    for b in behaviors.BEHAVIORS:
+        train_gains, _ = score_matrix(train, train_seeds, b, pool)
+        best = int(np.argmax(train_gains.mean(axis=1)))
+        chosen[b] = pool[best]
+        test_gains, test_done = score_matrix(held_out, held_seeds, b, pool)
+        oracle = np.argmax(test_gains, axis=0)
+        columns = np.arange(len(held_seeds))
+        for key, k in (("default", 0), ("reference", 1), ("single", best)):
+            gains[key][b], done[key][b] = test_gains[k], test_done[k]
+        gains["oracle"][b], done["oracle"][b] = test_gains[oracle, columns], test_done[oracle, columns]
+        print(f"{b}: single answer {chosen[b]} (train mean {train_gains[best].mean():+.3f}); "
+              f"held-out default completes {test_done[0].mean():.0%} ({time.time() - started:.0f} s)", flush=True)
+
+    rows = [
+        row("default MPC", "default", gains["default"], done["default"]),
+        row("reference rule", "reference", gains["reference"], done["reference"]),
+        row("best single answer per behaviour", "single_answer", gains["single"], done["single"]),
+        row("per-situation oracle", "oracle", gains["oracle"], done["oracle"]),
+    ]
+    if args.sb3_timesteps:
+        model = sb3_tune_mpc.train("ppo", args.sb3_timesteps, seed=0, config={"conditions": "train", **common})
+        numeric = sb3_tune_mpc.numeric_env({"conditions": "held_out", "split": "eval", **common})
+        sb3 = {b: [] for b in behaviors.BEHAVIORS}
+        for b in behaviors.BEHAVIORS:
+            for seed in held_seeds:
+                observation, _ = numeric.reset(seed=seed, options={"behavior": b})
+                info = numeric.step(model.predict(observation, deterministic=True)[0])[4]
+                sb3[b].append(info["improvement"])
+        rows.append(row(f"SB3 PPO, {args.sb3_timesteps} steps", "sb3", {b: np.array(v) for b, v in sb3.items()}))
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(rows, indent=1) + "\n")
+    completion = float(np.mean([done["default"][b].mean() for b in behaviors.BEHAVIORS]))
+    gap = rows[3]["avg_improve"] - rows[2]["avg_improve"]
+    command = " ".join(["python benchmarks/headroom.py", *sys.argv[1:]])
+    note = (
+        f"`{command}`: {args.episodes} held-out episodes per behaviour, {args.train_episodes} training episodes "
+        f"per behaviour for the single-answer search, {args.candidates} candidates, {args.duration:g} s driven "
+        f"after a {args.warmup:g} s warm-up, PPO {args.sb3_timesteps} steps; {time.time() - started:.0f} s. "
+        f"Oracle - best single answer: {gap:+.1f} points (target >= {TARGET_GAP:g}: "
+        f"{'met' if gap >= TARGET_GAP else 'missed'}). The default MPC finishes {completion:.0%} of the held-out "
+        f"episodes on the track (target >= {TARGET_COMPLETION:.0%}: {'met' if completion >= TARGET_COMPLETION else 'missed'}). "
+        "Single answers chosen: " + "; ".join(f"{b} {chosen[b]}" for b in behaviors.BEHAVIORS) + "."
+    )
+    write_block(args.page, "conditions", conditions.markdown_table())
+    write_block(args.page, "headroom", markdown(rows, note))
+    print(markdown(rows, note))
+
+
+if __name__ == "__main__":
+    main()
