@@ -10,9 +10,11 @@ evaluated on the 20 evaluation commands with ``eval_episodes`` (at least 2) each
 standard error over the episodes, the parse rate and the distinct answers per behaviour (1 everywhere:
 collapsed onto one answer).
 ``--rl`` goes on with the preset's GRPO from that SFT and evaluates again, and keeps the within-group
-reward spread of every term over the GRPO steps (``spread/<term>``: where the learning signal came from).
-The reference-parameters rule (:func:`racellm_env.behaviors.reference_params`) and the SFT teacher's
-own answers are evaluated on the same episodes, as the lines a trained model is compared with.
+reward spread of every term over the GRPO steps (``spread/<term>``: where the learning signal came from) and,
+per step, the share of groups whose rewards were all equal (``rl.frac_reward_zero_std``, counted on the
+groups as generated). The reference-parameters rule (:func:`racellm_env.behaviors.reference_params`) and the
+preset's SFT teacher's own answers are evaluated on the same episodes, as the lines a trained model is
+compared with.
 
 Results go to ``--results`` (default ``benchmarks/results/learning/``), one JSON per point, with the
 command, config and versions; run folders to ``--work`` (not committed). Finished points are skipped.
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import math
 import sys
@@ -35,6 +38,7 @@ from bpf_train.config import resolve
 from bpf_train.evaluate import evaluate_mpc, evaluate_rule
 from bpf_train.models import load_model_and_tokenizer, load_tokenizer
 from bpf_train.presets import PRESETS
+from bpf_train.rewards import ZERO_STD
 from bpf_train.run import RESULTS, _versions, run
 from bpf_train.stages import FINAL, load_model, stage_seconds
 from racellm_env import behaviors
@@ -107,7 +111,12 @@ def run_point(args, examples: int, seed: int) -> None:
             key: float(np.mean([entry[key] for entry in steps if key in entry]))
             for key in sorted({k for entry in steps for k in entry if k.startswith("spread/")})
         }
-        result["rl"] = {**_summary(outcome["eval"]), "seconds": outcome["seconds"]["rl"], "spread": spread}
+        result["rl"] = {
+            **_summary(outcome["eval"]),
+            "seconds": outcome["seconds"]["rl"],
+            "spread": spread,
+            "frac_reward_zero_std": [entry[ZERO_STD] for entry in steps if ZERO_STD in entry],
+        }
         _write(out, result)
 
 
@@ -117,12 +126,13 @@ def run_lines(args) -> None:
     if out.is_file():
         return
     config = point_config(args, 0, 0)
-    teachers = data.teacher_params(config.train_track, config.teacher_budget)
+    teacher = data.teacher_rule(config.teacher, config.train_track, config.teacher_budget)
+    draws = itertools.count()  # episode i gets the teacher's draw i, as in benchmarks/teachers.py
     lines = {
         "reference": _summary(
             evaluate_rule(config, lambda c: behaviors.reference_params(c.behavior, c.target_speed))
         ),
-        "teacher": _summary(evaluate_rule(config, lambda c: teachers[c.behavior].params(c.target_speed))),
+        "teacher": _summary(evaluate_rule(config, lambda c: teacher(c, next(draws)))),
         "config": config.to_dict(),
     }
     _write(out, lines)

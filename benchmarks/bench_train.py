@@ -1,11 +1,16 @@
-"""Where a cpu-quick run spends its time: the split of an RL step, and the end-to-end time per stage.
+"""Where a run spends its time: the split of an RL step, the RL stage's token rates, the time per stage.
 
-    python benchmarks/bench_train.py                      # a fresh cpu-quick bpf-sft-rl run (~20 min, 2 cores)
-    python benchmarks/bench_train.py --run-dir runs/x     # the figures of a finished run
+    python benchmarks/bench_train.py                                  # a fresh cpu-quick bpf-sft-rl run (~20 min)
+    python benchmarks/bench_train.py --preset cpu-quick cpu-rl --recipe dense   # both shapes, side by side
+    python benchmarks/bench_train.py --run-dir runs/x runs/y          # the figures of finished runs
 
 An RL step is split into generation (transformers ``generate`` inside TRL), rewards (closed-loop
 simulations in the reward worker processes), pruning (events only) and the rest: the policy's forward and
-backward passes and the optimizer step. Figures are medians over the run's GRPO steps.
+backward passes and the optimizer step. Figures are medians over the run's GRPO steps. The rates are per
+second of the RL stage (every step's whole time, pruning events included): generated tokens (the completions'
+tokens) and trained tokens (prompt and completion tokens of the batches the policy trained on, TRL's
+``num_tokens``; one pass per batch, GRPO's ``num_iterations`` 1). Several presets or run folders are
+reported side by side; run them in one invocation, alone on the machine, so that the rates compare.
 """
 
 from __future__ import annotations
@@ -17,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bpf_train.config import resolve
+from bpf_train.config import RunConfig, resolve
+from bpf_train.presets import PRESETS
 from bpf_train.run import run
 
 
@@ -38,24 +44,26 @@ def split(log: list[dict]) -> dict[str, float]:
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--run-dir", type=Path, help="a finished run to read instead of training a new one")
-    parser.add_argument("--recipe", default="bpf-sft-rl")
-    args = parser.parse_args()
-    folder = args.run_dir
-    if folder is None:
-        folder = Path(tempfile.mkdtemp(prefix="bench-train-")) / "run"
-        run(resolve("cpu-quick", overrides={"recipe": args.recipe, "run_dir": str(folder)}))
+def rates(log: list[dict], completions_per_step: int) -> dict[str, float]:
+    """Generated and trained tokens per second of the RL stage (see the module docstring); TRL's ``num_tokens``
+    is the stage's running total, restored on a resume as its log is."""
+    steps = [entry for entry in log if "step_time" in entry]
+    seconds = sum(entry["step_time"] for entry in steps)
+    generated = sum(entry["completions/mean_length"] * completions_per_step for entry in steps)
+    return {"generated tokens/s": generated / seconds, "trained tokens/s": steps[-1]["num_tokens"] / seconds}
+
+
+def describe(folder: Path) -> dict[str, float]:
+    """Print a finished run's figures; return its RL stage's shape and rates."""
     results = json.loads((folder / "results.json").read_text())
+    config = RunConfig.from_dict(results["config"])
     log = json.loads((folder / "rl" / "log.json").read_text())
     figures = split(log)
     print(
-        f"{results['recipe']} target {results['target']:g}, model {results['model']}, {figures['steps']} GRPO steps"
+        f"\n{folder}: {config.preset or 'no preset'}, {results['recipe']} target {results['target']:g}, "
+        f"model {results['model']}, {figures['steps']} GRPO steps"
     )
-    print("\nRL step (median seconds)")
+    print("RL step (median seconds)")
     for key in ("step", "generation", "rewards", "forward/backward/optimizer", "pruning event"):
         share = (
             f"  {100 * figures[key] / figures['step']:5.1f}%"
@@ -64,15 +72,41 @@ def main() -> None:
         )
         print(f"  {key:28s} {figures[key]:7.1f}{share}")
     print(f"  tokens per completion        {figures['tokens per completion']:7.1f}")
-    print("\nend to end (seconds)")
+    print("end to end (seconds)")
     for stage, seconds in results["seconds"].items():
         print(f"  {stage:10s} {seconds:7.0f}")
     print(f"  {'total':10s} {sum(results['seconds'].values()):7.0f}")
     evaluation = results["eval"]
     if "avg_improve" in evaluation:
-        print(
-            f"\nAvgImprove {evaluation['avg_improve']:.1f}%, parse rate {100 * evaluation['parse_rate']:.0f}%"
-        )
+        print(f"AvgImprove {evaluation['avg_improve']:.1f}%, parse rate {100 * evaluation['parse_rate']:.0f}%")
+    completions = config.rl_prompts_per_step * config.group_size
+    shape = f"{config.rl_prompts_per_step} x {config.group_size}, <= {config.completion_tokens} tokens"
+    return {"run": str(config.preset or folder), "shape": shape, **figures, **rates(log, completions)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--run-dir", type=Path, nargs="+", help="finished runs to read instead of training")
+    parser.add_argument("--preset", nargs="+", default=["cpu-quick"], choices=tuple(PRESETS),
+                        help="train a fresh run of each, one after the other")  # fmt: skip
+    parser.add_argument("--recipe", default="bpf-sft-rl")
+    args = parser.parse_args()
+    folders = args.run_dir
+    if folders is None:
+        scratch = Path(tempfile.mkdtemp(prefix="bench-train-"))
+        folders = []
+        for preset in args.preset:
+            folders.append(scratch / preset)
+            run(resolve(preset, overrides={"recipe": args.recipe, "run_dir": str(folders[-1])}))
+    rows = [describe(folder) for folder in folders]
+    print("\n| run | prompts x completions per step | tokens per completion | step s | generated tokens/s "
+          "| trained tokens/s |")  # fmt: skip
+    print("|---|---|---:|---:|---:|---:|")
+    for row in rows:
+        print(f"| {row['run']} | {row['shape']} | {row['tokens per completion']:.0f} | {row['step']:.1f} "
+              f"| {row['generated tokens/s']:.1f} | {row['trained tokens/s']:.0f} |")  # fmt: skip
 
 
 if __name__ == "__main__":

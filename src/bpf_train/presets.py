@@ -52,5 +52,27 @@ CPU_STUDY: dict[str, Any] = {
 """The schedule study's runs (``benchmarks/study.py``): cpu-quick with two SFT epochs, RL events two steps
 apart, and BPF-SFT/RL's target split half and half as in the paper."""
 
-PRESETS: dict[str, dict[str, Any]] = {"paper": PAPER, "cpu-quick": CPU_QUICK, "cpu-study": CPU_STUDY}
+CPU_RL: dict[str, Any] = {
+    **CPU_QUICK,
+    "teacher": "plausible",
+    "sft_steps": 64,
+    "max_completion_length": 192,
+    "rl_steps": 48,
+    "rl_prompts_per_step": 2,
+    "num_generations": 8,
+    "temperature": 1.0,
+    "rl_learning_rate": 2e-5,
+    "save_steps": 8,
+}
+"""RL that has something to learn (issue 41): SFT (two epochs) on the ``plausible`` teacher's varied, mis-sized
+answers, whose own AvgImprove is far below the search teacher's, then longer GRPO with groups that can
+disagree: two prompts x 8 completions per step, sampled at temperature 1.0, a larger learning rate, room for
+the longer answers."""
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": PAPER,
+    "cpu-quick": CPU_QUICK,
+    "cpu-study": CPU_STUDY,
+    "cpu-rl": CPU_RL,
+}
 """Preset name -> settings; the names are ``--preset``'s choices."""
