@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import pytest
 from test_run import QUICK, assert_same_model
@@ -18,9 +19,12 @@ from test_run import QUICK, assert_same_model
 from bpf_train import cli
 from bpf_train.config import resolve
 from bpf_train.lock import LOCK, FolderLocked, run_lock
-from bpf_train.rewards import EnvPool
 from bpf_train.run import prepare_folder, run
 from bpf_train.stages import resume_point
+from racellm_env.pool import EnvPool, SimulationCrash
+
+sys.path.append(str(Path(__file__).parents[1] / "racellm_env"))  # the pool's own tests kill its workers
+from test_pool import kill_workers
 
 HOLD = """import sys, time
 from bpf_train.lock import run_lock
@@ -140,6 +144,27 @@ def test_a_reward_worker_killed_during_grpo_leaves_the_answers_unchanged(whole, 
     rewards = [[e.get("reward") for e in json.loads((f / "rl" / "log.json").read_text())]
                for f in (config.folder, tmp_path / "killed")]  # fmt: skip
     assert rewards[0] == rewards[1]
+
+
+@pytest.mark.slow
+def test_an_answer_that_crashes_its_workers_stops_the_run_which_then_resumes_exactly(whole, tmp_path, monkeypatch):
+    config, undisturbed = whole
+    crashed = resolve(overrides={**config.to_dict(), "run_dir": str(tmp_path / "crashed")})
+    score, calls = EnvPool.score, []
+
+    def crash_the_third_step(pool, groups, prompts=None):
+        calls.append(pool)
+        if len(calls) == 3:  # every worker that scores RL step 3's answers dies, three in a row
+            kill_workers(pool, 3)
+        return score(pool, groups, prompts)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(EnvPool, "score", crash_the_third_step)
+        with pytest.raises(SimulationCrash, match=r"3 times in a row(.|\n)*prompt: (.|\n)*seed: \d+(.|\n)*answer: "):
+            run(crashed)
+    assert not (crashed.folder / "rl" / "final").exists() and not (crashed.folder / LOCK).exists()
+    resumed = run(crashed)  # the same command again, the cause gone: resumes from RL step 2's checkpoint
+    assert resumed["eval"]["episodes"] == undisturbed["eval"]["episodes"]
 
 
 @pytest.mark.slow
