@@ -91,22 +91,24 @@ def test_a_process_may_take_its_own_lock_again_and_it_is_gone_once_let_go(tmp_pa
 
 
 def test_a_stage_whose_checkpoints_are_all_unreadable_starts_over_and_says_so(tmp_path, tiny_model_dir):
-    for step in (2, 4):
+    for step in (2, 4, 6):
         checkpoint = tmp_path / f"checkpoint-{step}"
         shutil.copytree(tiny_model_dir, checkpoint)
         (checkpoint / "trainer_state.json").write_text("{}")
+    (tmp_path / "checkpoint-6" / "model.safetensors").unlink()
     weights = tmp_path / "checkpoint-4" / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
     (tmp_path / "checkpoint-2" / "optimizer.pt").write_bytes(b"not a torch file")
     config = quick(tmp_path, tiny_model_dir)
     with pytest.warns(UserWarning) as warned:
         assert resume_point(tmp_path, config) is None
-    messages = [str(w.message) for w in warned]
-    assert f"{tmp_path / 'checkpoint-4'} cannot be resumed from (SafetensorError" in messages[0]
-    assert "moved to unreadable-checkpoint-4" in messages[0]
-    assert "checkpoint-2 cannot be resumed from" in messages[1] and "optimizer.pt" not in messages[0]
-    assert messages[2] == f"{tmp_path} has no readable checkpoint: the stage starts over from step 0"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["unreadable-checkpoint-2", "unreadable-checkpoint-4"]
+    missing, truncated, optimizer, over = (str(w.message) for w in warned)
+    assert missing.startswith(f"{tmp_path / 'checkpoint-6'} cannot be resumed from (OSError: Error no file named")
+    assert f"{tmp_path / 'checkpoint-4'} cannot be resumed from (SafetensorError" in truncated
+    assert "moved to unreadable-checkpoint-4, trying the checkpoint before it" in truncated
+    assert optimizer.startswith(f"{tmp_path / 'checkpoint-2'} cannot be resumed from (RuntimeError: ")
+    assert over == f"{tmp_path} has no readable checkpoint: the stage starts over from step 0"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"unreadable-checkpoint-{n}" for n in (2, 4, 6)]
 
 
 # ----------------------------------------------------------------- whole runs on the tiny model
