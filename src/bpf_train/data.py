@@ -218,13 +218,14 @@ class PlausibleNoise:
 
     resize: float = 0.5
     size: float = 0.5
-    miss: float = 0.1
-    extra: float = 0.15
-    extra_size: float = 0.7
+    miss: float = 0.05
+    extra: float = 0.65
+    extra_size: float = 1.8
 
 
 PLAUSIBLE = PlausibleNoise()
-"""The ``plausible`` teacher's noise (benchmarks/teachers.py measures what its answers score)."""
+"""The ``plausible`` teacher's noise: its answers score about +34% AvgImprove on the evaluation episodes (mean
+of five draw sets, +17 to +48; benchmarks/teachers.py measures it), against the reference rule's +70."""
 
 
 def plausible_params(
