@@ -12,6 +12,7 @@ from transformers import TrainerControl, TrainerState, TrainingArguments
 
 from bpf_prune import load_pruned
 from bpf_train.config import resolve
+from bpf_train.rewards import ZERO_STD
 from bpf_train.run import prepare_folder, run
 from bpf_train.stages import StageClock, last_checkpoint
 
@@ -66,6 +67,9 @@ def test_every_recipe_runs_prunes_on_schedule_and_evaluates(tmp_path, tiny_model
     steps = [e for e in json.loads((folder / "rl" / "log.json").read_text()) if "step_time" in e]
     assert len(steps) == 3 and all(e["time/generation"] > 0 and e["time/rewards"] > 0 for e in steps)
     assert all({"spread/reward", "spread/driving", "spread/format"} <= set(e) for e in steps)
+    # the zero-spread share of the groups as generated: TRL's own count under group scaling, in the results too
+    assert all(e[ZERO_STD] == pytest.approx(e["frac_reward_zero_std"]) for e in steps)
+    assert results["frac_reward_zero_std"]["rl"] == [e[ZERO_STD] for e in steps]
     if recipe == "dense":
         assert results["params"] == results["params_dense"] and not results["pruning"]
     else:
