@@ -23,8 +23,9 @@ LLM controller of this project has been trained on the conditions yet.
 AvgImprove as in the paper and ``bpf_train.evaluate``: the mean over behaviours of the mean
 ``(E_default - E) / E_default`` over episodes, in percent, with its standard error over episodes.
 Writes ``benchmarks/results/adaptive/headroom.json`` (a list of rows ``{name, kind, avg_improve,
-avg_improve_se, per_behavior}``, ``per_behavior`` in fractions) and the table, with the conditions'
-ranges, into ``docs/adaptive.md``.
+avg_improve_se, per_behavior}``, ``per_behavior`` in fractions), beside it ``headroom-episodes.json``
+(the candidates, the chosen single answers, and every held-out episode's command, track, conditions and
+per-candidate improvements), and the table, with the conditions' ranges, into ``docs/adaptive.md``.
 """
 
 from __future__ import annotations
@@ -80,21 +81,27 @@ def answer(candidate: dict[str, float] | None, behavior: str, speed: float | Non
     return {**behaviors.reference_params(behavior, speed), **clipped}
 
 
-def drive(env, seed: int, behavior: str, params_of) -> tuple[float, bool]:
-    """Improvement and completion of one episode answered by ``params_of(target_speed)``."""
-    _, info = env.reset(seed=seed, options={"behavior": behavior})
-    _, _, _, _, info = env.step(format_answer(params_of(info["target_speed"]), "headroom search"))
+def drive(env, seed: int, behavior: str, params_of) -> tuple[float, bool, dict]:
+    """Improvement, completion and the episode (command, track, conditions) answered by
+    ``params_of(target_speed)``."""
+    _, start = env.reset(seed=seed, options={"behavior": behavior})
+    _, _, _, _, info = env.step(format_answer(params_of(start["target_speed"]), "headroom search"))
     events = info["events"]
-    return float(info["improvement"]), events["left_track_at"] is None and events["crashed_at"] is None
+    episode = {k: start[k] for k in ("command", "target_speed", "track", "conditions")}
+    return float(info["improvement"]), events["left_track_at"] is None and events["crashed_at"] is None, episode
 
 
-def score_matrix(env, seeds, behavior: str, pool) -> tuple[np.ndarray, np.ndarray]:
-    """Improvements and completions, shape (candidates, episodes)."""
+def score_matrix(env, seeds, behavior: str, pool) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Improvements and completions, shape (candidates, episodes), and the episodes."""
     gains, done = np.zeros((len(pool), len(seeds))), np.zeros((len(pool), len(seeds)), bool)
+    episodes = []
     for j, seed in enumerate(seeds):
         for k, candidate in enumerate(pool):
-            gains[k, j], done[k, j] = drive(env, seed, behavior, lambda v, c=candidate: answer(c, behavior, v))
-    return gains, done
+            gains[k, j], done[k, j], episode = drive(
+                env, seed, behavior, lambda v, c=candidate: answer(c, behavior, v)
+            )
+        episodes.append({"seed": seed, **episode})
+    return gains, done, episodes
 
 
 def row(name: str, kind: str, gains: dict[str, np.ndarray], done: dict[str, np.ndarray] | None = None) -> dict:
@@ -134,7 +141,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=25, help="held-out episodes per behaviour")
     parser.add_argument("--train-episodes", type=int, default=25, help="training episodes per behaviour for the single-answer search")
     parser.add_argument("--candidates", type=int, default=48, help="candidates per behaviour (defaults and reference included)")
-    parser.add_argument("--duration", type=float, default=6.0, help="seconds driven with the answer")
+    parser.add_argument(
+        "--duration", type=float, default=None, help="seconds driven with the answer (default: one lap, as the env)"
+    )
     parser.add_argument("--warmup", type=float, default=2.0, help="seconds driven with the defaults before the prompt")
     parser.add_argument("--sb3-timesteps", type=int, default=8192, help="PPO training steps (0 skips the row)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/adaptive/headroom.json")
@@ -150,12 +159,14 @@ def main() -> None:
 
     gains: dict[str, dict[str, np.ndarray]] = {k: {} for k in ("default", "reference", "single", "oracle")}
     done: dict[str, dict[str, np.ndarray]] = {k: {} for k in gains}
-    chosen = {}
+    chosen, record = {}, []
     for b in behaviors.BEHAVIORS:
-        train_gains, _ = score_matrix(train, train_seeds, b, pool)
+        train_gains, _, _ = score_matrix(train, train_seeds, b, pool)
         best = int(np.argmax(train_gains.mean(axis=1)))
         chosen[b] = pool[best]
-        test_gains, test_done = score_matrix(held_out, held_seeds, b, pool)
+        test_gains, test_done, episodes = score_matrix(held_out, held_seeds, b, pool)
+        for j, episode in enumerate(episodes):
+            record.append({"behavior": b, **episode, "gains": test_gains[:, j].tolist(), "completed": test_done[:, j].tolist()})
         oracle = np.argmax(test_gains, axis=0)
         columns = np.arange(len(held_seeds))
         for key, k in (("default", 0), ("reference", 1), ("single", best)):
@@ -183,13 +194,16 @@ def main() -> None:
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(rows, indent=1) + "\n")
+    details = {"candidates": pool, "single_answers": chosen, "held_out_episodes": record}
+    args.out.with_name(args.out.stem + "-episodes.json").write_text(json.dumps(details, indent=1) + "\n")
     completion = float(np.mean([done["default"][b].mean() for b in behaviors.BEHAVIORS]))
     gap = rows[3]["avg_improve"] - rows[2]["avg_improve"]
     command = " ".join(["python benchmarks/headroom.py", *sys.argv[1:]])
     note = (
         f"`{command}`: {args.episodes} held-out episodes per behaviour, {args.train_episodes} training episodes "
-        f"per behaviour for the single-answer search, {args.candidates} candidates, {args.duration:g} s driven "
-        f"after a {args.warmup:g} s warm-up, PPO {args.sb3_timesteps} steps; {time.time() - started:.0f} s. "
+        f"per behaviour for the single-answer search, {args.candidates} candidates, "
+        f"{'one lap' if args.duration is None else f'{args.duration:g} s'} driven after a {args.warmup:g} s "
+        f"warm-up, PPO {args.sb3_timesteps} steps; {time.time() - started:.0f} s. "
         f"Oracle - best single answer: {gap:+.1f} points (target >= {TARGET_GAP:g}: "
         f"{'met' if gap >= TARGET_GAP else 'missed'}). The default MPC finishes {completion:.0%} of the held-out "
         f"episodes on the track (target >= {TARGET_COMPLETION:.0%}: {'met' if completion >= TARGET_COMPLETION else 'missed'}). "
