@@ -214,6 +214,15 @@ def export_gguf(
     )
 
 
+def layer_tensor_name(hf_name: str) -> str | None:
+    """The GGUF name (``blk.N....``) of a Hugging Face decoder-layer tensor (``model.layers.N....``); ``None``
+    for a tensor outside the decoder layers or without a GGUF counterpart."""
+    match = _LAYER_NAME.fullmatch(hf_name)
+    if match is None or match.group(2) not in _LAYER_TENSORS:
+        return None
+    return f"blk.{match.group(1)}.{_LAYER_TENSORS[match.group(2)]}"
+
+
 def gguf_arch(config) -> str:
     """The GGUF architecture for a uniform model of this config; ``ValueError`` naming what is supported otherwise."""
     model_type = getattr(config, "model_type", None)
@@ -279,10 +288,10 @@ def _gguf_tensors(model) -> tuple[dict[str, torch.Tensor], int]:
     for hf_name, tensor in model.state_dict().items():
         if hf_name == "lm_head.weight" and tied:
             continue
-        match = _LAYER_NAME.fullmatch(hf_name)
-        if match and match.group(2) in _LAYER_TENSORS:
-            layer_ids.add(int(match.group(1)))
-            tensors[f"blk.{match.group(1)}.{_LAYER_TENSORS[match.group(2)]}"] = tensor
+        gguf_name = layer_tensor_name(hf_name)
+        if gguf_name is not None:
+            layer_ids.add(int(_LAYER_NAME.fullmatch(hf_name).group(1)))
+            tensors[gguf_name] = tensor
         elif hf_name in _GLOBAL_TENSORS:
             tensors[_GLOBAL_TENSORS[hf_name]] = tensor
         elif not hf_name.endswith("rotary_emb.inv_freq"):

@@ -100,3 +100,23 @@ def exact_runner(path, n_ctx: int = 128):
     from bpf_train.deploy import LlamaCppRunner
 
     return LlamaCppRunner(path, n_ctx=n_ctx, threads=1, logits_all=True, exact_kv=True)
+
+
+RUN_SETTINGS = dict(
+    history_samples=2, prompt_style="minimal", eval_episodes=1, eval_decision_cases=4, max_completion_length=24
+)  # fmt: skip
+
+
+def tiny_run(folder, tokenizer, module: str):
+    """A run folder whose final model is a tiny Llama over SmolLM2's vocabulary (no training: the evaluation
+    only needs ``config.yaml`` and ``sft/final``)."""
+    from bpf_train.config import resolve
+    from bpf_train.run import prepare_folder
+
+    config = resolve(overrides={**RUN_SETTINGS, "module": module, "recipe": "dense", "target": 0.0,
+                                "run_dir": str(folder)})  # fmt: skip
+    prepare_folder(config)
+    final = folder / "sft" / "final"
+    tiny_model("llama", seed=3, max_position_embeddings=2048).save_pretrained(final)
+    tokenizer.save_pretrained(final)
+    return folder

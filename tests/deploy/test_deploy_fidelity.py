@@ -5,28 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
-from deploy_models import tiny_model
+from deploy_models import tiny_run
 
 from bpf_train.cli import main
-from bpf_train.config import resolve
 from bpf_train.deploy.fidelity import evaluate_gguf, format_fidelity_table, record
-from bpf_train.run import prepare_folder
-
-SETTINGS = dict(
-    history_samples=2, prompt_style="minimal", eval_episodes=1, eval_decision_cases=4, max_completion_length=24
-)  # fmt: skip
-
-
-def tiny_run(folder, tokenizer, module: str):
-    """A run folder whose final model is a tiny Llama over SmolLM2's vocabulary (no training: the evaluation
-    only needs ``config.yaml`` and ``sft/final``)."""
-    config = resolve(overrides={**SETTINGS, "module": module, "recipe": "dense", "target": 0.0,
-                                "run_dir": str(folder)})  # fmt: skip
-    prepare_folder(config)
-    final = folder / "sft" / "final"
-    tiny_model("llama", seed=3, max_position_embeddings=2048).save_pretrained(final)
-    tokenizer.save_pretrained(final)
-    return folder
 
 
 @pytest.mark.parametrize("module", ["mpc", "decision"])

@@ -10,7 +10,8 @@ from pathlib import Path
 from bpf_prune.export import DTYPES, ExportReport, export_gguf
 from bpf_train.deploy.bench import BenchResult, bench_models
 from bpf_train.deploy.config import BenchConfig, ExportConfig
-from bpf_train.deploy.quantize import QuantizeResult, file_type, quantize
+from bpf_train.deploy.imatrix import pad_to, read_imatrix
+from bpf_train.deploy.quantize import QuantizeResult, file_type, quantize, tensor_shapes
 
 
 @dataclass
@@ -27,6 +28,11 @@ class ExportResult:
         if self.quantized is not None:
             q = self.quantized
             lines.append(f"  quantized by llama.cpp to {q.qtype}: stored types {q.type_counts()}")
+            if q.imatrix_entries:
+                lines.append(
+                    f"  with an importance matrix of {q.imatrix_entries} entries ({len(q.imatrix_missing)} "
+                    "tensors had none)"
+                )
             if q.fallbacks:
                 kinds = sorted(set(q.fallbacks.values()))
                 lines.append(f"  {len(q.fallbacks)} matrices fell back from k-quants (to {', '.join(kinds)})")
@@ -41,14 +47,20 @@ def export_model(config: ExportConfig, model=None, tokenizer=None) -> ExportResu
     output.parent.mkdir(parents=True, exist_ok=True)
     dtype = config.quant.lower()
     if dtype in DTYPES:
+        if config.imatrix:
+            raise ValueError(f"--imatrix weighs a quantizer's rounding; a {config.quant} export rounds nothing")
         report = export_gguf(model, tokenizer, output, dtype=dtype, align_mlp=config.align_mlp)
         return ExportResult(path=output, export=report, quantized=None)
     file_type(config.quant)  # an unknown quant type fails before the export, not after it
+    importance = read_imatrix(config.imatrix) if config.imatrix else None
     with tempfile.TemporaryDirectory(dir=output.parent, prefix=".export-") as scratch:
         report = export_gguf(
             model, tokenizer, Path(scratch) / "f16.gguf", dtype="f16", align_mlp=config.align_mlp
         )
-        quantized = quantize(report.path, output, config.quant, threads=config.threads)
+        if importance is not None:
+            rows = {name: shape[0] for name, shape in tensor_shapes(report.path).items()}
+            importance = pad_to(importance, rows, report.padded)
+        quantized = quantize(report.path, output, config.quant, threads=config.threads, imatrix=importance)
     return ExportResult(path=output, export=dataclasses.replace(report, path=output), quantized=quantized)
 
 

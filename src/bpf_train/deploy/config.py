@@ -7,6 +7,9 @@ from dataclasses import dataclass, field
 from bpf_prune.export import KQUANT_BLOCK
 from bpf_train.models import EMBEDDED
 
+TASK_IMATRIX = "task"
+"""``ExportConfig.imatrix`` value that computes the importance matrix on the run's task (``bpf-train export``)."""
+
 
 @dataclass
 class ExportConfig:
@@ -29,6 +32,14 @@ class ExportConfig:
         metadata={
             "help": "Zero-pad every MLP width to a multiple of this (exact; 256 lets k-quants apply to "
             "ffn_down). 0 turns the pass off; aligned layers are left alone."
+        },
+    )
+    imatrix: str = field(
+        default="",
+        metadata={
+            "help": "Importance matrix for llama.cpp's quantizer: a file in llama.cpp's imatrix format (GGUF), "
+            f"or {TASK_IMATRIX!r}: computed on the run's own training prompts and its model's answers (a run "
+            "folder's export only; written beside the output). Empty: none. Q8_0 ignores it."
         },
     )
     threads: int = field(default=2, metadata={"help": "CPU threads for llama.cpp's quantizer."})

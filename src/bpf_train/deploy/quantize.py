@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import ctypes
 import os
+import re
 import sys
 import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager, redirect_stderr
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from bpf_train.deploy.llama import require_llama_cpp
 
@@ -40,6 +43,19 @@ class QuantizeResult:
     qtype: str
     tensor_types: dict[str, str]
     """Tensor -> stored GGML type (read back from the file)."""
+    log: str = ""
+    """What llama.cpp's quantizer wrote while quantizing."""
+
+    @property
+    def imatrix_entries(self) -> int:
+        """Entries of the importance matrix llama.cpp says it quantized with (0: none)."""
+        found = re.search(r"have importance matrix data with (\d+) entries", self.log)
+        return int(found.group(1)) if found else 0
+
+    @property
+    def imatrix_missing(self) -> list[str]:
+        """Tensors llama.cpp found no importance-matrix entry for (quantized without one)."""
+        return re.findall(r"did not find weights for (\S+)", self.log)
 
     @property
     def fallbacks(self) -> dict[str, str]:
@@ -71,9 +87,16 @@ def file_type(qtype: str) -> int:
 
 
 def quantize(
-    source: str | Path, target: str | Path, qtype: str = "Q5_K_M", *, threads: int = 2
+    source: str | Path,
+    target: str | Path,
+    qtype: str = "Q5_K_M",
+    *,
+    threads: int = 2,
+    imatrix: Mapping[str, np.ndarray] | None = None,
 ) -> QuantizeResult:
-    """Quantize the GGUF file ``source`` (F32/F16/BF16) into ``target`` as ``qtype`` with llama.cpp's quantizer."""
+    """Quantize the GGUF file ``source`` (F32/F16/BF16) into ``target`` as ``qtype`` with llama.cpp's quantizer,
+    weighting each matrix's rounding error by ``imatrix`` (tensor name -> importance per input column, as
+    :func:`bpf_train.deploy.imatrix.read_imatrix` gives it) when given."""
     llama_cpp = require_llama_cpp()
 
     source, target = Path(source), Path(target)
@@ -82,28 +105,62 @@ def quantize(
     params = llama_cpp.llama_model_quantize_default_params()
     params.ftype = file_type(qtype)
     params.nthread = threads
+    if imatrix:
+        entries, _keep = _imatrix_entries(llama_cpp, imatrix)
+        params.imatrix = entries
     with tempfile.TemporaryFile(mode="w+") as log:
-        with _stderr_to(log):  # llama.cpp writes a line (and a fallback warning) per tensor
+        with _stderr_to(log), _llama_info_logged():  # a line (and a fallback warning) per tensor
             status = llama_cpp.llama_model_quantize(
                 str(source).encode(), str(target).encode(), ctypes.byref(params)
             )
-        if status != 0:
-            log.seek(0)
-            raise RuntimeError(
-                f"llama.cpp could not quantize {source} to {qtype} (status {status}): is it a complete GGUF "
-                f"model file in F32, F16 or BF16? llama.cpp said: {log.read().strip()[-400:]}"
-            )
-    return QuantizeResult(path=target, qtype=qtype.upper(), tensor_types=tensor_types(target))
+        log.seek(0)
+        text = log.read()
+    if status != 0:
+        raise RuntimeError(
+            f"llama.cpp could not quantize {source} to {qtype} (status {status}): is it a complete GGUF "
+            f"model file in F32, F16 or BF16? llama.cpp said: {text.strip()[-400:]}"
+        )
+    return QuantizeResult(path=target, qtype=qtype.upper(), tensor_types=tensor_types(target), log=text)
+
+
+def _imatrix_entries(llama_cpp, imatrix: Mapping[str, np.ndarray]):
+    """``llama_model_quantize_params.imatrix``: an array of (name, data, size) ended by a null name, and the
+    buffers it points into (keep them alive while the quantizer runs)."""
+    entry = llama_cpp.llama_model_imatrix_data
+    entries = (entry * (len(imatrix) + 1))()
+    keep = []
+    for slot, (name, values) in zip(entries, imatrix.items(), strict=False):
+        array = np.ascontiguousarray(values, dtype=np.float32)
+        keep += [name.encode(), array]
+        slot.name, slot.size = keep[-2], array.size
+        slot.data = array.ctypes.data_as(ctypes.POINTER(ctypes.c_float))
+    entries[len(imatrix)].name = None
+    return ctypes.cast(entries, ctypes.POINTER(entry)), (entries, keep)
+
+
+@contextmanager
+def _llama_info_logged() -> Iterator[None]:
+    """Let llama-cpp-python pass llama.cpp's info lines to stderr meanwhile (a model loaded quietly mutes them)."""
+    from llama_cpp._logger import logger
+
+    level = logger.level
+    logger.setLevel("INFO")
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 @contextmanager
 def _stderr_to(file) -> Iterator[None]:
-    """Send this process's file descriptor 2 (where C code writes its stderr) to ``file`` meanwhile."""
+    """Send this process's file descriptor 2 (where C code writes its stderr) and ``sys.stderr`` (where
+    llama-cpp-python's log callback writes llama.cpp's log) to ``file`` meanwhile."""
     sys.stderr.flush()
     saved = os.dup(2)
     os.dup2(file.fileno(), 2)
     try:
-        yield
+        with redirect_stderr(file):
+            yield
     finally:
         sys.stderr.flush()
         os.dup2(saved, 2)
@@ -115,3 +172,10 @@ def tensor_types(path: str | Path) -> dict[str, str]:
     from gguf import GGUFReader
 
     return {tensor.name: tensor.tensor_type.name for tensor in GGUFReader(path).tensors}
+
+
+def tensor_shapes(path: str | Path) -> dict[str, tuple[int, ...]]:
+    """Tensor name -> shape in GGML order (row length first), read from a GGUF file."""
+    from gguf import GGUFReader
+
+    return {tensor.name: tuple(int(n) for n in tensor.shape) for tensor in GGUFReader(path).tensors}
