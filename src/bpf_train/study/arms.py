@@ -8,6 +8,7 @@ from pathlib import Path
 
 from bpf_train import recipes
 from bpf_train.config import RunConfig
+from bpf_train.lock import run_lock
 from bpf_train.rewards import ROLLOUTS
 from bpf_train.run import LOCAL_KEYS, RESULTS, prepare_folder, run
 from bpf_train.stages import FINAL, last_checkpoint, stage_seconds
@@ -133,11 +134,12 @@ def run_arm(study: Study, module: str, recipe: str, ratio: float, seed: int, reb
         raise SystemExit(f"{folder.name} shares the dense arm's steps, but {study.work} no longer holds its "
                          "models; train them again first: " + "; ".join(rebuild_commands(study, lost)))  # fmt: skip
     if not (folder / RESULTS).is_file() or again:
-        if (folder / RESULTS).is_file():  # finished, its models deleted: its answers are kept beside it
-            (folder / RESULTS).rename(folder / "results-before-rebuild.json")
-        prepare_folder(config)
-        share(study, config)
-        run(config)
+        with run_lock(folder):  # the steps copied in by share() are the arm's too
+            if (folder / RESULTS).is_file():  # finished, its models deleted: its answers are kept beside it
+                (folder / RESULTS).rename(folder / "results-before-rebuild.json")
+            prepare_folder(config)
+            share(study, config)
+            run(config)
     if not study.keep_all:
         free(study, config)
     results = json.loads((folder / RESULTS).read_text())
