@@ -126,9 +126,9 @@ class _Recording:
     def __init__(self, runner, calls, name):
         self.runner, self.calls, self.name = runner, calls, name
 
-    def chat(self, prompt, max_tokens):
+    def chat(self, prompt, max_tokens, **options):
         self.calls.append(self.name)
-        return self.runner.chat(prompt, max_tokens)
+        return self.runner.chat(prompt, max_tokens, **options)
 
 
 def test_cascades_side_by_side_take_turns_and_match_one_pair_alone(smol_tokenizer, tmp_path):
@@ -153,3 +153,26 @@ def test_cascades_side_by_side_take_turns_and_match_one_pair_alone(smol_tokenize
             (r.decision.text, r.mpc.text) for r in alone
         ]
     assert run_cascades({}, cases) == {}
+
+
+def test_the_prompt_cache_keeps_the_shared_prefix_and_changes_no_token(smol_tokenizer, tmp_path):
+    report = export_gguf(tiny_model("llama"), smol_tokenizer, tmp_path / "model.gguf")
+    instructions = "You tune a racing MPC. Parameters: v_max, a_max, track_safety_margin, weight_speed. " * 4
+    cases = [
+        CascadeCase(f"case {i}", f"{instructions}Car {i} ahead at {i + 2} m/s. Decide.",
+                    lambda text: f"{instructions}The decision module said: {text}")
+        for i in range(3)
+    ]  # fmt: skip
+    answers = {}
+    for reuse in (False, True):
+        with exact_runner(report.path, n_ctx=512) as decision, exact_runner(report.path, n_ctx=512) as mpc:
+            answers[reuse] = run_cascade(decision, mpc, cases, decision_max_tokens=8, mpc_max_tokens=8,
+                                         reuse_prefix=reuse)  # fmt: skip
+    cold, cached = answers[False], answers[True]
+    assert [(r.decision.text, r.mpc.text) for r in cached] == [(r.decision.text, r.mpc.text) for r in cold]
+    assert all(r.decision.reused_tokens == r.mpc.reused_tokens == 0 for r in cold)
+    shared = len(smol_tokenizer(instructions).input_ids) - 1  # its last token may merge with what follows
+    assert cached[0].decision.reused_tokens == 0
+    for r in cached[1:]:  # the instructions (after the chat template's opening) come from the previous call
+        assert shared < r.decision.reused_tokens < r.decision.prompt_tokens
+        assert shared < r.mpc.reused_tokens < r.mpc.prompt_tokens

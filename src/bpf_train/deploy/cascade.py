@@ -41,12 +41,16 @@ def run_cascade(
     *,
     decision_max_tokens: int = 256,
     mpc_max_tokens: int = 256,
+    reuse_prefix: bool = False,
 ) -> list[CascadeResult]:
     """Run every case: the decision model answers its prompt, then the MPC model answers the prompt built
-    from that answer; greedy decoding, each stage from a cold KV cache."""
+    from that answer; greedy decoding, each stage from a cold KV cache, or with ``reuse_prefix`` from the KV
+    cache of the prefix its prompt shares with its runner's previous call (llama.cpp's prompt cache: the
+    instructions and parameter table every command repeats; see :meth:`LlamaCppRunner.chat`)."""
     (results,) = run_cascades(
-        {"": (decision, mpc)}, cases, decision_max_tokens=decision_max_tokens, mpc_max_tokens=mpc_max_tokens
-    ).values()
+        {"": (decision, mpc)}, cases, decision_max_tokens=decision_max_tokens, mpc_max_tokens=mpc_max_tokens,
+        reuse_prefix=reuse_prefix,
+    ).values()  # fmt: skip
     return results
 
 
@@ -56,6 +60,7 @@ def run_cascades(
     *,
     decision_max_tokens: int = 256,
     mpc_max_tokens: int = 256,
+    reuse_prefix: bool = False,
 ) -> dict[str, list[CascadeResult]]:
     """Run every case through every named (decision, MPC) pair side by side, as :func:`run_cascade` does for
     one: case by case, each pair in turn, the order rotated by one pair per case, so that a slow spell of a
@@ -70,8 +75,8 @@ def run_cascades(
         shift = index % len(names)
         for name in names[shift:] + names[:shift]:
             decision, mpc = pairs[name]
-            first = decision.chat(case.decision_prompt, decision_max_tokens)
-            second = mpc.chat(case.build_mpc_prompt(first.text), mpc_max_tokens)
+            first = decision.chat(case.decision_prompt, decision_max_tokens, reuse_prefix=reuse_prefix)
+            second = mpc.chat(case.build_mpc_prompt(first.text), mpc_max_tokens, reuse_prefix=reuse_prefix)
             results[name].append(CascadeResult(case=case.name, decision=first, mpc=second))
     return results
 

@@ -25,6 +25,8 @@ class Completion:
     seconds: float
     ended: bool = False
     """The model ended the answer itself (an end-of-sequence token), rather than reaching ``max_tokens``."""
+    reused_tokens: int = 0
+    """Prompt tokens whose KV cache was kept from the runner's previous call (``chat(..., reuse_prefix=True)``)."""
 
 
 class LlamaCppRunner:
@@ -94,21 +96,28 @@ class LlamaCppRunner:
         self.llm.reset()
         return list(itertools.islice(self.llm.generate(tokens, temp=0.0, reset=True), n_new))
 
-    def chat(self, prompt: Prompt, max_tokens: int) -> Completion:
-        """Greedy chat completion with the chat template stored in the GGUF file, from a cold KV cache."""
-        self.llm.reset()
+    def chat(self, prompt: Prompt, max_tokens: int, *, reuse_prefix: bool = False) -> Completion:
+        """Greedy chat completion with the chat template stored in the GGUF file, from a cold KV cache; with
+        ``reuse_prefix``, llama.cpp's prompt cache: the KV cache of the tokens the prompt shares with the previous
+        call's prompt and answer is kept, and only the rest of the prompt is processed."""
+        before = list(self.llm._input_ids[: self.llm.n_tokens]) if reuse_prefix else []
+        if not reuse_prefix:
+            self.llm.reset()
         start = time.perf_counter()
         response = self.llm.create_chat_completion(
             as_messages(prompt), temperature=0.0, max_tokens=max_tokens
         )
         seconds = time.perf_counter() - start
         usage = response["usage"]
+        prompt_ids = list(self.llm._input_ids[: usage["prompt_tokens"]])
+        shared = self.llm.longest_token_prefix(before, prompt_ids)
         return Completion(
             text=response["choices"][0]["message"]["content"] or "",
             prompt_tokens=usage["prompt_tokens"],
             generated_tokens=usage["completion_tokens"],
             seconds=seconds,
             ended=response["choices"][0]["finish_reason"] == "stop",
+            reused_tokens=min(shared, usage["prompt_tokens"] - 1),  # llama.cpp decodes one token at least
         )
 
     def timed_eval(self, tokens: list[int], *, one_by_one: bool) -> tuple[float, float]:
