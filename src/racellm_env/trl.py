@@ -58,7 +58,7 @@ def reward_functions(module: str = "mpc", workers: int = 2, **env_config) -> lis
     Each is ``f(prompts, completions, env_seed, command, behavior, target_speed, **kwargs) -> list[float]``:
     every completion is driven in the episode its row rebuilds, by ``workers`` env processes that live as
     long as the functions (:class:`racellm_env.pool.RewardFunctions`; use it directly to close them
-    earlier). Any text is a legal answer: one without a parameter dict earns the env's floor (driving -4) and zero form terms.
+    earlier). Any text is a legal answer: one without a parameter dict earns the env's driving floor (-4).
     ``env_config`` must be the one :func:`dataset` made the prompts with.
     """
     return RewardFunctions(module, workers, **env_config).functions
@@ -80,8 +80,8 @@ def driving_report(info: Mapping[str, Any], observation: Mapping[str, Any], done
         lines = [f"Your answer drove nothing: {info['parse_reason']}."]
     else:
         lines = [
-            f"Turn {info['turn']}: with your parameters the error was {info['error']:.4g}; the default parameters, "
-            f"driven over the same stretch from the same state, scored {info['default_error']:.4g} "
+            f"Turn {info['turn']}: with your parameters the error was {info['error']:.4g}; the default "
+            f"parameters, driven over the same stretch from the same state, scored {info['default_error']:.4g} "
             f"(improvement {100 * info['improvement']:+.1f}%)."
         ]
         events = info["events"]
