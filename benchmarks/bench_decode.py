@@ -2,7 +2,8 @@
 generation.
 
     python benchmarks/bench_decode.py                           # the embedded SmolLM2-135M, 2 threads
-    python benchmarks/bench_decode.py --model runs/x/sft/final  # a (pruned) run's model
+    python benchmarks/bench_decode.py --model runs/x/sft/final --no-page --results /tmp/x.json  # a run's model
+    python benchmarks/bench_decode.py --from-results            # the page's tables again from the saved run
 
 First ``x @ W.T`` (``nn.Linear``) against ``(W @ x.T).T`` (and the same with ``x`` stored transposed, as the
 output of a previous such product is) for the model's MLP up-projection shape at several row counts (60
@@ -10,7 +11,8 @@ copies of the weight, so that it is read from memory as in a forward pass); then
 ``--rows`` copies of a training prompt sampled for ``--tokens`` tokens: plain ``generate``, with the shared
 prompt prefill (``bpf_train.speedups.generation``), and with fast decoding on top.
 Each variant runs ``--repeats`` times from the same seed (the tokens must be the same); figures are the lower
-quartile of the repeats' times (the best of 3), and that per decoded token, prefill included.
+quartile of the repeats' times (the best of 3), and that per decoded token, prefill included. Saves
+benchmarks/results/performance/bench_decode.json and writes its tables into docs/performance.md.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import torch
 from torch.nn import functional as F
 
 import racellm_env  # noqa: F401  (registers the envs)
+from bench_results import DOCS, RESULTS, add_arguments, load, publish, save
 from bpf_prune import load_pruned
 from bpf_train.models import EMBEDDED, load_model_and_tokenizer, load_tokenizer
 from bpf_train.speedups.decoding import fast_decoding
@@ -57,49 +60,48 @@ def training_prompt_ids(tokenizer, seed: int = 0) -> list[int]:
     return tokenizer(text, add_special_tokens=False)["input_ids"]
 
 
-def gemm_table(out_features: int, in_features: int) -> None:
+GEMM_ROWS = (1, 4, 8, 16, 32, 64)
+VARIANT_NAMES = {
+    "generate": "plain `generate`",
+    "+ shared prefill": "+ shared prompt prefill",
+    "+ fast decoding": "+ fast decoding",
+}
+"""How the page names each generation variant."""
+
+
+def gemm_times(out_features: int, in_features: int) -> list[dict]:
+    """Microseconds per product of each layout at each of ``GEMM_ROWS`` row counts."""
     weights = [torch.randn(out_features, in_features) for _ in range(60)]
-    print(f"\n{out_features} x {in_features} weight, microseconds per product")
-    print(f"{'rows':>5} {'x @ W.T':>9} {'(W @ x.T).T':>12} {'ratio':>6} {'x stored transposed':>20}")
-    for rows in (1, 4, 8, 16, 32, 64):
-        x = torch.randn(rows, in_features)
+    rows = []
+    for count in GEMM_ROWS:
+        x = torch.randn(count, in_features)
         stored_transposed = x.t().contiguous().t()
         plain = _seconds(lambda x=x: [F.linear(x, w) for w in weights], 20) / 60
         skinny = _seconds(lambda x=x: [torch.mm(w, x.t()).t() for w in weights], 20) / 60
         slow = _seconds(lambda x=stored_transposed: [torch.mm(w, x.t()).t() for w in weights], 20) / 60
-        print(
-            f"{rows:>5} {plain * 1e6:>9.0f} {skinny * 1e6:>12.0f} {plain / skinny:>6.2f} {slow * 1e6:>20.0f}"
+        rows.append(
+            {
+                "rows": count,
+                "plain_us": plain * 1e6,
+                "skinny_us": skinny * 1e6,
+                "stored_transposed_us": slow * 1e6,
+            }
         )
+    return rows
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument(
-        "--model", default=EMBEDDED, help="a model spec, or a folder saved by bpf_prune / a run"
-    )
-    parser.add_argument("--rows", type=int, default=4, help="completions per prompt (GRPO's group)")
-    parser.add_argument("--tokens", type=int, default=82, help="tokens decoded per completion")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-
-    model, tokenizer = load_model(args.model)
+def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int) -> dict:
+    """The GEMM timings at the model's MLP up-projection shape and one GRPO group's generation per variant."""
+    torch.set_num_threads(threads)
+    model, tokenizer = load_model(model_spec)
     model.eval()
     up = next(m for name, m in model.named_modules() if name.endswith("mlp.up_proj"))
-    print(
-        f"{args.model}: {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, {args.threads} threads"
-    )
-    gemm_table(up.out_features, up.in_features)
-
     ids = torch.tensor([training_prompt_ids(tokenizer)])
     prompt = {"input_ids": ids, "attention_mask": torch.ones_like(ids)}
-    batch = {key: value.repeat(args.rows, 1) for key, value in prompt.items()}
+    batch = {key: value.repeat(rows, 1) for key, value in prompt.items()}
     options = {
-        "max_new_tokens": args.tokens,
-        "min_new_tokens": args.tokens,
+        "max_new_tokens": tokens,
+        "min_new_tokens": tokens,
         "do_sample": True,
         "temperature": 0.7,
         "top_k": 0,
@@ -111,22 +113,75 @@ def main() -> None:
         "+ shared prefill": share_prompt_prefill(model, model.generate),
         "+ fast decoding": share_prompt_prefill(model, fast_decoding(model, model.generate)),
     }
-    print(
-        f"\none group: {args.rows} rows x {args.tokens} tokens, prompt {prompt['input_ids'].shape[1]} tokens"
-    )
-    tokens = {}
+    results = {
+        "model": model_spec, "params": sum(p.numel() for p in model.parameters()), "threads": threads,
+        "rows": rows, "tokens": tokens, "repeats": repeats, "prompt_tokens": ids.shape[1],
+        "weight": [up.out_features, up.in_features], "gemm": gemm_times(up.out_features, up.in_features),
+    }  # fmt: skip
+    generated, results["generation"] = {}, []
     with torch.no_grad():
         for name, generate in variants.items():
 
             def once(generate=generate, name=name):
                 torch.manual_seed(0)
-                tokens[name] = generate(**batch, **options)
+                generated[name] = generate(**batch, **options)
 
-            seconds = _seconds(once, args.repeats)
-            same = torch.equal(tokens[name], tokens["generate"])
-            print(
-                f"{name:>18}: {seconds:6.2f} s, {seconds / args.tokens * 1e3:5.0f} ms per token, same tokens: {same}"
-            )
+            seconds = _seconds(once, repeats)
+            same = torch.equal(generated[name], generated["generate"])
+            results["generation"].append({"variant": name, "seconds": seconds, "same_tokens": same})
+    return results
+
+
+def page_tables(results: dict) -> str:
+    """The GEMM layouts' times, then the group's generation per variant."""
+    out_features, in_features = results["weight"]
+    lines = [
+        f"`{results['model']}`, {results['params'] / 1e6:.1f} M parameters, {results['threads']} threads; "
+        f"lower quartile of {results['repeats']} runs.",
+        "",
+        f"A {out_features} x {in_features} weight (the MLP up-projection), microseconds per product:",
+        "",
+        "| rows | `x @ W.T` | `(W @ x.T).T` | ratio | `x` stored transposed |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    for row in results["gemm"]:
+        lines.append(
+            f"| {row['rows']} | {row['plain_us']:.0f} us | {row['skinny_us']:.0f} us "
+            f"| {row['plain_us'] / row['skinny_us']:.2f} | {row['stored_transposed_us']:.0f} us |"
+        )
+    lines += [
+        "",
+        f"| one group: {results['rows']} rows x {results['tokens']} tokens, a {results['prompt_tokens']}-token "
+        "prompt | seconds | ms per token | same tokens |",
+        "|---|---:|---:|---|",
+    ]
+    for row in results["generation"]:
+        lines.append(
+            f"| {VARIANT_NAMES[row['variant']]} | {row['seconds']:.2f} | "
+            f"{row['seconds'] / results['tokens'] * 1e3:.0f} | {'yes' if row['same_tokens'] else '**no**'} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--model", default=EMBEDDED, help="a model spec, or a folder saved by bpf_prune / a run"
+    )
+    parser.add_argument("--rows", type=int, default=4, help="completions per prompt (GRPO's group)")
+    parser.add_argument("--tokens", type=int, default=82, help="tokens decoded per completion")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2)
+    add_arguments(parser, RESULTS / "performance" / "bench_decode.json", DOCS / "performance.md")
+    args = parser.parse_args(argv)
+    if args.from_results:
+        results = load(args.results)
+    else:
+        measured = measure(args.model, args.rows, args.tokens, args.repeats, args.threads)
+        results = save(args.results, measured)
+    publish(args, {"bench_decode": page_tables(results)})
 
 
 if __name__ == "__main__":

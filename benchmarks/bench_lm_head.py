@@ -2,7 +2,8 @@
 both ways.
 
     python benchmarks/bench_lm_head.py                           # the embedded SmolLM2-135M, 2 threads
-    python benchmarks/bench_lm_head.py --model runs/x/sft/final  # a (pruned) run's model
+    python benchmarks/bench_lm_head.py --model runs/x/sft/final --no-page --results /tmp/x.json  # a run's model
+    python benchmarks/bench_lm_head.py --from-results            # the page's table again from the saved run
 
 Two batches, as the CPU presets train on them, each run forward and backward through TRL's fused LM head
 (``add_fused_lm_head``, what TRL's SFT and GRPO trainers call): one GRPO group (``--rows`` copies of a
@@ -11,7 +12,8 @@ training prompt, each with a ``--tokens``-token answer, the prompt read once as 
 prompts with their answers, right-padded). Only the answers are labelled. Each batch runs with the head
 projecting every position (TRL's default on a CPU) and only the labelled ones, alternately, ``--repeats``
 times; figures are the lower quartile of each one's times (the best of 3) and the largest difference of the
-log-probabilities.
+log-probabilities. Saves benchmarks/results/performance/bench_lm_head.json and writes its table into
+docs/performance.md.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import torch
 from trl.trainer.utils import add_fused_lm_head
 
 from bench_decode import load_model, training_prompt_ids
+from bench_results import DOCS, RESULTS, add_arguments, load, publish, save
 from bpf_train.models import EMBEDDED
 from bpf_train.speedups.generation import share_prompt_forward
 from bpf_train.speedups.lm_head import labelled_positions_only
@@ -51,7 +54,63 @@ def _pass(model, batch) -> torch.Tensor:
     return out.log_probs.detach()
 
 
-def main() -> None:
+def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int) -> dict:
+    """Both batches' training-pass times with the head over every position and over the labelled ones."""
+    torch.set_num_threads(threads)
+    model, tokenizer = load_model(model_spec)
+    model.train()
+    add_fused_lm_head(model, temperature=0.7, outputs=("log_probs", "entropy"))
+    pad = tokenizer.pad_token_id
+    group = _batch([training_prompt_ids(tokenizer, 0)] * rows, tokens, pad)
+    micro_batch = _batch([training_prompt_ids(tokenizer, seed) for seed in range(rows)], tokens, pad)
+    results = {
+        "model": model_spec, "params": sum(p.numel() for p in model.parameters()), "threads": threads,
+        "rows": rows, "tokens": tokens, "repeats": repeats, "batches": [],
+    }  # fmt: skip
+    unshare = share_prompt_forward(model.base_model)
+    for name, batch, shared in (("GRPO group", group, True), ("SFT micro-batch", micro_batch, False)):
+        if not shared:
+            unshare()
+        times = {False: [], True: []}
+        log_probs = {}
+        for _ in range(repeats):
+            for compact in (False, True):
+                with labelled_positions_only() if compact else contextlib.nullcontext():
+                    start = time.perf_counter()
+                    log_probs[compact] = _pass(model, batch)
+                    times[compact].append(time.perf_counter() - start)
+        every, labelled = (sorted(times[c])[len(times[c]) // 4] for c in (False, True))
+        results["batches"].append({
+            "batch": name, "width": batch["input_ids"].shape[1], "prompt_read_once": shared,
+            "every_position_s": every, "labelled_only_s": labelled,
+            "max_abs_log_prob_difference": (log_probs[True] - log_probs[False]).abs().max().item(),
+        })  # fmt: skip
+    return results
+
+
+def page_table(results: dict) -> str:
+    """Each batch's training pass with the head over every position and over the labelled ones."""
+    lines = [
+        f"`{results['model']}`, {results['params'] / 1e6:.1f} M parameters, {results['threads']} threads; "
+        f"forward and backward through TRL's fused LM head, {results['rows']} rows with {results['tokens']} "
+        f"labelled answer tokens each; lower quartile of {results['repeats']} runs.",
+        "",
+        "| batch | every position | labelled only | ratio | largest log-probability difference |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for batch in results["batches"]:
+        shape = f"{results['rows']} x {batch['width']} tokens" + (
+            ", the prompt read once" if batch["prompt_read_once"] else ""
+        )
+        every, labelled = batch["every_position_s"], batch["labelled_only_s"]
+        lines.append(
+            f"| {batch['batch']} ({shape}) | {every:.2f} s | {labelled:.2f} s | {every / labelled:.2f} "
+            f"| {batch['max_abs_log_prob_difference']:.1e} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -64,37 +123,14 @@ def main() -> None:
     parser.add_argument("--tokens", type=int, default=82, help="answer tokens per row")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    model, tokenizer = load_model(args.model)
-    model.train()
-    add_fused_lm_head(model, temperature=0.7, outputs=("log_probs", "entropy"))
-    pad = tokenizer.pad_token_id
-    group = _batch([training_prompt_ids(tokenizer, 0)] * args.rows, args.tokens, pad)
-    micro_batch = _batch(
-        [training_prompt_ids(tokenizer, seed) for seed in range(args.rows)], args.tokens, pad
-    )
-    print(
-        f"{args.model}: {sum(p.numel() for p in model.parameters()) / 1e6:.1f} M parameters, "
-        f"{args.threads} threads; {args.rows} rows x {group['input_ids'].shape[1]} tokens, "
-        f"{args.tokens} of each labelled"
-    )
-    print(f"\n{'batch':>16} {'every position':>15} {'labelled only':>14} {'ratio':>6} {'max |dlogp|':>12}")
-    unshare = share_prompt_forward(model.base_model)
-    for name, batch, shared in (("GRPO group", group, True), ("SFT micro-batch", micro_batch, False)):
-        if not shared:
-            unshare()
-        times = {False: [], True: []}
-        log_probs = {}
-        for _ in range(args.repeats):
-            for compact in (False, True):
-                with labelled_positions_only() if compact else contextlib.nullcontext():
-                    start = time.perf_counter()
-                    log_probs[compact] = _pass(model, batch)
-                    times[compact].append(time.perf_counter() - start)
-        every, labelled = (sorted(times[c])[len(times[c]) // 4] for c in (False, True))
-        difference = (log_probs[True] - log_probs[False]).abs().max().item()
-        print(f"{name:>16} {every:>13.2f} s {labelled:>12.2f} s {every / labelled:>6.2f} {difference:>12.1e}")
+    add_arguments(parser, RESULTS / "performance" / "bench_lm_head.json", DOCS / "performance.md")
+    args = parser.parse_args(argv)
+    if args.from_results:
+        results = load(args.results)
+    else:
+        measured = measure(args.model, args.rows, args.tokens, args.repeats, args.threads)
+        results = save(args.results, measured)
+    publish(args, {"bench_lm_head": page_table(results)})
 
 
 if __name__ == "__main__":

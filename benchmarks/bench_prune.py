@@ -23,7 +23,10 @@ Subcommands (none = ``quality``, ``memory``, ``sizes`` and ``event`` in turn):
 
 Targets (issue 14): the default setting's held-out perplexity at most 1.3x the dense model's and no worse than
 the best Torch-Pruning setting; score + surgery at most half of Torch-Pruning's time in the same run.
-Run: ``python benchmarks/bench_prune.py`` (20-40 minutes on 2 shared cores), or one subcommand.
+Run: ``python benchmarks/bench_prune.py`` (20-40 minutes on 2 shared cores), or one subcommand. Each subcommand
+saves its measurement as ``benchmarks/results/pruning/<subcommand>.json``; ``quality`` over every setting writes
+its two tables (every setting; against Torch-Pruning) into docs/pruning.md, and ``quality --from-results`` writes
+them again from the saved run (``quality --settings ...`` saves ``quality-subset.json`` and only prints).
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ import psutil
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer, Trainer, TrainerCallback, TrainingArguments
 
+import bench_results
 from bpf_prune import (
     BPFCallback,
     PruneConfig,
@@ -61,8 +65,13 @@ from bpf_train.models import embedded_model_dir
 QUESTION = "What is the capital of France?"
 SETTINGS = [(attention, allocation) for attention in ATTENTION_UNITS for allocation in ALLOCATIONS]
 """Every (attention, allocation) pair of PruneConfig."""
-TP_SETTINGS = ("uniform", "mlp-uniform", "mlp-global")
-"""Torch-Pruning settings: one query head per KV group + channels per layer; channels only, per layer; global."""
+TP_SETTINGS = {
+    "uniform": "one query head per KV group + MLP channels",
+    "mlp-uniform": "MLP channels, uniform",
+    "mlp-global": "MLP channels, global",
+}
+"""Torch-Pruning settings and how the page names them: one query head per KV group + channels per layer;
+channels only, per layer; channels only, ranked across layers."""
 
 
 class PeakMemory:
@@ -216,57 +225,159 @@ def settings(args) -> list[tuple[str, str]]:
     return chosen
 
 
-def bench_quality(args, path, tokenizer):
+def bench_quality(args, path, tokenizer) -> dict:
+    """Every setting's (and Torch-Pruning's) ratio, parameters, time and held-out perplexity at ``--ratio``."""
     batch, held_out = calibration_and_held_out(tokenizer, args.samples, args.seq_len, args.held_out)
     loss_fn = next_token_loss(batch)
     dense = load(path)
     dense_ppl = perplexity(dense, held_out)
     default = PruneConfig()
+    config = dense.config
+    results = {
+        "ratio": args.ratio, "samples": args.samples, "seq_len": args.seq_len, "held_out": args.held_out,
+        "threads": torch.get_num_threads(), "default": [default.attention, default.allocation],
+        "dense": {"params": count_parameters(dense), "perplexity": dense_ppl, "mlp_channels": config.intermediate_size,
+                  "query_heads": config.num_attention_heads, "kv_groups": config.num_key_value_heads},
+        "bpf_prune": [], "torch_pruning_version": torch_pruning_version(), "torch_pruning": [],
+    }  # fmt: skip
     print(f"\ndense: {count_parameters(dense):,} params, held-out perplexity {dense_ppl:.2f}")
     print("\n| pruner | attention | allocation | ratio | params | score+surgery s | perplexity | x dense |")
     print("|---|---|---|---|---|---|---|---|")
-    results = {}
     for attention, allocation in settings(args):
         model = copy.deepcopy(dense)
         report = Pruner(model, loss_fn, attention=attention, allocation=allocation).prune_to(args.ratio)
         ppl = perplexity(model, held_out)
-        results[attention, allocation] = (ppl, report.seconds)
-        mark = " (default)" if (attention, allocation) == (default.attention, default.allocation) else ""
+        removed = {
+            str(layer): {kind: len(indices) for kind, indices in kinds.items()}
+            for layer, kinds in sorted(report.removed.items())
+        }
+        results["bpf_prune"].append({
+            "attention": attention, "allocation": allocation, "ratio": report.ratio,
+            "params": report.params_after, "seconds": report.seconds, "perplexity": ppl, "removed": removed,
+        })  # fmt: skip
+        mark = " (default)" if [attention, allocation] == results["default"] else ""
         print(
             f"| bpf_prune{mark} | {attention} | {allocation} | {report.ratio:.3f} | {report.params_after:,} "
             f"| {report.seconds:.1f} | {ppl:.2f} | {ppl / dense_ppl:.3f} |",
             flush=True,
         )
         del model
-    version = torch_pruning_version()
-    tp_results = {}
-    if version is not None:
-        for setting in args.tp_settings:
-            model = copy.deepcopy(dense)
-            done = torch_pruning_prune(model, loss_fn, batch, setting, args.ratio)
-            params = count_parameters(model)
-            ppl = perplexity(model, held_out)
-            tp_results[setting] = (ppl, done["seconds"])
-            print(
-                f"| Torch-Pruning {version} | {'query_heads' if setting == 'uniform' else 'none'} "
-                f"| {setting.removeprefix('mlp-')} | {1 - params / count_parameters(dense):.3f} of all "
-                f"| {params:,} | {done['seconds']:.1f} | {ppl:.2f} | {ppl / dense_ppl:.3f} |",
-                flush=True,
-            )
-            del model
-    ppl, seconds = results[default.attention, default.allocation]
-    print(
-        f"\ndefault ({default.attention}, {default.allocation}): perplexity {ppl / dense_ppl:.3f}x dense (target <= 1.3)"
-    )
-    if tp_results:
-        best = min(tp_results, key=lambda s: tp_results[s][0])
+    version = results["torch_pruning_version"]
+    for setting in args.tp_settings if version is not None else ():
+        model = copy.deepcopy(dense)
+        done = torch_pruning_prune(model, loss_fn, batch, setting, args.ratio)
+        params = count_parameters(model)
+        ppl = perplexity(model, held_out)
+        results["torch_pruning"].append({
+            "setting": setting, "ratio_of_all": 1 - params / count_parameters(dense), "params": params,
+            "seconds": done["seconds"], "perplexity": ppl, "channels": list(done["channels"]),
+        })  # fmt: skip
         print(
-            f"best Torch-Pruning setting ({best}): perplexity {tp_results[best][0]:.2f}, default {ppl:.2f} "
-            f"(target: no worse); time {seconds:.1f} s vs {tp_results[best][1]:.1f} s = "
-            f"{seconds / tp_results[best][1]:.2f} (target <= 0.5)"
+            f"| Torch-Pruning {version} | {'query_heads' if setting == 'uniform' else 'none'} "
+            f"| {setting.removeprefix('mlp-')} | {1 - params / count_parameters(dense):.3f} of all "
+            f"| {params:,} | {done['seconds']:.1f} | {ppl:.2f} | {ppl / dense_ppl:.3f} |",
+            flush=True,
+        )
+        del model
+    return results
+
+
+def _default_row(results: dict) -> dict | None:
+    return next(
+        (row for row in results["bpf_prune"] if [row["attention"], row["allocation"]] == results["default"]),
+        None,
+    )
+
+
+def quality_verdict(results: dict) -> str:
+    """The default setting against the targets: perplexity x dense, and against Torch-Pruning's best."""
+    default, dense = _default_row(results), results["dense"]["perplexity"]
+    if default is None:
+        return "the default setting was not run: no verdict"
+    attention, allocation = results["default"]
+    lines = [
+        f"default ({attention}, {allocation}): perplexity {default['perplexity'] / dense:.3f}x dense (target <= 1.3)"
+    ]
+    if results["torch_pruning"]:
+        best = min(results["torch_pruning"], key=lambda row: row["perplexity"])
+        lines.append(
+            f"best Torch-Pruning setting ({best['setting']}): perplexity {best['perplexity']:.2f}, default "
+            f"{default['perplexity']:.2f} (target: no worse); time {default['seconds']:.1f} s vs "
+            f"{best['seconds']:.1f} s = {default['seconds'] / best['seconds']:.2f} (target <= 0.5)"
         )
     else:
-        print("Torch-Pruning is not installed (pip install torch-pruning): no comparison")
+        lines.append("Torch-Pruning is not installed (pip install torch-pruning): no comparison")
+    return "\n".join(lines)
+
+
+def _perplexity_cell(perplexity: float, dense: float, bold: bool) -> str:
+    cell = f"{perplexity:.2f} ({perplexity / dense:.3f}x)"
+    return f"**{cell}**" if bold else cell
+
+
+def _attention_label(attention: str, uniform: dict | None, dense: dict) -> str:
+    """The attention setting, with what its uniform cut removes from each prunable layer."""
+    if uniform is None:
+        return f"`{attention}`"
+    removed = next(iter(uniform["removed"].values()), {})
+    mlp = (
+        f"{removed.get('mlp', 0)} of {dense['mlp_channels']}"
+        if attention == "none"
+        else removed.get("mlp", 0)
+    )
+    return {
+        "none": f"`none` (MLP channels only: {mlp} per layer under uniform)",
+        "query_heads": f"`query_heads` (uniform: {removed.get('query', 0)} of {dense['query_heads']} query heads "
+        f"+ {mlp} channels per layer)",
+        "kv_groups": f"`kv_groups` (uniform: {removed.get('attention', 0)} of {dense['kv_groups']} KV groups "
+        f"+ {mlp} channels per layer)",
+    }[attention]
+
+
+def settings_table(results: dict) -> str:
+    """Held-out perplexity (and x dense) of every setting: attention (rows) x allocation (columns)."""
+    rows = {(row["attention"], row["allocation"]): row for row in results["bpf_prune"]}
+    dense = results["dense"]["perplexity"]
+    lines = [f"| attention | {' | '.join(ALLOCATIONS)} |", "|---|" + "---|" * len(ALLOCATIONS)]
+    for attention in ATTENTION_UNITS:
+        cells = [
+            _perplexity_cell(rows[attention, allocation]["perplexity"], dense,
+                             [attention, allocation] == results["default"])
+            if (attention, allocation) in rows else "not run"
+            for allocation in ALLOCATIONS
+        ]  # fmt: skip
+        label = _attention_label(attention, rows.get((attention, "uniform")), results["dense"])
+        lines.append(f"| {label} | {' | '.join(cells)} |")
+    return "\n".join(lines)
+
+
+def torch_pruning_table(results: dict) -> str:
+    """The default setting and each Torch-Pruning setting (best perplexity first): perplexity and time."""
+    default, dense = _default_row(results), results["dense"]["perplexity"]
+    attention, allocation = results["default"]
+    lines = [
+        f"| pruner, {100 * results['ratio']:.0f}% of the prunable parameters | perplexity | score + surgery |",
+        "|---|---:|---:|",
+        f"| bpf_prune default (`{attention}`, `{allocation}`) | {_perplexity_cell(default['perplexity'], dense, True)} "
+        f"| **{default['seconds']:.1f} s** |",
+    ]
+    ranked = sorted(results["torch_pruning"], key=lambda row: row["perplexity"])
+    for rank, row in enumerate(ranked):
+        best = " (its best)" if rank == 0 and len(ranked) > 1 else ""
+        lines.append(
+            f"| Torch-Pruning, {TP_SETTINGS[row['setting']]}{best} "
+            f"| {_perplexity_cell(row['perplexity'], dense, False)} | {row['seconds']:.1f} s |"
+        )
+    return "\n".join(lines)
+
+
+def quality_blocks(results: dict) -> dict[str, str]:
+    """The page's blocks of a quality run: every setting, and (with a default row and Torch-Pruning's rows)
+    the comparison."""
+    blocks = {"bench_prune:quality": settings_table(results)}
+    if results["torch_pruning"] and _default_row(results) is not None:
+        blocks["bench_prune:torch-pruning"] = torch_pruning_table(results)
+    return blocks
 
 
 def first_prune(args, path, tokenizer):
@@ -288,7 +399,9 @@ def first_prune(args, path, tokenizer):
     print(json.dumps({"pruner": args.pruner, "peak_extra_mib": memory.extra_mib}))
 
 
-def bench_memory(args, path, tokenizer):
+def bench_memory(args, path, tokenizer) -> dict:
+    """Peak extra memory of the first prune per pruner (and calibration parts), each in a fresh process."""
+    results = {"ratio": args.ratio, "samples": args.samples, "seq_len": args.seq_len, "runs": []}
     runs = [("bpf_prune", 0), ("bpf_prune", args.micro_batch or 1)]
     runs += [("torch_pruning", 0)] if torch_pruning_version() else []
     print(
@@ -303,6 +416,8 @@ def bench_memory(args, path, tokenizer):
         result = json.loads(out.strip().splitlines()[-1])
         parts = f"in parts of {micro_batch} rows" if micro_batch else "whole batch"
         print(f"  {pruner} ({parts}): peak extra {result['peak_extra_mib']:.0f} MiB")
+        results["runs"].append({"pruner": pruner, "micro_batch": micro_batch, **result})
+    return results
 
 
 def forward_throughput(models, tokens: torch.Tensor, repeats: int) -> list[float]:
@@ -331,11 +446,17 @@ def answer(model, tokenizer) -> str:
     return tokenizer.decode(output[0, inputs["input_ids"].shape[1] :], skip_special_tokens=True).strip()
 
 
-def bench_sizes(args, path, tokenizer):
+def bench_sizes(args, path, tokenizer) -> dict:
+    """The default setting at every ``--ratios``: size, time, forward throughput and greedy answer."""
     batch, _ = calibration_and_held_out(tokenizer, args.samples, args.seq_len, 1)
     dense = load(path)
     loss_fn = next_token_loss(batch)
-    print(f"\ndense: {count_parameters(dense):,} params, answer {answer(dense, tokenizer)!r}")
+    dense_answer = answer(dense, tokenizer)
+    results = {
+        "samples": args.samples, "seq_len": args.seq_len, "throughput_batch": args.throughput_batch,
+        "repeats": args.repeats, "dense": {"params": count_parameters(dense), "answer": dense_answer}, "rows": [],
+    }  # fmt: skip
+    print(f"\ndense: {count_parameters(dense):,} params, answer {dense_answer!r}")
     print(
         "\n| ratio (prunable) | of all params | params after | score+surgery s "
         "| forward tok/s pruned / dense | speed-up | greedy answer |"
@@ -347,12 +468,19 @@ def bench_sizes(args, path, tokenizer):
         tps, dense_tps = forward_throughput(
             [model, dense], batch["input_ids"][: args.throughput_batch], args.repeats
         )
+        pruned_answer = answer(model, tokenizer)
+        results["rows"].append({
+            "target": ratio, "ratio": report.ratio, "ratio_of_all": report.ratio_of_all,
+            "params": report.params_after, "seconds": report.seconds, "tokens_per_s": tps,
+            "dense_tokens_per_s": dense_tps, "answer": pruned_answer,
+        })  # fmt: skip
         print(
             f"| {report.ratio:.3f} | {report.ratio_of_all:.3f} | {report.params_after:,} | {report.seconds:.1f} "
-            f"| {tps:,.0f} / {dense_tps:,.0f} | {tps / dense_tps:.2f}x | {answer(model, tokenizer)!r} |",
+            f"| {tps:,.0f} / {dense_tps:,.0f} | {tps / dense_tps:.2f}x | {pruned_answer!r} |",
             flush=True,
         )
         del model
+    return results
 
 
 class StepTimer(TrainerCallback):
@@ -368,7 +496,8 @@ class StepTimer(TrainerCallback):
         self.times[state.global_step] = time.perf_counter() - self.start
 
 
-def bench_event(args, path, tokenizer):
+def bench_event(args, path, tokenizer) -> dict:
+    """Median training step and the pruning event's time inside HF Trainer."""
     batch, _ = calibration_and_held_out(tokenizer, args.samples, args.seq_len, 1)
     model = load(path).train()
     rows = [{"input_ids": ids, "labels": ids} for ids in batch["input_ids"]]
@@ -400,6 +529,11 @@ def bench_event(args, path, tokenizer):
     )
     print(f"pruning event at step {event_step} ({bpf.reports[0].summary()})")
     print(f"event / training step = {event / step:.2f} (target <= 2)")
+    return {
+        "batch": list(batch["input_ids"].shape), "train_steps": args.train_steps, "event_step": event_step,
+        "step_seconds": list(timer.times.values()), "median_step_s": step, "event_s": event,
+        "event": bpf.reports[0].summary(), "event_per_step": event / step,
+    }  # fmt: skip
 
 
 def controller_config(folder: Path, eval_episodes: int):
@@ -414,7 +548,8 @@ def controller_config(folder: Path, eval_episodes: int):
     return resolve("cpu-quick", overrides={"eval_episodes": eval_episodes}), "preset cpu-quick"
 
 
-def bench_controller(args, path, tokenizer):
+def bench_controller(args, path, tokenizer) -> dict:
+    """AvgImprove, parse rate and tokens per answer of the controller, dense and pruned with every setting."""
     from bpf_train import data
     from bpf_train.evaluate import evaluate_mpc
     from bpf_train.stages import completion_loss
@@ -431,6 +566,10 @@ def bench_controller(args, path, tokenizer):
     )
     loss_fn = completion_loss(tokenizer, examples[: config.calibration_samples], config.max_length)
     print(f"controller {folder} ({source}, eval_episodes {config.eval_episodes}), ratio {args.ratio}")
+    results = {
+        "controller": str(folder), "config": source, "eval_episodes": config.eval_episodes, "ratio": args.ratio,
+        "rows": [],
+    }  # fmt: skip
     print("\n| attention | allocation | ratio | params | AvgImprove % | parse % | tokens |")
     print("|---|---|---|---|---|---|---|")
     for setting in [None, *settings(args)]:
@@ -442,15 +581,20 @@ def bench_controller(args, path, tokenizer):
             )
         result = evaluate_mpc(model, tokenizer, config)
         name = setting or ("dense", "-")
+        results["rows"].append({
+            "attention": name[0], "allocation": name[1], "ratio": ratio, "params": count_parameters(model),
+            **{key: result[key] for key in ("avg_improve", "parse_rate", "tokens_per_answer")},
+        })  # fmt: skip
         print(
             f"| {name[0]} | {name[1]} | {ratio:.3f} | {count_parameters(model):,} | {result['avg_improve']:.1f} "
             f"| {100 * result['parse_rate']:.0f} | {result['tokens_per_answer']:.0f} |",
             flush=True,
         )
         del model
+    return results
 
 
-def main():
+def main(argv: list[str] | None = None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "command", nargs="?", choices=["quality", "memory", "sizes", "event", "controller", "first-prune"]
@@ -483,7 +627,17 @@ def main():
         help="memory, first-prune: bpf_prune scores the calibration in parts of this many rows (0: whole; "
         "memory measures both, with 1 by default)",
     )  # fmt: skip
-    args = parser.parse_args()
+    bench_results.add_arguments(
+        parser, bench_results.RESULTS / "pruning", bench_results.DOCS / "pruning.md",
+        results_help="folder each subcommand saves <subcommand>.json in, and quality --from-results reads",
+    )  # fmt: skip
+    args = parser.parse_args(argv)
+    if args.from_results:
+        if args.command not in (None, "quality"):
+            parser.error(
+                "--from-results writes quality's tables; the other subcommands have none on the page"
+            )
+        return bench_results.publish(args, quality_blocks(bench_results.load(args.results / "quality.json")))
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     path = embedded_model_dir()
@@ -498,11 +652,19 @@ def main():
     if args.command == "controller":
         if not args.controller:
             parser.error("controller needs --controller <trained model folder>")
-        return bench_controller(args, path, tokenizer)
+        return bench_results.save(args.results / "controller.json", bench_controller(args, path, tokenizer))
     commands = {"quality": bench_quality, "memory": bench_memory, "sizes": bench_sizes, "event": bench_event}
     for name, command in commands.items():
         if args.command in (None, name):
-            command(args, path, tokenizer)
+            subset = name == "quality" and args.settings is not None
+            saved = args.results / f"{name}{'-subset' if subset else ''}.json"
+            record = bench_results.save(saved, command(args, path, tokenizer))
+            if name == "quality":
+                print(f"\n{quality_verdict(record)}")
+                if subset:
+                    print("\n--settings: a subset of the settings, so its tables are printed, not written")
+                    args.no_page = True
+                bench_results.publish(args, quality_blocks(record))
 
 
 if __name__ == "__main__":

@@ -1,10 +1,12 @@
 """Simulator speed and accuracy: MPC step times, closed-loop real-time factor, RTI vs ipopt, rewards/s.
 
-    python benchmarks/bench_sim.py            # ~1 min; pinned to one core
+    python benchmarks/bench_sim.py                  # ~1 min; pinned to one core
+    python benchmarks/bench_sim.py --from-results   # the page's table again from the saved run
 
-Targets (issue 2): MPC step median <= 0.5 ms and p95 <= 1.5 ms at N = 40 with the lateral-acceleration
-limit inactive and active; closed-loop real-time factor >= 100; deviation from the ipopt reference over
-a lap <= 10 cm in n and <= 0.1 m/s in v.
+Targets (issue 2, the ``TARGET_*`` constants): MPC step median <= 0.5 ms and p95 <= 1.5 ms at N = 40 with the
+lateral-acceleration limit inactive and active; closed-loop real-time factor >= 100; deviation from the ipopt
+reference over a lap <= 10 cm in n and <= 0.1 m/s in v. Saves benchmarks/results/env/bench_sim.json and writes
+its table into docs/env.md.
 """
 
 from __future__ import annotations
@@ -15,13 +17,20 @@ import time
 
 import numpy as np
 
+from bench_results import DOCS, RESULTS, add_arguments, load, publish, save
 from racellm_env import params as param_table
 from racellm_env.closed_loop import closed_loop
+from racellm_env.mpc.formulation import HORIZON
 from racellm_env.sim import Task, simulate, start_state
 from racellm_env.tracks import load_track
 
 ALAT_ACTIVE = {"alat_max": 3.0}
 """Below the 5.5 m/s^2 the racing line's speed profile plans for, so the limit binds in every corner."""
+CASES = {"inactive": {}, "active": ALAT_ACTIVE}
+"""MPC parameters of each lateral-acceleration case."""
+TARGET_MEDIAN_MS, TARGET_P95_MS = 0.5, 1.5
+TARGET_REAL_TIME_FACTOR = 100
+TARGET_DN_M, TARGET_DV_MPS = 0.10, 0.1
 
 
 def step_times(track: str, params: dict, steps: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -32,15 +41,16 @@ def step_times(track: str, params: dict, steps: int) -> tuple[np.ndarray, np.nda
     loop = closed_loop(track)
     p = param_table.as_vector(param_table.validate(params))
     carry = loop.initial_carry(start_state(track, 0), p)
+    nominal = np.zeros(3)  # the condition vector, which the nominal loop ignores
     mpc, fused, active = [], [], 0
-    loop.step(carry, p)
+    loop.step(carry, p, nominal)
     for _ in range(steps):
         begin = time.perf_counter()
         start, guess = loop.prepare(carry)
         loop.iteration(start, guess, p)
         mpc.append(time.perf_counter() - begin)
         begin = time.perf_counter()
-        next_carry, _ = loop.step(carry, p)
+        next_carry, _ = loop.step(carry, p, nominal)
         fused.append(time.perf_counter() - begin)
         carry = np.asarray(next_carry).ravel()
         v, delta = carry[3], carry[6]
@@ -86,34 +96,96 @@ def rewards_per_second(repeats: int) -> dict[str, float]:
     return out
 
 
-def main() -> None:
+def measure(track: str, steps: int, repeats: int) -> dict:
+    """Every figure of the benchmark on ``track``, pinned to one core."""
+    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    line = load_track(track).racing_line
+    lap_time = float(np.sum(line.path.length / len(line.speed) / line.speed))
+    mpc_step, ipopt = {}, {}
+    for case, params in CASES.items():
+        mpc, fused, active = step_times(track, params, steps)
+        mpc_step[case] = {
+            "params": params,
+            "mpc_ms": {"median": float(np.median(mpc)), "p95": float(np.percentile(mpc, 95)), "max": float(mpc.max())},
+            "fused_ms": {"median": float(np.median(fused)), "p95": float(np.percentile(fused, 95))},
+            "limit_active": float(active),
+        }  # fmt: skip
+    real_time = real_time_factor(track, lap_time)
+    for case, params in CASES.items():
+        dn, dv = ipopt_deviation(track, params, lap_time)
+        ipopt[case] = {"params": params, "max_dn_m": dn, "max_dv_mps": dv}
+    return {
+        "track": track, "steps": steps, "repeats": repeats, "horizon": HORIZON,
+        "racing_line_m": float(line.path.length), "lap_s": lap_time,
+        "mpc_step": mpc_step, "real_time_factor": real_time, "ipopt": ipopt,
+        "reward_seconds": rewards_per_second(repeats),
+    }  # fmt: skip
+
+
+def summary(results: dict) -> str:
+    """The run's setting, its MPC and fused step times, and its rewards per second, as plain text."""
+    lines = [
+        f"track {results['track']}: racing line {results['racing_line_m']:.1f} m, lap {results['lap_s']:.1f} s; "
+        f"one core, N = {results['horizon']}",
+        "",
+        "MPC step (ms)                 median    p95    max   | fused step median  p95 | alat active",
+    ]
+    for case, step in results["mpc_step"].items():
+        mpc, fused = step["mpc_ms"], step["fused_ms"]
+        lines.append(
+            f"  {'alat limit ' + case:26s} {mpc['median']:7.3f} {mpc['p95']:6.3f} {mpc['max']:6.2f}"
+            f"   |      {fused['median']:6.3f} {fused['p95']:6.3f} | {100 * step['limit_active']:4.0f}% of steps"
+        )
+    lines.append("\none reward = warm-up 2 s + one lap time of driving (~19 s simulated), median wall time:")
+    for name, seconds in results["reward_seconds"].items():
+        lines.append(f"  {name:10s} {seconds:.3f} s  ->  {1 / seconds:5.1f} rewards/s per core")
+    lines.append("(RobotxR1's ROS simulator needed ~7 s of wall time per reward.)")
+    return "\n".join(lines)
+
+
+def page_table(results: dict) -> str:
+    """The MPC step times, the real-time factor and the deviation from ipopt against their targets."""
+    target_step = f"{TARGET_MEDIAN_MS:g} / {TARGET_P95_MS:g} ms"
+    target_ipopt = f"{100 * TARGET_DN_M:.0f} cm, {TARGET_DV_MPS:g} m/s"
+    inactive, active = results["mpc_step"]["inactive"], results["mpc_step"]["active"]
+    alat = ", ".join(f"`{name}` {value:g}" for name, value in active["params"].items())
+    rows = [
+        ("MPC step, lateral-acceleration limit inactive", inactive),
+        (f"MPC step, limit active ({alat}, active in {100 * active['limit_active']:.0f}% of steps)", active),
+    ]
+    lines = ["| | median | p95 | target |", "|---|---|---|---|"]
+    for label, step in rows:
+        lines.append(
+            f"| {label} | {step['mpc_ms']['median']:.3f} ms | {step['mpc_ms']['p95']:.3f} ms | {target_step} |"
+        )
+    lines.append(
+        f"| closed-loop real-time factor (a lap, fused rollout) | {results['real_time_factor']:.0f}x | "
+        f"| >= {TARGET_REAL_TIME_FACTOR}x |"
+    )
+    for case, label in (("inactive", "defaults"), ("active", "limit active")):
+        deviation = results["ipopt"][case]
+        lines.append(
+            f"| RTI vs ipopt over a lap, {label} | {100 * deviation['max_dn_m']:.1f} cm in n, "
+            f"{deviation['max_dv_mps']:.3f} m/s in v | | {target_ipopt} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--track", default="grand_tour")
     parser.add_argument("--steps", type=int, default=400, help="closed-loop steps timed per case")
     parser.add_argument("--repeats", type=int, default=5, help="reward runs per behaviour")
-    args = parser.parse_args()
-    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    line = load_track(args.track).racing_line
-    lap_time = float(np.sum(line.path.length / len(line.speed) / line.speed))
-    print(f"track {args.track}: racing line {line.path.length:.1f} m, lap {lap_time:.1f} s; one core, N = 40")
-    print("\nMPC step (ms)                 median    p95    max   | fused step median  p95 | alat active")
-    for label, params in (("alat limit inactive", {}), ("alat limit active", ALAT_ACTIVE)):
-        mpc, fused, active = step_times(args.track, params, args.steps)
-        print(
-            f"  {label:26s} {np.median(mpc):7.3f} {np.percentile(mpc, 95):6.3f} {mpc.max():6.2f}"
-            f"   |      {np.median(fused):6.3f} {np.percentile(fused, 95):6.3f} | {100 * active:4.0f}% of steps"
-        )
-    print(f"\nclosed-loop real-time factor (one lap, rollout): {real_time_factor(args.track, lap_time):.0f}x")
-    for label, params in (("defaults", {}), ("alat active", ALAT_ACTIVE)):
-        dn, dv = ipopt_deviation(args.track, params, lap_time)
-        print(f"RTI vs ipopt over a lap ({label}): max |dn| = {100 * dn:.1f} cm, max |dv| = {dv:.3f} m/s")
-    times = rewards_per_second(args.repeats)
-    print("\none reward = warm-up 2 s + one lap time of driving (~19 s simulated), median wall time:")
-    for name, seconds in times.items():
-        print(f"  {name:10s} {seconds:.3f} s  ->  {1 / seconds:5.1f} rewards/s per core")
-    print("(RobotxR1's ROS simulator needed ~7 s of wall time per reward.)")
+    add_arguments(parser, RESULTS / "env" / "bench_sim.json", DOCS / "env.md")
+    args = parser.parse_args(argv)
+    if args.from_results:
+        results = load(args.results)
+    else:
+        results = save(args.results, measure(args.track, args.steps, args.repeats))
+    print(summary(results))
+    publish(args, {"bench_sim": page_table(results)})
 
 
 if __name__ == "__main__":
