@@ -37,12 +37,13 @@ ROOT = Path(__file__).resolve().parent.parent
 BLOCK = "quant-choice"
 
 
-def export_all(run: Path, quants, aligns, imatrices, gguf_dir: Path) -> list[dict]:
-    """Every export of the grid (written once), with its file and the first export of an identical file."""
+def export_all(run: Path, quants, aligns, imatrices, gguf_dir: Path, prompts: int) -> list[dict]:
+    """Every export of the grid (written once), with its file and the first export of an identical file;
+    the importance matrix is computed on ``prompts`` training prompts."""
     model = str(final_model(run))
     matrix = gguf_dir / f"{run.name}.imatrix.gguf"
     if "task" in imatrices and not matrix.is_file():
-        task_imatrix(run, matrix)
+        task_imatrix(run, matrix, prompts)
     rows, by_digest = [], {}
     for quant in quants:
         for align in aligns:
@@ -116,6 +117,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quants", nargs="+", default=["Q8_0", "Q6_K", "Q5_K_M"])
     parser.add_argument("--align-mlp", type=int, nargs="+", default=[0, 256], help="export MLP padding (0: none)")
     parser.add_argument("--imatrix", nargs="+", default=["none", "task"], choices=["none", "task"])
+    parser.add_argument("--imatrix-prompts", type=int, default=32, help="training prompts of the matrix")
     parser.add_argument("--tolerance", type=float, default=2.0, help="points of fp32 a choice may lose")
     parser.add_argument("--threads", type=int, default=1, help="llama.cpp threads (evaluation and speed)")
     parser.add_argument("--repetitions", type=int, default=3, help="decode-speed repetitions (median)")
@@ -131,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     if score not in (json.loads(results_file.read_text()) if results_file.is_file() else {}).get("eval", {}):
         cli_main(["eval", str(args.run)])  # the fp32 line every export is compared with
     args.gguf.mkdir(parents=True, exist_ok=True)
-    rows = export_all(args.run, args.quants, args.align_mlp, args.imatrix, args.gguf)
+    rows = export_all(args.run, args.quants, args.align_mlp, args.imatrix, args.gguf, args.imatrix_prompts)
     measure(args.run, rows, args.gguf, args.threads, args.repetitions)
     result = {
         "run": args.run.name,
