@@ -67,16 +67,31 @@ def measure(run: Path, rows: list[dict], gguf_dir: Path, threads: int, repetitio
         if name not in known:
             record(run, evaluate_gguf(run, gguf_dir / name, threads=threads))
     scores = deployed(run, unique)
+    same = same_answers(run)
     speeds = bench_models([gguf_dir / name for name in unique], n_prompt=128, n_gen=64,
                           repetitions=repetitions, threads=threads)  # fmt: skip
     speed = {r.name: {"decode_tok_s": r.decode_tok_s, "decode_tok_cpu_s": r.decode_tok_cpu_s} for r in speeds}
     for row in rows:
         source = row["same_as"] or row["file"]
-        row.update(scores[source], **speed[source])
+        row.update(scores[source], **speed[source], same_answers=same[source])
 
 
-def choose(rows: list[dict], tolerance: float) -> dict | None:
-    """The smallest export whose score is within ``tolerance`` points of fp32 (None if none is)."""
+def same_answers(run: Path) -> dict[str, str]:
+    """Per evaluated file: how many of its answers are the fp32 model's, as "n/N"."""
+    results = json.loads((run / "results.json").read_text())
+    key = "episodes" if "episodes" in results["eval"] else "cases"
+    reference = [row["answer"] for row in results["eval"][key]]
+    return {
+        name: f"{sum(r['answer'] == a for r, a in zip(result[key], reference, strict=True))}/{len(reference)}"
+        for name, result in deployed_results(run).items()
+    }
+
+
+def choose(rows: list[dict], tolerance: float, fp32_format_rate: float) -> dict | None:
+    """The smallest export whose score is within ``tolerance`` points of fp32 (None if none is, or if no fp32
+    answer keeps the format: then every export scores the floor and there is nothing to keep)."""
+    if fp32_format_rate == 0:
+        return None
     kept = [r for r in rows if r["delta"] is not None and abs(r["delta"]) <= tolerance]
     return min(kept, key=lambda r: (r["file_mib"], -r["delta"]), default=None)
 
@@ -90,8 +105,8 @@ def table(result: dict) -> str:
         f"**{result['run']}** ({result['module']}, fp32 {name} {shown}; `{result['command']}`)",
         "",
         f"| quant | align-mlp | imatrix | file MiB | decode tok/CPU-s | {name} | vs fp32 (points) | format kept "
-        "| tokens/answer |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|",
+        "| tokens/answer | answers as fp32 |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     chosen = result["chosen"]
     for r in result["rows"]:
@@ -101,13 +116,14 @@ def table(result: dict) -> str:
         lines.append(
             f"| {r['quant']}{mark} | {r['align_mlp']} | {r['imatrix']}{same} | {r['file_mib']:.1f} "
             f"| {r['decode_tok_cpu_s']:.1f} | {score} | {r['delta']:+.1f} | {r['format_rate']:.1%} "
-            f"| {r['tokens_per_answer']:.1f} |"
+            f"| {r['tokens_per_answer']:.1f} | {r['same_answers']} |"
         )
-    verdict = (
-        f"Smallest file within {result['tolerance']} points of fp32: {chosen['file']} ({chosen['file_mib']:.1f} MiB)."
-        if chosen
-        else f"No export stays within {result['tolerance']} points of fp32."
-    )
+    if result["fp32_format_rate"] == 0:
+        verdict = "No fp32 answer keeps the format (an untrained model): the table checks the exports, it chooses none."
+    elif chosen:
+        verdict = f"Smallest file within {result['tolerance']} points of fp32: {chosen['file']} ({chosen['file_mib']:.1f} MiB)."
+    else:
+        verdict = f"No export stays within {result['tolerance']} points of fp32."
     return "\n".join([*lines, "", verdict])
 
 
@@ -128,21 +144,23 @@ def main(argv: list[str] | None = None) -> None:
     if not (args.run / "config.yaml").is_file():
         parser.error(f"{args.run}: not a bpf-train run folder (no config.yaml)")
     config = RunConfig.load(args.run / "config.yaml")
-    score, score_name, _ = SCORES[config.module]
+    score, score_name, kept = SCORES[config.module]
     results_file = args.run / "results.json"
     if score not in (json.loads(results_file.read_text()) if results_file.is_file() else {}).get("eval", {}):
         cli_main(["eval", str(args.run)])  # the fp32 line every export is compared with
     args.gguf.mkdir(parents=True, exist_ok=True)
     rows = export_all(args.run, args.quants, args.align_mlp, args.imatrix, args.gguf, args.imatrix_prompts)
     measure(args.run, rows, args.gguf, args.threads, args.repetitions)
+    fp32 = json.loads(results_file.read_text())["eval"]
     result = {
         "run": args.run.name,
         "module": config.module,
         "score_name": score_name,
-        "fp32": json.loads(results_file.read_text())["eval"][score],
+        "fp32": fp32[score],
+        "fp32_format_rate": fp32[kept],
         "tolerance": args.tolerance,
         "rows": rows,
-        "chosen": choose(rows, args.tolerance),
+        "chosen": choose(rows, args.tolerance, fp32[kept]),
         "command": " ".join(["python benchmarks/quant_choice.py", *sys.argv[1:]]),
         "versions": _versions(),
     }
