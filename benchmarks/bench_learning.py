@@ -2,7 +2,7 @@
 
     python benchmarks/bench_learning.py run --examples 0 64 128 256 512 --seeds 0    # the SFT sweep
     python benchmarks/bench_learning.py run --examples 256 --seeds 0 1 2 --rl         # + the preset's GRPO
-    python benchmarks/bench_learning.py report                                        # table + docs/figures/learning.png
+    python benchmarks/bench_learning.py report     # tables into docs/learning.md + docs/figures/learning.png
 
 Each point is a dense SFT run of the preset (``cpu-study`` by default) on ``N`` distinct training examples,
 ``--epochs`` passes over them (``sft_steps = epochs * N / sft_batch_size``; N = 0 is the untrained model),
@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from bench_results import DOCS, load, publish
 from bpf_train import data
 from bpf_train.config import resolve
 from bpf_train.evaluate import evaluate_mpc, evaluate_rule
@@ -154,17 +155,58 @@ def _write(path: Path, value: dict) -> None:
     path.write_text(json.dumps(value, indent=1, default=str))
 
 
-def report(args) -> None:
-    points = [json.loads(p.read_text()) for p in sorted(args.results.glob("sft-*.json"))]
-    lines = json.loads((args.results / "lines.json").read_text())
+def _groups(points: list[dict]) -> dict[tuple[str, int], list[dict]]:
+    """The points by (variant tag, SFT examples), each group sorted by seed."""
     groups: dict[tuple[str, int], list[dict]] = {}
     for point in points:
         groups.setdefault((point.get("tag", ""), point["examples"]), []).append(point)
-    print("| variant | SFT examples | seeds | after SFT % (mean ± sd) | SE of one eval | parse % "
-          "| distinct answers c/v/r/s | SFT min | after GRPO % (mean ± sd) | GRPO - SFT per seed |")  # fmt: skip
-    print("|---|---:|---:|---|---:|---:|---|---:|---|---|")
-    for (tag, examples), group in sorted(groups.items()):
+    for group in groups.values():
         group.sort(key=lambda p: p["seed"])
+    return groups
+
+
+def seed_table(groups: dict[tuple[str, int], list[dict]]) -> str:
+    """AvgImprove (± SE of its evaluation) per seed after SFT and after GRPO, one row per variant and stage,
+    with the mean ± sd over the seeds; a seed without that stage reads ``-``."""
+    seeds = sorted({p["seed"] for group in groups.values() for p in group})
+    rows = [
+        f"| dense variant | {' | '.join(f'seed {seed}' for seed in seeds)} | mean ± sd |",
+        f"|---|{'---:|' * len(seeds)}---:|",
+    ]
+    for (tag, examples), group in sorted(groups.items()):
+        config = group[0]["config"]
+        variant = f"`{tag or group[0].get('preset', '')}`"
+        if examples == 0:
+            labels = {"sft": f"{variant}, untrained (0 SFT examples)"}
+        else:
+            labels = {
+                "sft": f"{variant}, {examples} SFT examples in {config['sft_steps']} steps of "
+                f"{config['sft_batch_size']}",
+                "rl": f"+ GRPO ({config['rl_steps']} steps of {config['rl_prompts_per_step']} prompt x "
+                f"{config['num_generations']}, lr {config['rl_learning_rate']:g})",
+            }
+        for stage, label in labels.items():
+            by_seed = {p["seed"]: p[stage] for p in group if stage in p}
+            if not by_seed:
+                continue
+            cells = [
+                f"{by_seed[s]['avg_improve']:+.1f} ± {by_seed[s]['avg_improve_se']:.1f}" if s in by_seed else "-"
+                for s in seeds
+            ]
+            mean = _mean_sd([e["avg_improve"] for e in by_seed.values()])
+            rows.append(f"| {label} | {' | '.join(cells)} | {mean} |")
+    return "\n".join(rows)
+
+
+def summary_table(groups: dict[tuple[str, int], list[dict]], lines: dict) -> str:
+    """One row per variant and SFT examples: the means over seeds, the parse rate, the distinct answers per
+    behaviour and the SFT minutes; then the reference and teacher rules' AvgImprove on the same episodes."""
+    rows = [
+        "| variant | SFT examples | seeds | after SFT % (mean ± sd) | SE of one eval | parse % "
+        "| distinct answers c/v/r/s | SFT min | after GRPO % (mean ± sd) | GRPO - SFT per seed |",
+        "|---|---:|---:|---|---:|---:|---|---:|---|---|",
+    ]
+    for (tag, examples), group in sorted(groups.items()):
         sft = [p["sft"]["avg_improve"] for p in group]
         distinct = "/".join(
             f"{np.mean([p['sft']['per_behavior'][b]['distinct_answers'] for p in group]):.0f}"
@@ -174,23 +216,35 @@ def report(args) -> None:
         deltas = ", ".join(
             f"{p['rl']['avg_improve'] - p['sft']['avg_improve']:+.1f}" for p in group if "rl" in p
         )
-        print(
+        rows.append(
             f"| {tag or group[0].get('preset', '')} | {examples} | {len(group)} | {_mean_sd(sft)} "
             f"| {np.mean([p['sft']['avg_improve_se'] for p in group]):.1f} "
             f"| {100 * np.mean([p['sft']['parse_rate'] for p in group]):.0f} | {distinct} "
             f"| {np.mean([p['sft']['seconds'] for p in group]) / 60:.1f} | {_mean_sd(rl) if rl else '-'} "
             f"| {deltas or '-'} |"
         )
-    for name in ("reference", "teacher"):
-        line = lines[name]
-        print(f"\n{name} rule: AvgImprove {line['avg_improve']:.1f} ± {line['avg_improve_se']:.1f} (SE)")
+    rules = ", ".join(
+        f"{name} {lines[name]['avg_improve']:+.1f} ± {lines[name]['avg_improve_se']:.1f}"
+        for name in ("reference", "teacher")
+    )
+    return "\n".join(rows) + f"\n\nThe rules on the same episodes (AvgImprove ± SE): {rules}."
+
+
+def report(args) -> None:
+    """Render the tables from the saved points into ``--page`` (block ``learning:dense``) and draw the figure."""
+    points = [json.loads(p.read_text()) for p in sorted(args.results.glob("sft-*.json"))]
+    if not points:
+        raise SystemExit(f"{args.results}: no sft-*.json points; run `bench_learning.py run` first")
+    lines = load(args.results / "lines.json")
+    groups = _groups(points)
+    publish(args, {"learning:dense": f"{seed_table(groups)}\n\n{summary_table(groups, lines)}"})
     _figure(groups, lines, args.figure)
     print(f"\nfigure: {args.figure}")
 
 
 def _mean_sd(values: list[float]) -> str:
     sd = f"{np.std(values, ddof=1):.1f}" if len(values) > 1 else "-"
-    return f"{np.mean(values):.1f} ± {sd}"
+    return f"{np.mean(values):+.1f} ± {sd}"
 
 
 def _figure(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) -> None:
@@ -233,7 +287,7 @@ def _figure(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) 
     fig.savefig(path, dpi=120)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -257,7 +311,12 @@ def main() -> None:
     report_parser.add_argument("--figure", type=Path, default=Path("docs/figures/learning.png"))
     for sub in (run_parser, report_parser):
         sub.add_argument("--results", type=Path, default=RESULTS_DIR)
-    args = parser.parse_args()
+    report_parser.add_argument(
+        "--page", type=Path, default=DOCS / "learning.md",
+        help="Markdown page the tables are written into, between their <!-- name:begin/end --> markers",
+    )  # fmt: skip
+    report_parser.add_argument("--no-page", action="store_true", help="print the tables only")
+    args = parser.parse_args(argv)
     if args.command == "report":
         report(args)
         return

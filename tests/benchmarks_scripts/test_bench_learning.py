@@ -1,0 +1,65 @@
+"""bench_learning.py report renders the saved points into its page's block: per seed, the means, and the rules."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import pytest
+
+import bench_learning
+from racellm_env import behaviors
+
+CONFIG = {"sft_steps": 32, "sft_batch_size": 4, "rl_steps": 8, "rl_prompts_per_step": 1, "num_generations": 4,
+          "rl_learning_rate": 1e-5}  # fmt: skip
+
+
+def evaluation(avg_improve: float, se: float) -> dict:
+    per_behavior = {b: {"distinct_answers": 1} for b in behaviors.BEHAVIORS}
+    return {"avg_improve": avg_improve, "avg_improve_se": se, "parse_rate": 1.0, "per_behavior": per_behavior,
+            "seconds": 600.0}  # fmt: skip
+
+
+def write_points(folder, points) -> None:
+    """``points``: (seed, SFT AvgImprove, GRPO AvgImprove or None) of tag ``b4`` with 128 examples."""
+    folder.mkdir(parents=True)
+    for seed, sft, rl in points:
+        point = {"examples": 128, "seed": seed, "preset": "cpu-quick", "tag": "b4", "config": CONFIG,
+                 "sft": evaluation(sft, 0.5)}  # fmt: skip
+        if rl is not None:
+            point["rl"] = evaluation(rl, 0.6)
+        (folder / f"sft-128-s{seed}-b4.json").write_text(json.dumps(point))
+    (folder / "lines.json").write_text(
+        json.dumps({"reference": evaluation(69.7, 0.5), "teacher": evaluation(75.1, 0.5)})
+    )
+
+
+def test_report_writes_the_seed_and_summary_tables_into_the_page_block(tmp_path):
+    results, page = tmp_path / "learning", tmp_path / "learning.md"
+    write_points(results, [(0, 75.1, 74.7), (1, 75.1, 75.1), (2, 53.3, None)])
+    page.write_text("# Learning\n\n<!-- learning:dense:begin -->\nold\n<!-- learning:dense:end -->\n\nprose\n")
+    figure = tmp_path / "learning.png"
+    bench_learning.main(["report", "--results", str(results), "--page", str(page), "--figure", str(figure)])
+    text = page.read_text()
+    assert text.startswith("# Learning\n\n<!-- learning:dense:begin -->\n| dense variant | seed 0 | seed 1 | seed 2 |")
+    assert text.endswith("<!-- learning:dense:end -->\n\nprose\n") and "old" not in text
+    assert "| `b4`, 128 SFT examples in 32 steps of 4 | +75.1 ± 0.5 | +75.1 ± 0.5 | +53.3 ± 0.5 | +67.8 ± 12.6 |" in text
+    assert "| + GRPO (8 steps of 1 prompt x 4, lr 1e-05) | +74.7 ± 0.6 | +75.1 ± 0.6 | - | +74.9 ± 0.3 |" in text
+    assert "| b4 | 128 | 3 | +67.8 ± 12.6 | 0.5 | 100 | 1/1/1/1 | 10.0 | +74.9 ± 0.3 | -0.4, +0.0 |" in text
+    assert "The rules on the same episodes (AvgImprove ± SE): reference +69.7 ± 0.5, teacher +75.1 ± 0.5." in text
+    assert figure.stat().st_size > 0
+
+
+def test_report_no_page_leaves_the_page(tmp_path, capsys):
+    results, page = tmp_path / "learning", tmp_path / "learning.md"
+    write_points(results, [(0, 75.1, None)])
+    page.write_text("unchanged\n")
+    bench_learning.main(["report", "--results", str(results), "--page", str(page), "--no-page",
+                         "--figure", str(tmp_path / "f.png")])  # fmt: skip
+    assert page.read_text() == "unchanged\n"
+    assert "| `b4`, 128 SFT examples in 32 steps of 4 | +75.1 ± 0.5 | +75.1 ± - |" in capsys.readouterr().out
+
+
+def test_report_without_points_says_what_to_run(tmp_path):
+    with pytest.raises(SystemExit, match=re.escape("no sft-*.json points; run `bench_learning.py run` first")):
+        bench_learning.main(["report", "--results", str(tmp_path), "--page", str(tmp_path / "p.md")])
