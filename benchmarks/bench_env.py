@@ -1,6 +1,10 @@
 """Reward evaluations per second of RaceLLM-v0: one process and an async vector env on both cores.
 
     python benchmarks/bench_env.py [--repeats 3] [--track grand_tour] [--only-conditions]
+    python benchmarks/bench_env.py --from-results     # the table into docs/env.md again, from the saved JSON
+
+The measurement is saved to ``benchmarks/results/env/bench_env.json`` and its table written into docs/env.md
+(block ``bench_env``).
 
 One reward evaluation is ``env.step(answer)`` for an evaluation command: a full lap (``duration=None``)
 driven with the reference parameters of the command's behaviour, at every behaviour's speeds (refvel at
@@ -27,6 +31,7 @@ import time
 import gymnasium as gym
 
 import racellm_env  # noqa: F401  (registers RaceLLM-v0)
+from bench_results import DOCS, RESULTS, add_arguments, load, publish, save
 from racellm_env import sim
 from racellm_env.behaviors import commands, reference_params
 from racellm_env.conditions import TRACKS
@@ -128,65 +133,115 @@ def conditions_rates(track: str, repeats: int) -> dict:
     return results
 
 
-def print_conditions(track: str, repeats: int) -> None:
-    rates = conditions_rates(track, repeats)
+def conditions_record(track: str, repeats: int) -> list[dict]:
+    """The conditions rates per command, as saved."""
+    return [
+        {"command": command.text, "off": off, "on": on, "on_drawn_tracks": drawn}
+        for command, (off, on, drawn) in conditions_rates(track, repeats).items()
+    ]
+
+
+def print_conditions(rows: list[dict], repeats: int) -> None:
     print(f"\nconditions off vs held-out conditions, evals/s per core (CPU time), median of {repeats} seeds")
     print(f"{'command':<42}{'off':>9}{'on':>9}{'on/off':>9}{'on, drawn tracks':>18}")
-    ratios = []
-    for command, (off, on, drawn) in rates.items():
-        ratios.append(on / off)
-        print(f"{command.text[:41]:<42}{off:>9.2f}{on:>9.2f}{on / off:>9.2f}{drawn:>18.2f}")
-    ratio = statistics.median(ratios)
+    for row in rows:
+        off, on = row["off"], row["on"]
+        print(f"{row['command'][:41]:<42}{off:>9.2f}{on:>9.2f}{on / off:>9.2f}{row['on_drawn_tracks']:>18.2f}")
+    ratio = statistics.median(row["on"] / row["off"] for row in rows)
     verdict = "meets" if ratio >= CONDITIONS_TARGET else "misses"
     print(f"median on/off over all commands: {ratio:.3f} ({verdict} the {CONDITIONS_TARGET}x target)")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3, help="seeds per command")
-    parser.add_argument("--track", default="grand_tour")
-    parser.add_argument("--only-conditions", action="store_true", help="print the conditions table only")
-    args = parser.parse_args()
+def measure(track: str, repeats: int) -> dict:
+    """Per command the medians of the single-process timings and the async rate, the 10 MB parse time and the
+    conditions rates."""
+    single = single_process(track, repeats)
+    vector = async_vector(track, repeats, list(single))
+    rows = [
+        {"command": command.text, "reset_s": reset, "cold_s": cold, "warm_s": warm, "warm_cpu_s": cpu,
+         "simulate_s": bare, "async_evals_per_s": vector[command]}
+        for command, (reset, cold, warm, cpu, bare) in single.items()
+    ]  # fmt: skip
+    text = "x" * 10_000_000 + answer(commands("eval")[0])
+    start = time.perf_counter()
+    parse_params(text)
+    parse_seconds = time.perf_counter() - start
+    return {"track": track, "repeats": repeats, "commands": rows, "parse_10mb_s": parse_seconds,
+            "conditions": conditions_record(track, repeats)}  # fmt: skip
 
-    gym.make("RaceLLM-v0", track=args.track).reset(seed=0)  # build the closed loop once, outside the timings
-    on = gym.make("RaceLLM-v0", conditions="held_out")
-    for track in {args.track, *TRACKS["held_out"]}:  # and the varied loops
-        on.reset(seed=0, options={"track": track})
-    if args.only_conditions:
-        print_conditions(args.track, args.repeats)
-        return
-    single = single_process(args.track, args.repeats)
-    vector = async_vector(args.track, args.repeats, list(single))
 
-    print(f"RaceLLM-v0 on {args.track}, one full lap per reward evaluation, median of {args.repeats} seeds")
-    header = (
+def _rate(row: dict) -> float:
+    """Reward evaluations per second on one core: reset + warm step."""
+    return 1.0 / (row["reset_s"] + row["warm_s"])
+
+
+def print_record(record: dict) -> None:
+    """The full console table, the medians against the target, the parse time and the conditions table."""
+    print(f"RaceLLM-v0 on {record['track']}, one full lap per reward evaluation, median of {record['repeats']} seeds")
+    print(
         f"{'command':<42}{'reset s':>9}{'cold s':>9}{'warm s':>9}{'warm cpu s':>12}{'simulate s':>12}{'env/sim':>9}"
         f"{'evals/s 1 core':>16}{'evals/s async x2':>18}{'async/1':>9}{'RobotxR1/warm':>15}"
     )
-    print(header)
-    warm_all, cpu_all = [], []
-    for command, (reset, cold, warm, cpu, bare) in single.items():
-        warm_all.append(warm)
-        cpu_all.append(cpu)
-        rate = 1.0 / (reset + warm)
+    for row in record["commands"]:
+        reset, warm, vector = row["reset_s"], row["warm_s"], row["async_evals_per_s"]
         print(
-            f"{command.text[:41]:<42}{reset:>9.3f}{cold:>9.3f}{warm:>9.3f}{cpu:>12.3f}{bare:>12.3f}"
-            f"{(reset + warm) / bare:>9.2f}"
-            f"{rate:>16.2f}"
-            f"{vector[command]:>18.2f}{vector[command] / rate:>9.2f}{ROBOTXR1_SECONDS / warm:>15.1f}"
+            f"{row['command'][:41]:<42}{reset:>9.3f}{row['cold_s']:>9.3f}{warm:>9.3f}{row['warm_cpu_s']:>12.3f}"
+            f"{row['simulate_s']:>12.3f}{(reset + warm) / row['simulate_s']:>9.2f}{_rate(row):>16.2f}"
+            f"{vector:>18.2f}{vector / _rate(row):>9.2f}{ROBOTXR1_SECONDS / warm:>15.1f}"
         )
-    for label, values in (("wall", warm_all), ("CPU", cpu_all)):
-        median = statistics.median(values)
+    for label, key in (("wall", "warm_s"), ("CPU", "warm_cpu_s")):
+        median = statistics.median(row[key] for row in record["commands"])
         verdict = "meets" if median <= TARGET_SECONDS else "misses"
         print(
             f"median warm step ({label} time) over all behaviours and speeds: {median:.3f} s ({verdict} the {TARGET_SECONDS} s target)"
         )
+    print(f"parsing a 10 MB answer: {record['parse_10mb_s']:.3f} s")
+    print_conditions(record["conditions"], record["repeats"])
 
-    text = "x" * 10_000_000 + answer(commands("eval")[0])
-    start = time.perf_counter()
-    parse_params(text)
-    print(f"parsing a 10 MB answer: {time.perf_counter() - start:.3f} s")
-    print_conditions(args.track, args.repeats)
+
+def page_table(record: dict) -> str:
+    """The page's table: per command reset, warm step, env / simulate and the rates on one core and async x2;
+    then the median warm step against the target and the 10 MB parse time."""
+    rows = [
+        "| command | reset s | warm step s | env / simulate | evals/s, 1 core | evals/s, async x2 |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for row in record["commands"]:
+        env_over_sim = (row["reset_s"] + row["warm_s"]) / row["simulate_s"]
+        rows.append(
+            f"| {row['command']} | {row['reset_s']:.3f} | {row['warm_s']:.3f} | {env_over_sim:.2f} "
+            f"| {_rate(row):.1f} | {row['async_evals_per_s']:.1f} |"
+        )
+    median = statistics.median(row["warm_s"] for row in record["commands"])
+    return (
+        "\n".join(rows)
+        + f"\n\nMedian warm step over all evaluation behaviours and speeds: **{median:.3f} s** (target "
+        f"{TARGET_SECONDS} s); parsing a 10 MB answer: {record['parse_10mb_s']:.2f} s."
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3, help="seeds per command")
+    parser.add_argument("--track", default="grand_tour")
+    parser.add_argument(
+        "--only-conditions", action="store_true", help="measure and print the conditions table only (saves nothing)"
+    )
+    add_arguments(parser, RESULTS / "env" / "bench_env.json", DOCS / "env.md")
+    args = parser.parse_args(argv)
+    if args.from_results:
+        record = load(args.results)
+    else:
+        gym.make("RaceLLM-v0", track=args.track).reset(seed=0)  # build the closed loop once, outside the timings
+        on = gym.make("RaceLLM-v0", conditions="held_out")
+        for track in {args.track, *TRACKS["held_out"]}:  # and the varied loops
+            on.reset(seed=0, options={"track": track})
+        if args.only_conditions:
+            print_conditions(conditions_record(args.track, args.repeats), args.repeats)
+            return
+        record = save(args.results, measure(args.track, args.repeats))
+    print_record(record)
+    publish(args, {"bench_env": page_table(record)})
 
 
 if __name__ == "__main__":
