@@ -25,7 +25,7 @@ import torch
 from torch.nn import functional as F
 
 import racellm_env  # noqa: F401  (registers the envs)
-from bench_results import DOCS, RESULTS, add_arguments, load, publish, save
+from bench_results import DOCS, RESULTS, add_arguments, measured, publish
 from bpf_prune import load_pruned
 from bpf_train.models import EMBEDDED, load_model_and_tokenizer, load_tokenizer
 from bpf_train.speedups.decoding import fast_decoding
@@ -176,11 +176,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=2)
     add_arguments(parser, RESULTS / "performance" / "bench_decode.json", DOCS / "performance.md")
     args = parser.parse_args(argv)
-    if args.from_results:
-        results = load(args.results)
-    else:
-        measured = measure(args.model, args.rows, args.tokens, args.repeats, args.threads)
-        results = save(args.results, measured)
+    results = measured(args, lambda: measure(args.model, args.rows, args.tokens, args.repeats, args.threads))
     publish(args, {"bench_decode": page_tables(results)})
 
 

@@ -26,7 +26,7 @@ import torch
 from trl.trainer.utils import add_fused_lm_head
 
 from bench_decode import load_model, training_prompt_ids
-from bench_results import DOCS, RESULTS, add_arguments, load, publish, save
+from bench_results import DOCS, RESULTS, add_arguments, measured, publish
 from bpf_train.models import EMBEDDED
 from bpf_train.speedups.generation import share_prompt_forward
 from bpf_train.speedups.lm_head import labelled_positions_only
@@ -125,11 +125,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=2)
     add_arguments(parser, RESULTS / "performance" / "bench_lm_head.json", DOCS / "performance.md")
     args = parser.parse_args(argv)
-    if args.from_results:
-        results = load(args.results)
-    else:
-        measured = measure(args.model, args.rows, args.tokens, args.repeats, args.threads)
-        results = save(args.results, measured)
+    results = measured(args, lambda: measure(args.model, args.rows, args.tokens, args.repeats, args.threads))
     publish(args, {"bench_lm_head": page_table(results)})
 
 

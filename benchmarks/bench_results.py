@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -65,6 +66,11 @@ def load(path: Path) -> dict:
     if not path.is_file():
         raise SystemExit(f"{path}: no saved results; run the script without --from-results to measure them")
     return json.loads(path.read_text())
+
+
+def measured(args: argparse.Namespace, measure: Callable[[], dict]) -> dict:
+    """The saved record with ``--from-results``; otherwise ``measure()``, saved to ``--results``."""
+    return load(args.results) if args.from_results else save(args.results, measure())
 
 
 def publish(args: argparse.Namespace, blocks: dict[str, str]) -> None:

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from bench_results import DOCS, RESULTS, add_arguments, load, publish, save
+from bench_results import DOCS, RESULTS, add_arguments, measured, publish
 from racellm_env import params as param_table
 from racellm_env.closed_loop import closed_loop
 from racellm_env.mpc.formulation import HORIZON
@@ -180,10 +180,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=5, help="reward runs per behaviour")
     add_arguments(parser, RESULTS / "env" / "bench_sim.json", DOCS / "env.md")
     args = parser.parse_args(argv)
-    if args.from_results:
-        results = load(args.results)
-    else:
-        results = save(args.results, measure(args.track, args.steps, args.repeats))
+    results = measured(args, lambda: measure(args.track, args.steps, args.repeats))
     print(summary(results))
     publish(args, {"bench_sim": page_table(results)})
 

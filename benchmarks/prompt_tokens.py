@@ -18,7 +18,7 @@ import gymnasium
 import numpy as np
 
 import racellm_env  # noqa: F401  (registers the envs)
-from bench_results import DOCS, RESULTS, add_arguments, load, publish, save
+from bench_results import DOCS, RESULTS, add_arguments, measured, publish
 from bpf_train.models import EMBEDDED, load_tokenizer
 from racellm_env.prompts import PROMPT_STYLES
 
@@ -108,10 +108,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--samples", type=int, nargs="+", default=[3, 10], help="history rows")
     add_arguments(parser, RESULTS / "env" / "prompt_tokens.json", DOCS / "env.md")
     args = parser.parse_args(argv)
-    if args.from_results:
-        results = load(args.results)
-    else:
-        results = save(args.results, measure(args.model, args.samples))
+    results = measured(args, lambda: measure(args.model, args.samples))
     print(full_table(results))
     publish(args, {"prompt_tokens": page_table(results)})
 
