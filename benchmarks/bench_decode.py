@@ -25,7 +25,7 @@ import torch
 from torch.nn import functional as F
 
 import racellm_env  # noqa: F401  (registers the envs)
-from bench_results import DOCS, RESULTS, add_arguments, measured, publish
+from bench_results import DOCS, RESULTS, add_arguments, add_model_arguments, measured, publish
 from bpf_prune import load_pruned
 from bpf_train.models import EMBEDDED, load_model_and_tokenizer, load_tokenizer
 from bpf_train.speedups.decoding import fast_decoding
@@ -167,13 +167,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument(
-        "--model", default=EMBEDDED, help="a model spec, or a folder saved by bpf_prune / a run"
+    add_model_arguments(
+        parser, rows_help="completions per prompt (GRPO's group)", tokens_help="tokens decoded per completion"
     )
-    parser.add_argument("--rows", type=int, default=4, help="completions per prompt (GRPO's group)")
-    parser.add_argument("--tokens", type=int, default=82, help="tokens decoded per completion")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=2)
     add_arguments(parser, RESULTS / "performance" / "bench_decode.json", DOCS / "performance.md")
     args = parser.parse_args(argv)
     results = measured(args, lambda: measure(args.model, args.rows, args.tokens, args.repeats, args.threads))

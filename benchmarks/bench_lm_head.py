@@ -26,8 +26,7 @@ import torch
 from trl.trainer.utils import add_fused_lm_head
 
 from bench_decode import load_model, training_prompt_ids
-from bench_results import DOCS, RESULTS, add_arguments, measured, publish
-from bpf_train.models import EMBEDDED
+from bench_results import DOCS, RESULTS, add_arguments, add_model_arguments, measured, publish
 from bpf_train.speedups.generation import share_prompt_forward
 from bpf_train.speedups.lm_head import labelled_positions_only
 
@@ -114,15 +113,11 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument(
-        "--model", default=EMBEDDED, help="a model spec, or a folder saved by bpf_prune / a run"
+    add_model_arguments(
+        parser,
+        rows_help="rows per batch (GRPO's group, SFT's micro-batch)",
+        tokens_help="answer tokens per row",
     )
-    parser.add_argument(
-        "--rows", type=int, default=4, help="rows per batch (GRPO's group, SFT's micro-batch)"
-    )
-    parser.add_argument("--tokens", type=int, default=82, help="answer tokens per row")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=2)
     add_arguments(parser, RESULTS / "performance" / "bench_lm_head.json", DOCS / "performance.md")
     args = parser.parse_args(argv)
     results = measured(args, lambda: measure(args.model, args.rows, args.tokens, args.repeats, args.threads))

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
+from bpf_train.models import EMBEDDED
 from bpf_train.pages import write_block
 from bpf_train.run import _versions
 
@@ -41,6 +42,18 @@ def add_arguments(
         "--from-results", action="store_true",
         help="measure nothing: render the tables from the saved --results again",
     )  # fmt: skip
+
+
+def add_model_arguments(parser: argparse.ArgumentParser, *, rows_help: str, tokens_help: str) -> None:
+    """The options of a timing run on one model: ``--model``, ``--rows``, ``--tokens``, ``--repeats``,
+    ``--threads``."""
+    parser.add_argument(
+        "--model", default=EMBEDDED, help="a model spec, or a folder saved by bpf_prune / a run"
+    )
+    parser.add_argument("--rows", type=int, default=4, help=rows_help)
+    parser.add_argument("--tokens", type=int, default=82, help=tokens_help)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2)
 
 
 def save(path: Path, measurement: dict) -> dict:
