@@ -3,6 +3,10 @@
     python benchmarks/bench_learning.py run --examples 0 64 128 256 512 --seeds 0    # the SFT sweep
     python benchmarks/bench_learning.py run --examples 256 --seeds 0 1 2 --rl         # + the preset's GRPO
     python benchmarks/bench_learning.py report     # tables into docs/learning.md + docs/figures/learning.png
+    python benchmarks/bench_learning.py run --preset cpu-rl --examples 128 --epochs 2 --seeds 0 1 2 --rl \
+        --work runs/learning-cpu-rl --results benchmarks/results/learning/cpu-rl       # RL that learns
+    python benchmarks/bench_learning.py report --results benchmarks/results/learning/cpu-rl \
+        --block learning:cpu-rl --figure none --curve docs/figures/learning-cpu-rl.png
 
 Each point is a dense SFT run of the preset (``cpu-study`` by default) on ``N`` distinct training examples,
 ``--epochs`` passes over them (``sft_steps = epochs * N / sft_batch_size``; N = 0 is the untrained model),
@@ -12,7 +16,8 @@ collapsed onto one answer).
 ``--rl`` goes on with the preset's GRPO from that SFT and evaluates again, and keeps the within-group
 reward spread of every term over the GRPO steps (``spread/<term>``: where the learning signal came from) and,
 per step, the share of groups whose rewards were all equal (``rl.frac_reward_zero_std``, counted on the
-groups as generated). The reference-parameters rule (:func:`racellm_env.behaviors.reference_params`) and the
+groups as generated) with the mean reward and driving term per step (``rl.reward``, ``rl.driving_reward``:
+the reward curve ``report --curve`` draws). The reference-parameters rule (:func:`racellm_env.behaviors.reference_params`) and the
 preset's SFT teacher's own answers are evaluated on the same episodes, as the lines a trained model is
 compared with.
 
@@ -117,6 +122,8 @@ def run_point(args, examples: int, seed: int) -> None:
             "seconds": outcome["seconds"]["rl"],
             "spread": spread,
             "frac_reward_zero_std": [entry[ZERO_STD] for entry in steps if ZERO_STD in entry],
+            "reward": [entry["reward"] for entry in steps],
+            "driving_reward": [entry["rewards/driving/mean"] for entry in steps],
         }
         _write(out, result)
 
@@ -148,6 +155,10 @@ def _setting(text: str) -> tuple[str, object]:
         with contextlib.suppress(ValueError):
             parsed = float(parsed)
     return key.strip(), parsed
+
+
+def _optional_path(text: str) -> Path | None:
+    return None if text == "none" else Path(text)
 
 
 def _write(path: Path, value: dict) -> None:
@@ -190,7 +201,9 @@ def seed_table(groups: dict[tuple[str, int], list[dict]]) -> str:
             if not by_seed:
                 continue
             cells = [
-                f"{by_seed[s]['avg_improve']:+.1f} ± {by_seed[s]['avg_improve_se']:.1f}" if s in by_seed else "-"
+                f"{by_seed[s]['avg_improve']:+.1f} ± {by_seed[s]['avg_improve_se']:.1f}"
+                if s in by_seed
+                else "-"
                 for s in seeds
             ]
             mean = _mean_sd([e["avg_improve"] for e in by_seed.values()])
@@ -237,9 +250,13 @@ def report(args) -> None:
         raise SystemExit(f"{args.results}: no sft-*.json points; run `bench_learning.py run` first")
     lines = load(args.results / "lines.json")
     groups = _groups(points)
-    publish(args, {"learning:dense": f"{seed_table(groups)}\n\n{summary_table(groups, lines)}"})
-    _figure(groups, lines, args.figure)
-    print(f"\nfigure: {args.figure}")
+    publish(args, {args.block: f"{seed_table(groups)}\n\n{summary_table(groups, lines)}"})
+    if args.figure is not None:
+        _figure(groups, lines, args.figure)
+        print(f"\nfigure: {args.figure}")
+    if args.curve is not None:
+        _curve(groups, lines, args.curve)
+        print(f"reward curve: {args.curve}")
 
 
 def _mean_sd(values: list[float]) -> str:
@@ -287,6 +304,61 @@ def _figure(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) 
     fig.savefig(path, dpi=120)
 
 
+def _curve(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) -> None:
+    """Left: the GRPO training reward per step, mean ± SE over seeds, per variant. Right: held-out AvgImprove
+    after SFT and after GRPO per seed, with the SFT teacher's own level, the search teacher's and the
+    per-episode ceiling (``teacher-search.json`` beside the dense results)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    search = load(RESULTS_DIR / "teacher-search.json")
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4.2), gridspec_kw={"width_ratios": (3, 2)})
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    trained = {
+        key: [p for p in group if "reward" in p.get("rl", {})] for key, group in sorted(groups.items())
+    }
+    trained = {key: group for key, group in trained.items() if group}
+    for number, ((tag, _), group) in enumerate(trained.items()):
+        colour = colours[number % len(colours)]
+        steps = min(len(p["rl"]["reward"]) for p in group)
+        for term, style in (("reward", "-"), ("driving_reward", ":")):
+            curves = np.array([p["rl"][term][:steps] for p in group])
+            mean = curves.mean(axis=0)
+            se = curves.std(axis=0, ddof=1) / np.sqrt(len(group)) if len(group) > 1 else 0 * mean
+            x = np.arange(1, steps + 1)
+            label = f"{tag or group[0]['preset']}: {'reward' if term == 'reward' else 'driving term'}"
+            left.plot(x, mean, style, color=colour, label=f"{label} ({len(group)} seeds)")
+            left.fill_between(x, mean - se, mean + se, color=colour, alpha=0.2)
+        for offset, stage in ((-0.1, "sft"), (0.1, "rl")):
+            ys = [p[stage]["avg_improve"] for p in group]
+            right.plot(
+                [number + offset] * len(ys), ys, "o" if stage == "sft" else "s", color=colour, alpha=0.6
+            )
+        for p in group:
+            right.plot([number - 0.1, number + 0.1], [p["sft"]["avg_improve"], p["rl"]["avg_improve"]],
+                       color=colour, alpha=0.4)  # fmt: skip
+    left.set_xlabel("GRPO step")
+    left.set_ylabel("mean reward of the step's completions")
+    left.set_title("GRPO training reward (mean ± SE over seeds)")
+    left.legend(fontsize=8, loc="lower right")
+    for value, style, label in (
+        (lines["teacher"]["avg_improve"], "--", "SFT teacher's own answers"),
+        (search["eval"]["avg_improve"], "-.", "search teacher"),
+        (search["ceiling"]["avg_improve"], ":", "per-episode ceiling"),
+    ):
+        right.axhline(value, color="0.3", linestyle=style, linewidth=1, label=f"{label} {value:+.1f}")
+    right.set_xticks(range(len(trained)), [tag or group[0]["preset"] for (tag, _), group in trained.items()])
+    right.set_ylabel("held-out AvgImprove % (circles SFT, squares + GRPO)")
+    right.set_title("What GRPO adds, per seed")
+    right.set_xlim(-0.6, len(trained) - 0.4)
+    right.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -308,7 +380,18 @@ def main(argv: list[str] | None = None) -> None:
     run_parser.add_argument("--tag", default="", help="name of the variant (results file suffix)")
     run_parser.add_argument("--work", type=Path, default=Path("runs/learning"))
     report_parser = commands.add_parser("report", help="table and figure")
-    report_parser.add_argument("--figure", type=Path, default=Path("docs/figures/learning.png"))
+    report_parser.add_argument(
+        "--figure", type=_optional_path, default=Path("docs/figures/learning.png"),
+        help="AvgImprove against SFT examples ('none': no figure)",
+    )  # fmt: skip
+    report_parser.add_argument(
+        "--curve",
+        type=Path,
+        help="also draw the GRPO reward curve over seeds and the levels it is measured against",
+    )
+    report_parser.add_argument(
+        "--block", default="learning:dense", help="the page's block the tables go into"
+    )
     for sub in (run_parser, report_parser):
         sub.add_argument("--results", type=Path, default=RESULTS_DIR)
     report_parser.add_argument(
