@@ -117,6 +117,7 @@ def run_point(args, examples: int, seed: int) -> None:
             key: float(np.mean([entry[key] for entry in steps if key in entry]))
             for key in sorted({k for entry in steps for k in entry if k.startswith("spread/")})
         }
+        result["config"] = config.to_dict()  # the RL stage's settings (SFT's are the same)
         result["rl"] = {
             **_summary(outcome["eval"]),
             "seconds": outcome["seconds"]["rl"],

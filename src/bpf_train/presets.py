@@ -62,12 +62,14 @@ CPU_RL: dict[str, Any] = {
     "num_generations": 8,
     "temperature": 1.0,
     "rl_learning_rate": 2e-5,
+    "micro_batch_size": 16,
     "save_steps": 8,
 }
 """RL that has something to learn (issue 41): SFT (two epochs) on the ``plausible`` teacher's varied, mis-sized
 answers, whose own AvgImprove is far below the search teacher's, then longer GRPO with groups that can
 disagree: two prompts x 8 completions per step, sampled at temperature 1.0, a larger learning rate, room for
-the longer answers."""
+the longer answers; the step's 16 completions train in one pass, so that each prompt runs once
+(:func:`bpf_train.speedups.generation.share_prompt_forward`)."""
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": PAPER,

@@ -17,6 +17,7 @@ import functools
 from collections.abc import Callable
 
 import torch
+from transformers.modeling_outputs import BaseModelOutputWithPast
 
 
 def _cache_key(output) -> str:
@@ -56,16 +57,69 @@ def share_prompt_prefill(model: torch.nn.Module, generate: Callable) -> Callable
     return wrapper
 
 
+def _prefix_lengths(input_ids: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+    """``rows x rows``: how many leading tokens (ids and mask) each pair of rows has in common."""
+    same = (input_ids[:, None] == input_ids[None]) & (attention_mask[:, None] == attention_mask[None])
+    return same.long().cumprod(-1).sum(-1)
+
+
+def _cost(prefix: int, rows: int, width: int) -> int:
+    """Token positions a pass computes when ``rows`` rows of ``width`` run a ``prefix`` once (0: plainly)."""
+    return prefix + rows * (width - prefix) if prefix >= 2 else rows * width
+
+
+def _groups(input_ids: torch.Tensor, attention_mask: torch.Tensor) -> list[tuple[torch.Tensor, int]]:
+    """The rows to run together, each set with the prefix it shares (fewer than 2: run plainly).
+
+    Either the whole batch on the prefix all its rows share, or, where that computes fewer positions, the
+    rows split by the longer prefixes they share (a GRPO batch whose rows come from several prompts: each
+    prompt runs once). Sharing more than the batch-wide prefix is an equivalence (a common prefix of ``a``
+    and ``b`` and of ``b`` and ``c``, both longer than it, is one of ``a`` and ``c``), so the sets are
+    well defined. At least one token of every row runs on its own.
+    """
+    rows, width = input_ids.shape
+    common = _prefix_lengths(input_ids, attention_mask).clamp(max=width - 1)
+    floor = int(common.min())
+    whole = [(torch.arange(rows, device=input_ids.device), floor)]
+    groups, left = [], torch.ones(rows, dtype=torch.bool, device=input_ids.device)
+    while left.any():
+        first = int(left.nonzero()[0])
+        members = (common[first] > floor) & left
+        members[first] = True
+        left &= ~members
+        index = members.nonzero().squeeze(1)
+        groups.append((index, int(common[index][:, index].min()) if len(index) > 1 else 0))
+    if sum(_cost(prefix, len(index), width) for index, prefix in groups) < _cost(floor, rows, width):
+        return groups
+    return whole
+
+
 def share_prompt_forward(backbone: torch.nn.Module) -> Callable[[], None]:
-    """Make ``backbone`` (the decoder under the LM head: ``model.base_model``) run the prefix that every row
-    of a training batch shares once; returns the function that undoes it.
+    """Make ``backbone`` (the decoder under the LM head: ``model.base_model``) run the prefixes the rows of a
+    training batch share once; returns the function that undoes it.
 
     Applies while gradients are on, to calls of ``backbone(input_ids=..., attention_mask=...)`` without a
     cache (TRL's GRPO loss); anything else, and a batch whose rows share fewer than two tokens, goes straight
-    through. The prefix runs for one row with a cache, the cache is copied to every row (a differentiable
-    index), and the rest of the rows run on top of it with the positions the plain pass gives them.
+    through. Rows that share a prefix (every row: the chat template; a group's rows: their prompt, see
+    :func:`_groups`) run it once, for one row with a cache; the cache is copied to each of them (a
+    differentiable index), and the rest of the rows run on top of it with the positions the plain pass gives
+    them.
     """
     forward, previous = backbone.forward, vars(backbone).get("forward")
+
+    def run(input_ids, attention_mask, shared, **kwargs):
+        if shared < 2:
+            return forward(input_ids=input_ids, attention_mask=attention_mask, **kwargs).last_hidden_state
+        head = forward(
+            input_ids=input_ids[:1, :shared], attention_mask=attention_mask[:1, :shared], use_cache=True
+        )
+        name = _cache_key(head)
+        cache = head[name]
+        cache.batch_select_indices(torch.zeros(len(input_ids), dtype=torch.long, device=input_ids.device))
+        tail = forward(
+            input_ids=input_ids[:, shared:], attention_mask=attention_mask, use_cache=True, **{name: cache}
+        )
+        return torch.cat([head.last_hidden_state.expand(len(input_ids), -1, -1), tail.last_hidden_state], 1)
 
     @functools.wraps(forward)
     def wrapper(*args, input_ids=None, attention_mask=None, **kwargs):
@@ -80,24 +134,13 @@ def share_prompt_forward(backbone: torch.nn.Module) -> Callable[[], None]:
             or not given <= {"use_cache"}
             or getattr(backbone, "gradient_checkpointing", False)
         )
-        shared = 0
-        if not plain:
-            same = ((input_ids == input_ids[:1]) & (attention_mask == attention_mask[:1])).all(0)
-            # at least one token of every row runs on its own
-            shared = min(int(same.long().cumprod(0).sum()), input_ids.shape[1] - 1)
-        if shared < 2:
+        groups = [] if plain else _groups(input_ids, attention_mask)
+        if all(shared < 2 for _, shared in groups):
             return forward(*args, input_ids=input_ids, attention_mask=attention_mask, **kwargs)
-        head = forward(
-            input_ids=input_ids[:1, :shared], attention_mask=attention_mask[:1, :shared], use_cache=True
-        )
-        name = _cache_key(head)
-        cache = head[name]
-        cache.batch_select_indices(torch.zeros(len(input_ids), dtype=torch.long, device=input_ids.device))
-        tail = forward(
-            input_ids=input_ids[:, shared:], attention_mask=attention_mask, use_cache=True, **{name: cache}
-        )
-        hidden = torch.cat([head.last_hidden_state.expand(len(input_ids), -1, -1), tail.last_hidden_state], 1)
-        return type(tail)(last_hidden_state=hidden)
+        parts = [run(input_ids[index], attention_mask[index], shared, **kwargs) for index, shared in groups]
+        order = torch.cat([index for index, _ in groups])
+        hidden = torch.cat(parts)[torch.argsort(order)] if len(groups) > 1 else parts[0]
+        return BaseModelOutputWithPast(last_hidden_state=hidden)
 
     def undo() -> None:
         if previous is None:

@@ -56,18 +56,28 @@ def test_batches_without_repeats_and_other_calls_go_straight_through(model_and_b
     assert wrapped(batch["input_ids"]) == "plain" and seen[-1][1] == []
 
 
-def _group_batch(tokenizer, completions: list[str]):
-    """One GRPO group as TRL trains on it: the prompt, left-padded, then each completion, right-padded."""
-    prompt = tokenizer.apply_chat_template(
-        [{"role": "user", "content": "Drive at 3.5 m/s"}], tokenize=False, add_generation_prompt=True
-    )
-    prompt_ids = tokenizer(prompt, add_special_tokens=False)["input_ids"]
+def _group_batch(tokenizer, completions: list[str], prompts: tuple[str, ...] = ("Drive at 3.5 m/s",)):
+    """GRPO groups as TRL trains on them: each prompt, left-padded (two pads at least), then each completion,
+    right-padded; the rows interleaved (prompt 0's first completion, prompt 1's first, ...), as TRL's
+    shuffle leaves them."""
+    encoded = [
+        tokenizer(
+            tokenizer.apply_chat_template(
+                [{"role": "user", "content": text}], tokenize=False, add_generation_prompt=True
+            ),
+            add_special_tokens=False,
+        )["input_ids"]
+        for text in prompts
+    ]
     rows = [tokenizer(text, add_special_tokens=False)["input_ids"] for text in completions]
-    width = max(map(len, rows))
+    width, longest = max(map(len, rows)), max(map(len, encoded)) + 2
     pad = tokenizer.pad_token_id
-    ids = torch.tensor([[pad] * 2 + prompt_ids + row + [pad] * (width - len(row)) for row in rows])
+    pairs = [(prompt, row) for row in rows for prompt in encoded]
+    ids = torch.tensor(
+        [[pad] * (longest - len(p)) + p + row + [pad] * (width - len(row)) for p, row in pairs]
+    )
     mask = torch.tensor(
-        [[0] * 2 + [1] * len(prompt_ids) + [1] * len(row) + [0] * (width - len(row)) for row in rows]
+        [[0] * (longest - len(p)) + [1] * (len(p) + len(row)) + [0] * (width - len(row)) for p, row in pairs]
     )
     return ids, mask, width
 
@@ -76,7 +86,7 @@ def _completion_logps_and_grads(model, ids, mask, width):
     model.zero_grad()
     logits = model(input_ids=ids, attention_mask=mask).logits[:, -width - 1 : -1]
     logps = torch.log_softmax(logits, -1).gather(-1, ids[:, -width:, None]).squeeze(-1) * mask[:, -width:]
-    (logps.sum(1) * torch.tensor([1.0, -0.5, 2.0])).sum().backward()
+    (logps.sum(1) * torch.linspace(-1.0, 2.0, len(ids))).sum().backward()
     return logps.detach(), {
         name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None
     }
@@ -110,6 +120,28 @@ def test_shared_prompt_forward_gives_the_plain_log_probabilities_and_gradients(m
         model.eval()
     prompt = ids.shape[1] - width  # padding and prompt; the completions differ from their first token
     assert calls == [(1, prompt), (3, width)]  # the prompt once, then every completion on its cache
+    torch.testing.assert_close(shared_logps, plain_logps, atol=1e-5, rtol=1e-5)
+    assert shared_grads.keys() == plain_grads.keys()
+    for name, grad in plain_grads.items():
+        torch.testing.assert_close(shared_grads[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+
+
+def test_shared_prompt_forward_runs_each_prompt_of_a_mixed_batch_once(model_and_batch):
+    """Two groups' rows interleaved: each prompt runs once, its completions on its cache; exact as plain."""
+    model, tokenizer, _ = model_and_batch
+    prompts = ("Drive at 3.5 m/s", "Reverse the car, please, slowly")  # different lengths: different padding
+    ids, mask, width = _group_batch(
+        tokenizer, ["new_mpc_params = {'v_max': 3.5}", "I think", "Sure"], prompts
+    )
+    model.train()
+    plain_logps, plain_grads = _completion_logps_and_grads(model, ids, mask, width)
+    try:
+        with _sharing(model.model) as calls:
+            shared_logps, shared_grads = _completion_logps_and_grads(model, ids, mask, width)
+    finally:
+        model.eval()
+    prompt = ids.shape[1] - width
+    assert calls == [(1, prompt), (3, width)] * 2  # prompt 0's rows (0, 2, 4), then prompt 1's (1, 3, 5)
     torch.testing.assert_close(shared_logps, plain_logps, atol=1e-5, rtol=1e-5)
     assert shared_grads.keys() == plain_grads.keys()
     for name, grad in plain_grads.items():
