@@ -106,11 +106,9 @@ def _sharing(backbone):
         del backbone.forward
 
 
-def test_shared_prompt_forward_gives_the_plain_log_probabilities_and_gradients(model_and_batch):
-    model, tokenizer, _ = model_and_batch
-    ids, mask, width = _group_batch(
-        tokenizer, ["new_mpc_params = {'v_max': 3.5}", "I think", "new_mpc_params"]
-    )
+def _shared_pass_calls(model, ids, mask, width) -> list:
+    """The shapes of the backbone calls of a shared training pass, checked to give the plain pass's
+    log-probabilities and gradients."""
     model.train()
     plain_logps, plain_grads = _completion_logps_and_grads(model, ids, mask, width)
     try:
@@ -118,12 +116,21 @@ def test_shared_prompt_forward_gives_the_plain_log_probabilities_and_gradients(m
             shared_logps, shared_grads = _completion_logps_and_grads(model, ids, mask, width)
     finally:
         model.eval()
-    prompt = ids.shape[1] - width  # padding and prompt; the completions differ from their first token
-    assert calls == [(1, prompt), (3, width)]  # the prompt once, then every completion on its cache
     torch.testing.assert_close(shared_logps, plain_logps, atol=1e-5, rtol=1e-5)
     assert shared_grads.keys() == plain_grads.keys()
     for name, grad in plain_grads.items():
         torch.testing.assert_close(shared_grads[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+    return calls
+
+
+def test_shared_prompt_forward_gives_the_plain_log_probabilities_and_gradients(model_and_batch):
+    model, tokenizer, _ = model_and_batch
+    ids, mask, width = _group_batch(
+        tokenizer, ["new_mpc_params = {'v_max': 3.5}", "I think", "new_mpc_params"]
+    )
+    prompt = ids.shape[1] - width  # padding and prompt; the completions differ from their first token
+    # the prompt once, then every completion on its cache
+    assert _shared_pass_calls(model, ids, mask, width) == [(1, prompt), (3, width)]
 
 
 def test_shared_prompt_forward_runs_each_prompt_of_a_mixed_batch_once(model_and_batch):
@@ -133,19 +140,9 @@ def test_shared_prompt_forward_runs_each_prompt_of_a_mixed_batch_once(model_and_
     ids, mask, width = _group_batch(
         tokenizer, ["new_mpc_params = {'v_max': 3.5}", "I think", "Sure"], prompts
     )
-    model.train()
-    plain_logps, plain_grads = _completion_logps_and_grads(model, ids, mask, width)
-    try:
-        with _sharing(model.model) as calls:
-            shared_logps, shared_grads = _completion_logps_and_grads(model, ids, mask, width)
-    finally:
-        model.eval()
     prompt = ids.shape[1] - width
-    assert calls == [(1, prompt), (3, width)] * 2  # prompt 0's rows (0, 2, 4), then prompt 1's (1, 3, 5)
-    torch.testing.assert_close(shared_logps, plain_logps, atol=1e-5, rtol=1e-5)
-    assert shared_grads.keys() == plain_grads.keys()
-    for name, grad in plain_grads.items():
-        torch.testing.assert_close(shared_grads[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+    # prompt 0's rows (0, 2, 4), then prompt 1's (1, 3, 5)
+    assert _shared_pass_calls(model, ids, mask, width) == [(1, prompt), (3, width)] * 2
 
 
 def test_shared_prompt_forward_leaves_other_calls_alone(model_and_batch):
