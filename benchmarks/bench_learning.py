@@ -50,6 +50,8 @@ from bpf_train.stages import FINAL, load_model, stage_seconds
 from racellm_env import behaviors
 
 RESULTS_DIR = Path(__file__).parent / "results" / "learning"
+WINDOW = 8
+"""GRPO steps the reward curve averages over."""
 SUMMARY = ("avg_improve", "avg_improve_se", "parse_rate", "tokens_per_answer", "per_behavior")
 
 
@@ -244,6 +246,32 @@ def summary_table(groups: dict[tuple[str, int], list[dict]], lines: dict) -> str
     return "\n".join(rows) + f"\n\nThe rules on the same episodes (AvgImprove ± SE): {rules}."
 
 
+def rl_lines(groups: dict[tuple[str, int], list[dict]]) -> str:
+    """Per variant with GRPO runs: the gain over seeds, the SFT parse rate, the median share of groups with
+    no reward spread and the RL stage's minutes, each per seed."""
+    lines = []
+    for (tag, examples), group in sorted(groups.items()):
+        trained = [p for p in group if "rl" in p]
+        if not trained:
+            continue
+        gains = [p["rl"]["avg_improve"] - p["sft"]["avg_improve"] for p in trained]
+        zero = ", ".join(
+            f"{np.median(p['rl']['frac_reward_zero_std']):.2f}"
+            if p["rl"].get("frac_reward_zero_std")
+            else "-"
+            for p in trained
+        )  # older results did not log it
+        parse = ", ".join(f"{100 * p['sft']['parse_rate']:.0f}%" for p in trained)
+        minutes = ", ".join(f"{p['rl']['seconds'] / 60:.0f}" for p in trained)
+        seeds = ", ".join(str(p["seed"]) for p in trained)
+        lines.append(
+            f"`{tag or group[0].get('preset', '')}`, {examples} examples: GRPO gain {_mean_sd(gains)} points "
+            f"(lowest seed {min(gains):+.1f}); SFT parse rate {parse}; median share of groups with no reward "
+            f"spread {zero}; RL stage {minutes} min (seeds {seeds})."
+        )
+    return "\n\n".join(lines)
+
+
 def report(args) -> None:
     """Render the tables from the saved points into ``--page`` (block ``learning:dense``) and draw the figure."""
     points = [json.loads(p.read_text()) for p in sorted(args.results.glob("sft-*.json"))]
@@ -251,7 +279,8 @@ def report(args) -> None:
         raise SystemExit(f"{args.results}: no sft-*.json points; run `bench_learning.py run` first")
     lines = load(args.results / "lines.json")
     groups = _groups(points)
-    publish(args, {args.block: f"{seed_table(groups)}\n\n{summary_table(groups, lines)}"})
+    tables = f"{seed_table(groups)}\n\n{summary_table(groups, lines)}"
+    publish(args, {args.block: "\n\n".join(filter(None, (tables, rl_lines(groups))))})
     if args.figure is not None:
         _figure(groups, lines, args.figure)
         print(f"\nfigure: {args.figure}")
@@ -306,7 +335,8 @@ def _figure(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) 
 
 
 def _curve(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) -> None:
-    """Left: the GRPO training reward per step, mean ± SE over seeds, per variant. Right: held-out AvgImprove
+    """Left: the driving term of the GRPO training reward per step (faint) and over the last :data:`WINDOW`
+    steps, mean ± SE over seeds, per variant (each step scores two commands, so one step is noisy). Right: held-out AvgImprove
     after SFT and after GRPO per seed, with the SFT teacher's own level, the search teacher's and the
     per-episode ceiling (``teacher-search.json`` beside the dense results)."""
     import matplotlib
@@ -323,15 +353,17 @@ def _curve(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) -
     trained = {key: group for key, group in trained.items() if group}
     for number, ((tag, _), group) in enumerate(trained.items()):
         colour = colours[number % len(colours)]
-        steps = min(len(p["rl"]["reward"]) for p in group)
-        for term, style in (("reward", "-"), ("driving_reward", ":")):
-            curves = np.array([p["rl"][term][:steps] for p in group])
-            mean = curves.mean(axis=0)
-            se = curves.std(axis=0, ddof=1) / np.sqrt(len(group)) if len(group) > 1 else 0 * mean
-            x = np.arange(1, steps + 1)
-            label = f"{tag or group[0]['preset']}: {'reward' if term == 'reward' else 'driving term'}"
-            left.plot(x, mean, style, color=colour, label=f"{label} ({len(group)} seeds)")
-            left.fill_between(x, mean - se, mean + se, color=colour, alpha=0.2)
+        steps = min(len(p["rl"]["driving_reward"]) for p in group)
+        curves = np.array([p["rl"]["driving_reward"][:steps] for p in group])
+        window = min(WINDOW, steps)
+        smooth = np.array([np.convolve(c, np.ones(window) / window, "valid") for c in curves])
+        x = np.arange(window, steps + 1)
+        mean = smooth.mean(axis=0)
+        se = smooth.std(axis=0, ddof=1) / np.sqrt(len(group)) if len(group) > 1 else 0 * mean
+        label = f"{tag or group[0]['preset']} ({len(group)} seed{'s' if len(group) > 1 else ''})"
+        left.plot(np.arange(1, steps + 1), curves.mean(axis=0), color=colour, alpha=0.25, linewidth=0.8)
+        left.plot(x, mean, color=colour, label=f"{label}: mean of the last {window} steps")
+        left.fill_between(x, mean - se, mean + se, color=colour, alpha=0.2)
         for offset, stage in ((-0.1, "sft"), (0.1, "rl")):
             ys = [p[stage]["avg_improve"] for p in group]
             right.plot(
@@ -341,8 +373,8 @@ def _curve(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) -
             right.plot([number - 0.1, number + 0.1], [p["sft"]["avg_improve"], p["rl"]["avg_improve"]],
                        color=colour, alpha=0.4)  # fmt: skip
     left.set_xlabel("GRPO step")
-    left.set_ylabel("mean reward of the step's completions")
-    left.set_title("GRPO training reward (mean ± SE over seeds)")
+    left.set_ylabel("driving reward of the step's completions")
+    left.set_title("GRPO training reward, driving term (mean ± SE over seeds)")
     left.legend(fontsize=8, loc="lower right")
     for value, style, label in (
         (lines["teacher"]["avg_improve"], "--", "SFT teacher's own answers"),

@@ -63,3 +63,21 @@ def test_report_no_page_leaves_the_page(tmp_path, capsys):
 def test_report_without_points_says_what_to_run(tmp_path):
     with pytest.raises(SystemExit, match=re.escape("no sft-*.json points; run `bench_learning.py run` first")):
         bench_learning.main(["report", "--results", str(tmp_path), "--page", str(tmp_path / "p.md")])
+
+
+def test_report_of_grpo_runs_states_the_gain_targets_and_draws_the_reward_curve(tmp_path):
+    results, page = tmp_path / "cpu-rl", tmp_path / "learning.md"
+    write_points(results, [(0, 28.0, 56.0), (1, 20.0, 44.0)])
+    for path, zero in zip(sorted(results.glob("sft-*.json")), ([0.0, 0.5, 0.0], [0.5, 0.5, 0.0]), strict=True):
+        point = json.loads(path.read_text())
+        point["rl"].update(frac_reward_zero_std=zero, driving_reward=[0.1, 0.3, 0.5], reward=[3.1, 3.3, 3.5])
+        path.write_text(json.dumps(point))
+    page.write_text("<!-- learning:cpu-rl:begin -->\n<!-- learning:cpu-rl:end -->\n")
+    curve = tmp_path / "curve.png"
+    bench_learning.main(["report", "--results", str(results), "--page", str(page), "--block", "learning:cpu-rl",
+                         "--figure", "none", "--curve", str(curve)])  # fmt: skip
+    assert (
+        "`b4`, 128 examples: GRPO gain +26.0 ± 2.8 points (lowest seed +24.0); SFT parse rate 100%, 100%; median "
+        "share of groups with no reward spread 0.00, 0.50; RL stage 10, 10 min (seeds 0, 1)."
+    ) in page.read_text()
+    assert curve.stat().st_size > 0 and not (tmp_path / "learning.png").exists()
