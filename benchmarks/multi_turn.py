@@ -15,14 +15,13 @@ the mean over behaviours of the mean improvement, in percent.
 Answerers: the SFT teacher of the preset (:func:`bpf_train.data.teacher_rule`; a fixed rule of the command,
 so its turn 2 repeats turn 1's answer: the reference for "the same parameters, one turn later") and, with
 ``--run``, the run's model (greedy, the whole conversation in its chat template). Results:
-``benchmarks/results/ecosystem/multi_turn.json``; findings: docs/ecosystem.md.
+``benchmarks/results/ecosystem/multi_turn.json``; its table goes into docs/ecosystem.md (block ``multi_turn``;
+``--from-results`` renders it again from the saved JSON).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -32,17 +31,18 @@ import gymnasium
 import numpy as np
 
 import racellm_env  # noqa: F401  (registers the envs)
+from bench_results import DOCS, add_arguments, measured, publish
+from bench_results import RESULTS as ROOT_RESULTS
 from bpf_train import data
 from bpf_train.config import RunConfig, resolve
 from bpf_train.evaluate import _mpc_episodes
-from bpf_train.run import _versions
 from racellm_env import behaviors, prompts
 from racellm_env.trl import driving_report
 
 TURNS = 2
 FLOOR = -4.0
 """The improvement of a turn that drives nothing (the env's driving floor)."""
-RESULTS = Path("benchmarks/results/ecosystem/multi_turn.json")
+RESULTS = ROOT_RESULTS / "ecosystem" / "multi_turn.json"
 
 Answer = Callable[[list[dict], behaviors.Command, int], str]
 """``answer(messages, command, draw)``: the assistant's next text for the conversation so far."""
@@ -134,20 +134,13 @@ def summary(episodes: list[dict]) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--preset", default="cpu-quick", help="bpf-train preset of the evaluation and teacher")
-    parser.add_argument("--run", type=Path, help="a trained run folder whose model answers too")
-    parser.add_argument("--stage", default="rl", help="the run's stage whose model answers")
-    parser.add_argument("--results", type=Path, default=RESULTS)
-    args = parser.parse_args(argv)
+def measure(args: argparse.Namespace) -> dict:
+    """Every answerer's two-turn episodes and their summary."""
     config = resolve(args.preset)
     answerers = {"teacher": teacher_answer(config)}
     if args.run is not None:
         answerers[f"model:{args.run}/{args.stage}"] = model_answer(args.run, args.stage)
     results = {
-        "command": "python benchmarks/multi_turn.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "versions": _versions(),
         "settings": {
             "preset": args.preset,
             "eval_track": config.eval_track,
@@ -167,10 +160,53 @@ def main(argv: list[str] | None = None) -> None:
             "seconds": time.perf_counter() - started,
             "episodes": episodes,
         }
-        turns = results["answerers"][name]
-        print(f"{name}: AvgImprove turn 1 {turns['turn_1']['avg_improve']:+.1f}, turn 2 {turns['turn_2']['avg_improve']:+.1f}")
-    args.results.parent.mkdir(parents=True, exist_ok=True)
-    args.results.write_text(json.dumps(results, indent=1))
+    return results
+
+
+def changed_answers(episodes: list[dict]) -> float:
+    """The share of two-turn episodes whose second answer drove other parameters than the first."""
+    played = [e["turns"] for e in episodes if len(e["turns"]) == TURNS]
+    return float(np.mean([turns[0]["params"] != turns[1]["params"] for turns in played])) if played else 0.0
+
+
+def page_table(results: dict) -> str:
+    """Each answerer's two turns: AvgImprove, per behaviour, the share driven and of changed answers."""
+    names = behaviors.BEHAVIORS
+    rows = [
+        f"| answerer | turn | AvgImprove | {' | '.join(names)} | driven | answers changed in turn 2 |",
+        f"|---|---|---:|{'---:|' * len(names)}---:|---:|",
+    ]
+    for name, result in results["answerers"].items():
+        label = "SFT teacher" if name == "teacher" else f"`{name.removeprefix('model:')}`"
+        for turn in range(1, TURNS + 1):
+            played = result[f"turn_{turn}"]
+            cells = " | ".join(f"{played['per_behavior'][b]:+.1f}" for b in names)
+            changed = f"{100 * changed_answers(result['episodes']):.0f}%" if turn == TURNS else ""
+            rows.append(
+                f"| {label} | {turn} | {played['avg_improve']:+.1f} | {cells} | {100 * played['driven']:.0f}% "
+                f"| {changed} |"
+            )
+    return "\n".join(rows) + f"\n\nCommand: `{results['command']}`."
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--preset", default="cpu-quick", help="bpf-train preset of the evaluation and teacher"
+    )
+    parser.add_argument("--run", type=Path, help="a trained run folder whose model answers too")
+    parser.add_argument("--stage", default="rl", help="the run's stage whose model answers")
+    add_arguments(parser, RESULTS, DOCS / "ecosystem.md")
+    args = parser.parse_args(argv)
+    results = measured(args, lambda: measure(args))
+    for name, result in results["answerers"].items():
+        print(
+            f"{name}: AvgImprove turn 1 {result['turn_1']['avg_improve']:+.1f}, "
+            f"turn 2 {result['turn_2']['avg_improve']:+.1f}"
+        )
+    publish(args, {"multi_turn": page_table(results)})
 
 
 if __name__ == "__main__":
