@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from bpf_prune import load_pruned
-from bpf_train.study import arms, cascade, cli, deploy, plan, report, results, settings
+from bpf_train.study import arms, cascade, cli, deploy, plan, reference, report, results, settings
 
 QUANT_FIDELITY = Path(__file__).parents[2] / "benchmarks" / "quant_fidelity.py"
 
@@ -106,6 +106,29 @@ def test_the_ordering_is_undecided_without_paired_seeds_or_arms(tmp_path):
     assert "at 20%, the paper's ordering (bpf-sft-rl >= bpf-rl > ptp+r >= ptp, sft-stage lowest) cannot be " \
         "decided yet: fewer than 2 seeds paired for some arms." in text  # fmt: skip
     assert "cannot be decided yet: no ptp, ptp+r, sft-stage, bpf-sft-rl result" in text
+
+
+def pruned_sft(folder: Path, ratio: float, seed: int, score: float, model="big") -> None:
+    """A synthetic reference: the dense SFT model of ``seed`` pruned once to ``ratio`` (0: not pruned)."""
+    summary = {"kind": "reference", "module": "mpc", "ratio": ratio, "seed": seed, "config": {"model": model},
+               "eval": {"avg_improve": score}}  # fmt: skip
+    (folder / f"mpc-sft-pruned-{ratio:g}-s{seed}.json").write_text(json.dumps(summary))
+
+
+def test_the_rl_gain_kept_is_measured_against_the_sft_model_pruned_once(tmp_path):
+    for seed, (sft, rl, pruned, bpf) in enumerate(((30.0, 60.0, 20.0, 50.0), (20.0, 40.0, 10.0, 10.0))):
+        arm(tmp_path, "dense", 0.0, seed, rl)
+        arm(tmp_path, "bpf-rl", 0.2, seed, bpf)
+        pruned_sft(tmp_path, 0.0, seed, sft)
+        pruned_sft(tmp_path, 0.2, seed, pruned)
+    arm(tmp_path, "ptp", 0.2, 0, 35.0)  # no reference is missing: ptp's seed 0 is reported alone
+    text = report.report(tmp_path, tmp_path)
+    rows = tables(text)["RL gain kept, mpc module"]
+    assert rows["dense"] == "| big | dense | 0 | 25.0 ± 7.1 | 50.0 ± 14.1 | | RL gain 25.0 ± 7.1 points |"
+    # seed 0: (50 - 20) / (60 - 30) = 100%; seed 1: (10 - 10) / (40 - 20) = 0%
+    assert rows["bpf-rl"] == "| big | bpf-rl | 0.2 | 15.0 ± 7.1 | 30.0 ± 28.3 | s0 +100%, s1 +0% | 50 ± 71% |"
+    assert rows["ptp"].endswith("| s0 +50% | 50 ± -% |")  # (35 - 20) / 30
+    assert reference.gain_kept(1.0, 0.0, 2.0, 1.0) == 1.0 and math.isnan(reference.gain_kept(1.0, 0.0, 2.0, 2.0))
 
 
 def test_the_link_rule():
@@ -381,6 +404,21 @@ def test_an_arm_is_summarised_once_with_what_reproduces_it(tiny, tiny_model_dir,
     path.unlink()
     run_arms(tiny, tiny_model_dir, "decision", "dense")
     assert path.read_text() == before
+
+
+def test_the_reference_prunes_the_dense_arms_sft_model_once_and_evaluates_it(tiny, tiny_model_dir, capsys):
+    study = tiny_study(tiny, tiny_model_dir)
+    cli.main(tiny_argv("reference", tiny, tiny_model_dir, "--module", "decision", "--seeds", "0", "--ratios", "0.3"))
+    dense = json.loads(study.result("decision", "dense", 0.0, 0).read_text())
+    sft, cut = (json.loads(reference.reference_path(study, "decision", r, 0).read_text()) for r in (0.0, 0.3))
+    assert (sft["kind"], sft["ratio"], sft["pruning"]) == ("reference", 0.0, None)
+    assert sft["params"] == sft["params_dense"] == dense["params"]  # the SFT model itself
+    assert cut["params"] < cut["params_dense"] and cut["pruning"]["prune/ratio"] == pytest.approx(0.3, abs=0.05)
+    assert {"accuracy", "format_rate"} <= set(cut["eval"]) and cut["source"].endswith("sft/final")
+    cli.main(tiny_argv("reference", tiny, tiny_model_dir, "--module", "decision", "--seeds", "0", "--ratios", "0.3"))
+    assert capsys.readouterr().out.count(": done") == 2
+    cli.main(tiny_argv("reference", tiny, tiny_model_dir, "--module", "decision", "--seeds", "5", "--ratios", "0.3"))
+    assert "needs the dense arm's SFT model" in capsys.readouterr().out  # seed 5 has no dense arm
 
 
 def test_ptp_resumes_from_the_dense_arms_rl_checkpoint_exactly_and_ptp_r_from_ptp_after_a_stop(

@@ -3,6 +3,7 @@
     python benchmarks/study.py plan                        # what is not run yet, with the commands, in order
     python benchmarks/study.py run --module mpc            # dense + every arm at 20% and 45%, seeds 0-2
     python benchmarks/study.py run --module decision --seeds 1 --arms dense bpf-rl@0.2   # some arms, in order
+    python benchmarks/study.py reference --module mpc      # the dense SFT model pruned once per ratio (RL gain kept)
     python benchmarks/study.py cascade                     # trained decision -> MPC modules, the paper's pairs
     python benchmarks/study.py deploy                      # llama.cpp Q5_K_M table of the trained models
     python benchmarks/study.py report                      # every table and figure, from --results, into --page
@@ -24,6 +25,7 @@ from bpf_train.study.arms import run_arm
 from bpf_train.study.cascade import run_pair, time_pairs
 from bpf_train.study.deploy import run_deploy
 from bpf_train.study.plan import plan
+from bpf_train.study.reference import run_reference
 from bpf_train.study.report import report
 from bpf_train.study.settings import (
     CASCADE_PAIRS,
@@ -81,6 +83,10 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--keep-all", action="store_true", help="keep every checkpoint and model of finished arms"
     )
+    reference = sub.add_parser("reference", parents=[common, seeded], help="the dense arm's SFT model pruned "
+                               "once to each ratio, no RL: what an arm's RL gain kept is measured against")  # fmt: skip
+    reference.add_argument("--module", default="mpc", choices=MODULES)
+    reference.add_argument("--ratios", type=float, nargs="+", default=list(RATIOS))
     sub.add_parser("plan", parents=[common, seeded], help="what is not run yet, with its commands")
     llama = argparse.ArgumentParser(add_help=False)
     llama.add_argument("--threads", type=int, default=1, help="llama.cpp threads (1: stable on shared cores)")
@@ -144,6 +150,10 @@ def main(argv: list[str] | None = None) -> None:
         for seed in args.seeds:
             for recipe, ratio in chosen:
                 print(run_arm(study, args.module, recipe, ratio, seed, args.rebuild))
+    elif args.action == "reference":
+        for seed in args.seeds:
+            for ratio in dict.fromkeys((0.0, *args.ratios)):
+                run_reference(study, args.module, ratio, seed)
     elif args.action == "cascade":
         for seed in args.seeds:
             for d, m in _pairs(args.pairs, parser):

@@ -13,6 +13,7 @@ from bpf_train.config import RECIPES
 from bpf_train.pages import write_block
 from bpf_train.plots import Efficiency, cascade_pareto, pareto, removed_per_lost_point
 from bpf_train.study.cascade import pair_label
+from bpf_train.study.reference import gain_kept
 from bpf_train.study.results import V1_NOTE, load_results, own_seconds, score
 from bpf_train.study.settings import BEHAVIORS, ERRORS, MODULES, PRUNED, short
 from racellm_env.parsing import check_format, parse_params
@@ -173,6 +174,57 @@ def module_report(module: str, results: list[dict], figures: Path) -> str:
     return "\n".join(lines)
 
 
+def gain_report(module: str, results: list[dict], references: list[dict]) -> str | None:
+    """Per model, pruned arm and ratio: the RL gain kept (:func:`bpf_train.study.reference.gain_kept`) per seed
+    and its mean ± sd, beside the dense SFT and RL scores and the one-shot pruned SFT model's; None without
+    references."""
+    reference = {
+        (r["config"]["model"], r["ratio"], r["seed"]): score(r) for r in references if r["module"] == module
+    }
+    dense = {(r["model"], r["seed"]): score(r) for r in results if r["recipe"] == "dense"}
+    rows = []
+    for model in sorted({r["model"] for r in results}):
+        seeds = sorted(s for m, s in dense if m == model and (model, 0.0, s) in reference)
+        if not seeds:
+            continue
+        sft = [reference[(model, 0.0, s)] for s in seeds]
+        rl = [dense[(model, s)] for s in seeds]
+        rows.append(f"| {short(model)} | dense | 0 | {_mean_sd(sft)} | {_mean_sd(rl)} | | "
+                    f"RL gain {_mean_sd(np.subtract(rl, sft))} points |")  # fmt: skip
+        for recipe in PRUNED:
+            for ratio in sorted(
+                {r["target"] for r in results if r["model"] == model and r["recipe"] == recipe}
+            ):
+                kept = {
+                    r["seed"]: 100 * gain_kept(score(r), reference[(model, ratio, r["seed"])],
+                                               dense[(model, r["seed"])], reference[(model, 0.0, r["seed"])])
+                    for r in results
+                    if r["model"] == model and r["recipe"] == recipe and r["target"] == ratio
+                    and r["seed"] in seeds and (model, ratio, r["seed"]) in reference
+                }  # fmt: skip
+                if not kept:
+                    continue
+                pruned = [reference[(model, ratio, s)] for s in kept]
+                arm = [score(r) for r in results if r["model"] == model and r["recipe"] == recipe
+                       and r["target"] == ratio and r["seed"] in kept]  # fmt: skip
+                per_seed = ", ".join(f"s{s} {v:+.0f}%" for s, v in sorted(kept.items()))
+                rows.append(f"| {short(model)} | {recipe} | {ratio:g} | {_mean_sd(pruned)} | {_mean_sd(arm)} "
+                            f"| {per_seed} | {_mean_sd(list(kept.values()), 0)}% |")  # fmt: skip
+    if not rows:
+        return None
+    metric = "AvgImprove %" if module == "mpc" else "accuracy %"
+    return "\n".join([
+        f"### RL gain kept, {module} module",
+        "",
+        "(arm - the dense SFT model pruned once to the arm's ratio, no RL) / (dense arm - dense SFT model), per "
+        f"seed. Columns: the pruned SFT model's {metric} (dense: the SFT model's), the arm's (dense: after RL).",
+        "",
+        "| model | arm | ratio | SFT model pruned once | arm | RL gain kept per seed | mean ± sd |",
+        "|---|---|---:|---:|---:|---|---:|",
+        *rows,
+    ])  # fmt: skip
+
+
 def _per_point(removed: float, lost: float) -> float:
     """Millions of parameters removed per point lost; a loss under the table's 0.05 points (float noise of the
     same answers) or a gain is no loss (infinite)."""
@@ -297,7 +349,8 @@ def time_report(found: dict[str, list[dict]]) -> str:
 
 
 def sections(results_dir: Path, figures: Path) -> dict[str, str]:
-    """The report's sections (Markdown) by name ('v1', 'mpc', 'decision', 'cascade', 'deploy', 'time'), those
+    """The report's sections (Markdown) by name ('v1', 'mpc', 'mpc-gain-kept', 'decision', ..., 'cascade', 'deploy',
+    'time'), those
     the results JSONs in ``results_dir`` have, in order; writes their figures into ``figures``."""
     found = load_results(results_dir)
     parts = {"v1": V1_NOTE} if any(r.get("v1") for r in found["arm"]) else {}
@@ -305,6 +358,9 @@ def sections(results_dir: Path, figures: Path) -> dict[str, str]:
         results = [r for r in found["arm"] if r["module"] == module]
         if results:
             parts[module] = module_report(module, results, figures)
+            gains = gain_report(module, results, found["reference"])
+            if gains:
+                parts[f"{module}-gain-kept"] = gains
     if found["cascade"]:
         parts["cascade"] = cascade_report(found["cascade"], figures)
     if found["deploy"]:

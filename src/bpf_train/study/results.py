@@ -29,9 +29,9 @@ def without_lists(mapping: dict) -> dict:
 
 
 def load_results(folder: Path) -> dict[str, list[dict]]:
-    """The results JSONs of ``folder`` by kind ('arm', 'cascade', 'deploy'); an arm file with no kind is from
+    """The results JSONs of ``folder`` by kind ('arm', 'reference', 'cascade', 'deploy'); an arm file with no kind is from
     study v1 (:data:`V1_NOTE`, marked ``"v1": True``), an MPC arm."""
-    found: dict[str, list[dict]] = {"arm": [], "cascade": [], "deploy": []}
+    found: dict[str, list[dict]] = {"arm": [], "reference": [], "cascade": [], "deploy": []}
     for path in sorted(Path(folder).glob("*.json")):
         result = json.loads(path.read_text())
         if "kind" not in result:
