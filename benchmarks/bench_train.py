@@ -10,7 +10,9 @@ backward passes and the optimizer step. Figures are medians over the run's GRPO 
 second of the RL stage (every step's whole time, pruning events included): generated tokens (the completions'
 tokens) and trained tokens (prompt and completion tokens of the batches the policy trained on, TRL's
 ``num_tokens``; one pass per batch, GRPO's ``num_iterations`` 1). Several presets or run folders are
-reported side by side; run them in one invocation, alone on the machine, so that the rates compare.
+reported side by side; run them in one invocation, alone on the machine, so that the rates compare. Saves
+benchmarks/results/performance/bench_train.json and writes the table into docs/performance.md (block
+``bench_train``; ``--from-results`` renders it again).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_results import DOCS, RESULTS, add_arguments, measured, publish
 from bpf_train.config import RunConfig, resolve
 from bpf_train.presets import PRESETS
 from bpf_train.run import run
@@ -78,21 +81,16 @@ def describe(folder: Path) -> dict[str, float]:
     print(f"  {'total':10s} {sum(results['seconds'].values()):7.0f}")
     evaluation = results["eval"]
     if "avg_improve" in evaluation:
-        print(f"AvgImprove {evaluation['avg_improve']:.1f}%, parse rate {100 * evaluation['parse_rate']:.0f}%")
+        print(
+            f"AvgImprove {evaluation['avg_improve']:.1f}%, parse rate {100 * evaluation['parse_rate']:.0f}%"
+        )
     completions = config.rl_prompts_per_step * config.group_size
     shape = f"{config.rl_prompts_per_step} x {config.group_size}, <= {config.completion_tokens} tokens"
     return {"run": str(config.preset or folder), "shape": shape, **figures, **rates(log, completions)}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--run-dir", type=Path, nargs="+", help="finished runs to read instead of training")
-    parser.add_argument("--preset", nargs="+", default=["cpu-quick"], choices=tuple(PRESETS),
-                        help="train a fresh run of each, one after the other")  # fmt: skip
-    parser.add_argument("--recipe", default="bpf-sft-rl")
-    args = parser.parse_args()
+def measure(args: argparse.Namespace) -> dict:
+    """Train the presets' runs (unless ``--run-dir``) and describe each."""
     folders = args.run_dir
     if folders is None:
         scratch = Path(tempfile.mkdtemp(prefix="bench-train-"))
@@ -100,13 +98,37 @@ def main() -> None:
         for preset in args.preset:
             folders.append(scratch / preset)
             run(resolve(preset, overrides={"recipe": args.recipe, "run_dir": str(folders[-1])}))
-    rows = [describe(folder) for folder in folders]
-    print("\n| run | prompts x completions per step | tokens per completion | step s | generated tokens/s "
-          "| trained tokens/s |")  # fmt: skip
-    print("|---|---|---:|---:|---:|---:|")
-    for row in rows:
-        print(f"| {row['run']} | {row['shape']} | {row['tokens per completion']:.0f} | {row['step']:.1f} "
-              f"| {row['generated tokens/s']:.1f} | {row['trained tokens/s']:.0f} |")  # fmt: skip
+    return {"rows": [{**describe(folder), "folder": str(folder)} for folder in folders]}
+
+
+def page_table(record: dict) -> str:
+    """The RL stage of each run side by side: its shape, the step's split and the token rates."""
+    lines = [
+        "| run | prompts x completions per step | tokens per completion | step s | generation s | rewards s "
+        "| training pass s | generated tokens/s | trained tokens/s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in record["rows"]:
+        lines.append(
+            f"| {row['run']} | {row['shape']} | {row['tokens per completion']:.0f} | {row['step']:.1f} "
+            f"| {row['generation']:.1f} | {row['rewards']:.1f} | {row['forward/backward/optimizer']:.1f} "
+            f"| {row['generated tokens/s']:.1f} | {row['trained tokens/s']:.0f} |"
+        )
+    return "\n".join(lines) + f"\n\nCommand: `{record['command']}` (medians over the GRPO steps)."
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--run-dir", type=Path, nargs="+", help="finished runs to read instead of training")
+    parser.add_argument("--preset", nargs="+", default=["cpu-quick"], choices=tuple(PRESETS),
+                        help="train a fresh run of each, one after the other")  # fmt: skip
+    parser.add_argument("--recipe", default="bpf-sft-rl")
+    add_arguments(parser, RESULTS / "performance" / "bench_train.json", DOCS / "performance.md")
+    args = parser.parse_args(argv)
+    record = measured(args, lambda: measure(args))
+    publish(args, {"bench_train": page_table(record)})
 
 
 if __name__ == "__main__":
