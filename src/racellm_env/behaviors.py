@@ -94,7 +94,7 @@ def _composed(name: str, pair: tuple[str, str]) -> Behavior:
         f"{a.description} and {b.description.replace('drive ', '', 1)}",
         "-",
         float(np.sqrt(((a.penalty / a.tolerance) ** 2 + (b.penalty / b.tolerance) ** 2) / 2)),
-        f"sqrt((({a.residual}) / {a.tolerance:g})^2 + (({b.residual}) / {b.tolerance:g})^2) / 2)",
+        f"sqrt(((({a.residual}) / {a.tolerance:g})^2 + (({b.residual}) / {b.tolerance:g})^2) / 2)",
         1.0,
     )
 

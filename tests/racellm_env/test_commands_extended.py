@@ -42,6 +42,8 @@ def test_the_combined_error_is_the_rms_of_the_parts_over_their_tolerances():
     combined = check_behavior("centerline+refvel")
     assert combined.unit == "-" and combined.tolerance == 1.0
     assert combined.penalty == pytest.approx(np.sqrt(((1.0 / 0.15) ** 2 + (5.0 / 0.3) ** 2) / 2))
+    # its residual as the decision module's reasoning states it: the same formula, written out
+    assert combined.residual == "sqrt((((centre_offset) / 0.15)^2 + ((v - V) / 0.3)^2) / 2)"
 
 
 def test_composed_references_merge_their_parts_and_the_speed_wins():
