@@ -2,6 +2,7 @@
 
     python benchmarks/headroom.py                      # the full benchmark (hours on 2 busy cores)
     python benchmarks/headroom.py --episodes 6 --train-episodes 4 --candidates 12 --sb3-timesteps 256
+    python benchmarks/headroom.py --target-speeds grid  # refvel commands name their speed, as the paper's
 
 Every row answers the same held-out episodes: RaceLLM-v0 with ``conditions="held_out"`` (grip, mass,
 delay, start speed and track drawn per episode) and the evaluation commands (``split="eval"``), episode
@@ -20,10 +21,20 @@ the reference rule (1 to 4 parameters each scaled by a log-uniform factor in [1/
 speed bounds scale the commanded speed), the same for every behaviour and episode. No LLM row: no
 LLM controller of this project has been trained on the conditions yet.
 
+``--target-speeds relative`` (the default) makes the refvel commands relative ("Slow down by 20%",
+``RaceLLM-v0(target_speeds="relative")``): their target is the change applied to the car's speed when
+the command is given, which only the state history shows. A candidate answers a command as a lookup table
+would, from the command alone: each carries a *base speed* (seeded, uniform in :data:`BASE_SPEEDS`), its
+guess of the current speed, and answers the change applied to it. The single answer is then the best
+candidate, base speed included, on the training episodes; the oracle the best one per held-out episode.
+The reference row alone applies the rule to the true target (it reads the current speed). With
+``grid`` the commands name their speed and every candidate copies it.
+
 AvgImprove as in the paper and ``bpf_train.evaluate``: the mean over behaviours of the mean
 ``(E_default - E) / E_default`` over episodes, in percent, with its standard error over episodes.
-Writes ``benchmarks/results/adaptive/headroom.json`` (a list of rows ``{name, kind, avg_improve,
-avg_improve_se, per_behavior}``, ``per_behavior`` in fractions), beside it ``headroom-episodes.json``
+Writes ``benchmarks/results/adaptive/headroom.json`` (``headroom-grid.json`` for grid; a list of rows
+``{name, kind, avg_improve, avg_improve_se, per_behavior}``, ``per_behavior`` in fractions), beside it
+``headroom-episodes.json``
 (the candidates, the chosen single answers, and every held-out episode's command, track, conditions and
 per-candidate improvements), and the table, with the conditions' ranges, into ``docs/adaptive.md``.
 """
@@ -56,6 +67,9 @@ TARGET_GAP = 15.0
 TARGET_COMPLETION = 0.8
 """Share of held-out episodes the default MPC must finish on the track."""
 SCALE = 3.0
+BASE_SPEEDS = (2.0, 7.5)
+"""Range of the candidates' guesses of the current speed for relative commands, m/s (the cars' speeds at
+the end of the warm-up lie in about 3.5-7 m/s on the held-out suite)."""
 EDITABLE = ("qv", "qn", "qalpha", "qac", "qddelta", "alat_max", "a_min", "a_max", "v_min", "v_max", "track_safety_margin")
 
 
@@ -67,6 +81,20 @@ def candidates(count: int, seed: int = 0) -> list[dict[str, float] | None]:
         names = rng.choice(EDITABLE, size=int(rng.integers(1, 5)), replace=False)
         found.append({str(n): float(np.exp(rng.uniform(-np.log(SCALE), np.log(SCALE)))) for n in names})
     return found
+
+
+def base_speeds(count: int, seed: int = 1) -> list[float]:
+    """Each candidate's guess of the current speed (for relative commands), seeded, uniform in BASE_SPEEDS."""
+    return [round(float(v), 2) for v in np.random.default_rng(seed).uniform(*BASE_SPEEDS, count)]
+
+
+def answered_speed(start: dict, base: float | None) -> float | None:
+    """The target speed a candidate answers: the command's own, or for a relative command (``base`` given)
+    its change applied to the candidate's base speed, the command alone being known."""
+    change = start["speed_change"]
+    if change is None or base is None:
+        return start["target_speed"]
+    return behaviors.SpeedChange(**change).target(base)
 
 
 def answer(candidate: dict[str, float] | None, behavior: str, speed: float | None) -> dict[str, float]:
@@ -83,22 +111,23 @@ def answer(candidate: dict[str, float] | None, behavior: str, speed: float | Non
 
 def drive(env, seed: int, behavior: str, params_of) -> tuple[float, bool, dict]:
     """Improvement, completion and the episode (command, track, conditions) answered by
-    ``params_of(target_speed)``."""
+    ``params_of(start_info)``."""
     _, start = env.reset(seed=seed, options={"behavior": behavior})
-    _, _, _, _, info = env.step(format_answer(params_of(start["target_speed"]), "headroom search"))
+    _, _, _, _, info = env.step(format_answer(params_of(start), "headroom search"))
     events = info["events"]
-    episode = {k: start[k] for k in ("command", "target_speed", "track", "conditions")}
+    episode = {k: start[k] for k in ("command", "target_speed", "speed_change", "track", "conditions")}
     return float(info["improvement"]), events["left_track_at"] is None and events["crashed_at"] is None, episode
 
 
-def score_matrix(env, seeds, behavior: str, pool) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-    """Improvements and completions, shape (candidates, episodes), and the episodes."""
+def score_matrix(env, seeds, behavior: str, pool, bases) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Improvements and completions, shape (candidates, episodes), and the episodes; candidate ``k``
+    answers at ``answered_speed(start, bases[k])``."""
     gains, done = np.zeros((len(pool), len(seeds))), np.zeros((len(pool), len(seeds)), bool)
     episodes = []
     for j, seed in enumerate(seeds):
         for k, candidate in enumerate(pool):
             gains[k, j], done[k, j], episode = drive(
-                env, seed, behavior, lambda v, c=candidate: answer(c, behavior, v)
+                env, seed, behavior, lambda s, c=candidate, b=bases[k]: answer(c, behavior, answered_speed(s, b))
             )
         episodes.append({"seed": seed, **episode})
     return gains, done, episodes
@@ -146,14 +175,26 @@ def main() -> None:
     )
     parser.add_argument("--warmup", type=float, default=2.0, help="seconds driven with the defaults before the prompt")
     parser.add_argument("--sb3-timesteps", type=int, default=8192, help="PPO training steps (0 skips the row)")
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/adaptive/headroom.json")
+    parser.add_argument(
+        "--target-speeds", choices=("relative", "grid"), default="relative",
+        help="refvel commands: 'relative' (a change of the current speed) or 'grid' (they name their speed)",
+    )
+    parser.add_argument("--out", type=Path, default=None, help="default: headroom.json, headroom-grid.json for grid")
     parser.add_argument("--page", type=Path, default=ROOT / "docs/adaptive.md")
     args = parser.parse_args()
     started = time.time()
-    common = {"duration": args.duration, "warmup": args.warmup}
+    relative = args.target_speeds == "relative"
+    suffix = "" if relative else "-grid"
+    out = args.out or ROOT / f"benchmarks/results/adaptive/headroom{suffix}.json"
+    common = {"duration": args.duration, "warmup": args.warmup, "target_speeds": args.target_speeds}
     held_out = gym.make("RaceLLM-v0", conditions="held_out", split="eval", **common)
     train = gym.make("RaceLLM-v0", conditions="train", split="train", **common)
     pool = candidates(args.candidates)
+    # relative: every candidate but the defaults guesses the current speed; the reference reads it (last)
+    bases = base_speeds(len(pool)) if relative else [None] * len(pool)
+    if relative:
+        pool, bases = [*pool, {}], [None, *bases[1:], None]
+    searched = len(pool) - relative  # the reference reading the state is not a search candidate
     held_seeds = range(HELD_OUT_SEED, HELD_OUT_SEED + args.episodes)
     train_seeds = range(TRAIN_SEED, TRAIN_SEED + args.train_episodes)
 
@@ -161,15 +202,17 @@ def main() -> None:
     done: dict[str, dict[str, np.ndarray]] = {k: {} for k in gains}
     chosen, record = {}, []
     for b in behaviors.BEHAVIORS:
-        train_gains, _, _ = score_matrix(train, train_seeds, b, pool)
+        train_gains, _, _ = score_matrix(train, train_seeds, b, pool[:searched], bases)
         best = int(np.argmax(train_gains.mean(axis=1)))
         chosen[b] = pool[best]
-        test_gains, test_done, episodes = score_matrix(held_out, held_seeds, b, pool)
+        if relative and b == "refvel" and bases[best] is not None:
+            chosen[b] = {**pool[best], "base_speed": bases[best]}
+        test_gains, test_done, episodes = score_matrix(held_out, held_seeds, b, pool, bases)
         for j, episode in enumerate(episodes):
             record.append({"behavior": b, **episode, "gains": test_gains[:, j].tolist(), "completed": test_done[:, j].tolist()})
-        oracle = np.argmax(test_gains, axis=0)
+        oracle = np.argmax(test_gains[:searched], axis=0)
         columns = np.arange(len(held_seeds))
-        for key, k in (("default", 0), ("reference", 1), ("single", best)):
+        for key, k in (("default", 0), ("reference", len(pool) - 1 if relative else 1), ("single", best)):
             gains[key][b], done[key][b] = test_gains[k], test_done[k]
         gains["oracle"][b], done["oracle"][b] = test_gains[oracle, columns], test_done[oracle, columns]
         print(f"{b}: single answer {chosen[b]} (train mean {train_gains[best].mean():+.3f}); "
@@ -192,15 +235,16 @@ def main() -> None:
                 sb3[b].append(info["improvement"])
         rows.append(row(f"SB3 PPO, {args.sb3_timesteps} steps", "sb3", {b: np.array(v) for b, v in sb3.items()}))
 
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rows, indent=1) + "\n")
-    details = {"candidates": pool, "single_answers": chosen, "held_out_episodes": record}
-    args.out.with_name(args.out.stem + "-episodes.json").write_text(json.dumps(details, indent=1) + "\n")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=1) + "\n")
+    details = {"candidates": pool, "base_speeds": bases, "single_answers": chosen, "held_out_episodes": record}
+    out.with_name(out.stem + "-episodes.json").write_text(json.dumps(details, indent=1) + "\n")
     completion = float(np.mean([done["default"][b].mean() for b in behaviors.BEHAVIORS]))
     gap = rows[3]["avg_improve"] - rows[2]["avg_improve"]
     command = " ".join(["python benchmarks/headroom.py", *sys.argv[1:]])
     note = (
-        f"`{command}`: {args.episodes} held-out episodes per behaviour, {args.train_episodes} training episodes "
+        f"`{command}`: refvel commands {'relative to the current speed' if relative else 'naming their speed'}, "
+        f"{args.episodes} held-out episodes per behaviour, {args.train_episodes} training episodes "
         f"per behaviour for the single-answer search, {args.candidates} candidates, "
         f"{'one lap' if args.duration is None else f'{args.duration:g} s'} driven after a {args.warmup:g} s "
         f"warm-up, PPO {args.sb3_timesteps} steps; {time.time() - started:.0f} s. "
@@ -210,7 +254,7 @@ def main() -> None:
         "Single answers chosen: " + "; ".join(f"{b} {chosen[b]}" for b in behaviors.BEHAVIORS) + "."
     )
     write_block(args.page, "conditions", conditions.markdown_table())
-    write_block(args.page, "headroom", markdown(rows, note))
+    write_block(args.page, f"headroom{suffix}", markdown(rows, note))
     print(markdown(rows, note))
 
 

@@ -335,15 +335,83 @@ COMPOSED_PHRASINGS: Mapping[str, Mapping[str, tuple[str, ...]]] = {
 """Phrasings of the composed behaviours per split (the evaluation ones never seen in training)."""
 
 SPLITS = ("train", "eval")
+TARGET_SPEEDS = ("grid", "continuous", "relative")
+"""How sampled ``refvel`` commands get their speed (:func:`sample_command`'s ``speeds``)."""
+
+
+@dataclass(frozen=True)
+class SpeedChange:
+    """A change of the current speed, as a relative command asks for it: ``factor * v_now + delta``."""
+
+    factor: float = 1.0
+    delta: float = 0.0
+
+    def target(self, speed_now: float) -> float:
+        """The target speed, m/s: the change applied to ``speed_now`` (the car's speed when the command is
+        given), rounded to 0.01 m/s and clipped to :data:`CONTINUOUS_SPEEDS`."""
+        low, high = CONTINUOUS_SPEEDS
+        return float(np.clip(round(self.factor * float(speed_now) + self.delta, 2), low, high))
+
+
+RELATIVE_PERCENTS, RELATIVE_DELTAS = (10, 20, 30, 40, 50), (0.5, 1.0, 1.5, 2.0)
+"""The changes of training relative commands: percent of the current speed, and m/s."""
+_TRAIN_RELATIVE = (  # template, unit of its number, sign of the change
+    ("Drive {}% slower than you are now", "%", -1),
+    ("Slow down by {}%", "%", -1),
+    ("Take {}% off your current speed", "%", -1),
+    ("Drive {}% faster than you are now", "%", 1),
+    ("Speed up by {}%", "%", 1),
+    ("Slow down by {} m/s", "m/s", -1),
+    ("Drive {} m/s slower than now", "m/s", -1),
+    ("Go {} m/s faster than you are going", "m/s", 1),
+)
+
+
+def _change(unit: str, sign: int, value: float) -> SpeedChange:
+    return SpeedChange(1 + sign * value / 100) if unit == "%" else SpeedChange(1.0, sign * value)
+
+
+RELATIVE_PHRASINGS: Mapping[str, tuple[tuple[str, SpeedChange], ...]] = {
+    "train": (
+        *(
+            (template.format(f"{value:g}"), _change(unit, sign, value))
+            for template, unit, sign in _TRAIN_RELATIVE
+            for value in (RELATIVE_PERCENTS if unit == "%" else RELATIVE_DELTAS)
+        ),
+        ("Keep the speed you are driving at now", SpeedChange()),
+        ("Hold your current speed", SpeedChange()),
+    ),
+    "eval": (
+        ("Reduce your current speed by 25%", SpeedChange(0.75)),
+        ("Increase your speed by 15 percent", SpeedChange(1.15)),
+        ("Brake down by 0.75 m/s from your current speed", SpeedChange(1.0, -0.75)),
+        ("please go 35% slower than you are driving now", SpeedChange(0.65)),
+        ("Stay at the speed you have right now", SpeedChange()),
+    ),
+}
+"""Relative ``refvel`` commands per split (``speeds="relative"`` in :func:`sample_command`): a phrasing and
+the change of the current speed it asks for. No phrasing is in both splits, and the evaluation changes
+(-25%, +15%, -0.75 m/s, -35%, none) are off the training ones (:data:`RELATIVE_PERCENTS`, :data:`RELATIVE_DELTAS`)."""
 
 
 @dataclass(frozen=True)
 class Command:
-    """A driver's command: its text, the behaviour it asks for and, for ``refvel``, the target speed."""
+    """A driver's command: its text, the behaviour it asks for and, for ``refvel``, the target speed.
+
+    A relative command (``change`` set) names no speed: its ``target_speed`` is ``None`` until
+    :meth:`resolved` applies the change to the car's speed at the moment it is given.
+    """
 
     text: str
     behavior: str
     target_speed: float | None = None
+    change: SpeedChange | None = None
+
+    def resolved(self, speed_now: float) -> Command:
+        """This command with its target speed fixed: a relative one's from ``speed_now``, any other as is."""
+        if self.change is None or self.target_speed is not None:
+            return self
+        return Command(self.text, self.behavior, self.change.target(speed_now), self.change)
 
 
 def commands(split: str, behavior: str | None = None) -> tuple[Command, ...]:
@@ -372,15 +440,20 @@ def sample_command(
     split: str,
     behavior: str | None = None,
     target_speed: float | None = None,
-    continuous: bool = False,
+    speeds: str = "grid",
 ) -> Command:
     """A random command of ``split``: a behaviour (uniform over the paper's four, unless given; composed
     ones only when given), then one of its phrasings.
 
     ``target_speed`` (behaviours with a speed only) renders a phrasing at that speed instead of the
-    split's own; ``continuous`` draws it from :data:`CONTINUOUS_SPEEDS` instead of the split's grid.
+    split's own. ``speeds`` (:data:`TARGET_SPEEDS`) says where other speeds come from: ``"grid"``, the
+    split's own; ``"continuous"``, :data:`CONTINUOUS_SPEEDS`; ``"relative"``, a plain ``refvel`` command
+    is one of :data:`RELATIVE_PHRASINGS` (a change of the current speed, resolved by the env once the car
+    drives; composed ones keep the grid).
     """
     check_split(split)
+    if speeds not in TARGET_SPEEDS:
+        raise ValueError(f"speeds must be one of {', '.join(TARGET_SPEEDS)}, got {speeds!r}")
     name = check_behavior(behavior).name if behavior is not None else str(rng.choice(list(BEHAVIORS)))
     if target_speed is not None and not needs_speed(name):
         raise ValueError(f"target_speed is only for the refvel behaviour (alone or composed), not {name!r}")
@@ -388,10 +461,13 @@ def sample_command(
         phrasings = COMPOSED_PHRASINGS[split][name]
     else:
         phrasings = (EVAL_PHRASINGS if split == "eval" else TRAIN_PHRASINGS)[name]
+    if name == "refvel" and target_speed is None and speeds == "relative":
+        text, change = RELATIVE_PHRASINGS[split][int(rng.integers(len(RELATIVE_PHRASINGS[split])))]
+        return Command(text, name, change=change)
     index = int(rng.integers(len(phrasings)))
     if not needs_speed(name):
         return _command(phrasings[index], name, None)
-    if target_speed is None and continuous:
+    if target_speed is None and speeds == "continuous":
         target_speed = continuous_speed(rng)
     elif target_speed is None:
         target_speed = (

@@ -45,12 +45,12 @@ def resets(
     env = gymnasium.make(env_id_, **env_kwargs)
     split = env.unwrapped.config.split
     rng = np.random.default_rng(seed)
-    behaviors_ = env.unwrapped.config.behaviors
+    behaviors_, speeds = env.unwrapped.config.behaviors, env.unwrapped.config.target_speeds
     rows = []
     indices = range(count) if progress is None else progress(range(count), count, f"{env_id_} episodes")
     for i in indices:
         behavior = behaviors_[int(rng.integers(len(behaviors_)))]
-        options = {"command": behaviors.sample_command(rng, split, behavior)}
+        options = {"command": behaviors.sample_command(rng, split, behavior, speeds=speeds)}
         env_seed = seed * 1_000_003 + i
         rows.append((env_seed, *env.reset(seed=env_seed, options=options)))
     env.close()

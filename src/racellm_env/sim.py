@@ -209,6 +209,11 @@ class Drive:
     def samples(self) -> int:
         return self.log.shape[1]
 
+    @property
+    def speed(self) -> float:
+        """The car's speed at the last sample, m/s."""
+        return float(self.log[LOG.index("vx"), -1])
+
     def copy(self) -> Drive:
         """An independent copy (the closed-loop functions are shared)."""
         twin = object.__new__(Drive)

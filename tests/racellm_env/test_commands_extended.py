@@ -1,23 +1,27 @@
-"""Commands beyond the paper's four: composed behaviours, continuous target speeds, held-out phrasings."""
+"""Commands beyond the paper's four: composed behaviours, continuous and relative target speeds, held-out
+phrasings."""
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
 import racellm_env  # noqa: F401
-from racellm_env import behaviors
+from racellm_env import behaviors, episodes
 from racellm_env.behaviors import (
     BEHAVIORS,
     COMPOSED,
     COMPOSED_PHRASINGS,
     CONTINUOUS_SPEEDS,
+    RELATIVE_PHRASINGS,
     TRAIN_SPEEDS,
+    SpeedChange,
     check_behavior,
     normalize_command,
     reference_params,
     sample_command,
 )
 from racellm_env.envs import NumericParams
+from racellm_env.envs.history import NAMES
 from racellm_env.prompts import format_answer
 from racellm_env.sim import Task, simulate
 
@@ -67,7 +71,7 @@ def test_composed_phrasings_have_a_held_out_set_and_a_speed_exactly_when_needed(
 
 def test_continuous_speeds_stay_off_the_training_grid():
     rng = np.random.default_rng(0)
-    speeds = [sample_command(rng, "train", "refvel", continuous=True).target_speed for _ in range(300)]
+    speeds = [sample_command(rng, "train", "refvel", speeds="continuous").target_speed for _ in range(300)]
     assert all(CONTINUOUS_SPEEDS[0] <= v <= CONTINUOUS_SPEEDS[1] for v in speeds)
     assert not set(speeds) & set(TRAIN_SPEEDS)
     assert min(speeds) < 1.0 and max(speeds) > 5.0 and len(set(speeds)) > 100
@@ -89,7 +93,7 @@ def test_the_env_samples_composed_commands_at_continuous_speeds_and_scores_them(
     ("fields", "message"),
     [
         ({"behaviors": ("fly",)}, "choose one of centerline, refvel, reverse, smooth, centerline\\+refvel"),
-        ({"target_speeds": "fast"}, "config.target_speeds must be 'grid' or 'continuous'"),
+        ({"target_speeds": "fast"}, "config.target_speeds must be one of grid, continuous, relative"),
     ],
 )
 def test_bad_command_options_are_refused(fields, message):
@@ -103,3 +107,50 @@ def test_a_composed_command_with_a_speed_needs_one():
         env.reset(seed=0, options={"command": "Stay in the middle", "behavior": "centerline+refvel"})
     with pytest.raises(ValueError, match="a centerline\\+refvel task needs a target_speed"):
         Task("centerline+refvel")
+
+
+def test_relative_phrasings_are_held_out_and_their_changes_apply_to_the_current_speed():
+    train = {normalize_command(text) for text, _ in RELATIVE_PHRASINGS["train"]}
+    held_out = {normalize_command(text) for text, _ in RELATIVE_PHRASINGS["eval"]}
+    assert len(held_out) == 5 and not train & held_out
+    assert set(RELATIVE_PHRASINGS["eval"]).isdisjoint(RELATIVE_PHRASINGS["train"])
+    assert dict(RELATIVE_PHRASINGS["train"])["Slow down by 20%"] == SpeedChange(0.8)
+    assert dict(RELATIVE_PHRASINGS["train"])["Go 1.5 m/s faster than you are going"] == SpeedChange(1.0, 1.5)
+    assert SpeedChange(0.8).target(4.0) == 3.2 and SpeedChange(1.0, -0.75).target(3.333) == 2.58
+    assert SpeedChange(1.5).target(5.0) == CONTINUOUS_SPEEDS[1] and SpeedChange(1.0, -2).target(1.0) == 0.5
+    command = sample_command(np.random.default_rng(0), "eval", "refvel", speeds="relative")
+    assert command.target_speed is None and command.change is not None
+    assert command.resolved(4.0).target_speed == command.change.target(4.0)
+    assert sample_command(np.random.default_rng(0), "eval", "smooth", speeds="relative").change is None
+    with pytest.raises(ValueError, match="speeds must be one of grid, continuous, relative"):
+        sample_command(np.random.default_rng(0), "eval", "refvel", speeds="fast")
+
+
+def test_a_relative_command_takes_its_target_from_the_state_history_and_rows_rebuild_it():
+    config = {"target_speeds": "relative", "behaviors": ("refvel",), **SHORT}
+    env_seed, observation, info = episodes.resets("RaceLLM-v0", 3, 0, config)[2]
+    change = SpeedChange(**info["speed_change"])
+    speed_now = float(observation["history"][-1, NAMES.index("v")])
+    assert info["target_speed"] == change.target(speed_now)
+    assert (info["command"], change) in RELATIVE_PHRASINGS["train"]
+    # the episode as sampled, and as its row rebuilds it (the command's text with the resolved target)
+    sampled = behaviors.Command(info["command"], "refvel", change=change)
+    row = {"command": info["command"], "behavior": "refvel", "target_speed": info["target_speed"]}
+    answer = format_answer(reference_params("refvel", info["target_speed"]), "hold it")
+    steps = []
+    for options in ({"command": sampled}, episodes.env_options(row)):
+        env = gym.make("RaceLLM-v0", **config)
+        _, start = env.reset(seed=env_seed, options=options)
+        assert start["target_speed"] == info["target_speed"]
+        steps.append(env.step(answer))
+    assert steps[0][1] == steps[1][1] and steps[0][4]["improvement"] > 0
+    numeric = NumericParams(gym.make("RaceLLM-v0", split="eval", **config))
+    vector, start = numeric.reset(seed=4)
+    factor, delta = start["speed_change"].values()
+    assert vector.shape == numeric.observation_space.shape
+    assert vector[4] == 0.0 and list(vector[-2:]) == pytest.approx([factor, delta])  # the change, no target
+
+
+def test_the_decision_env_refuses_relative_commands():
+    with pytest.raises(ValueError, match="target_speeds='relative' is a RaceLLM-v0 option"):
+        gym.make("RaceLLMDecision-v0", target_speeds="relative")

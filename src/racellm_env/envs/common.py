@@ -53,8 +53,10 @@ class SharedConfig:
         default="grid",
         metadata=_help(
             "Target speeds of sampled commands: 'grid' (the split's own: 1.0-5.0 m/s in 0.1 steps for "
-            "train, the paper's five for eval) or 'continuous' (0.5-6.0 m/s at 0.01 m/s, never on the "
-            "training grid)."
+            "train, the paper's five for eval), 'continuous' (0.5-6.0 m/s at 0.01 m/s, never on the "
+            "training grid) or 'relative' (refvel commands ask for a change of the current speed, e.g. "
+            "'Slow down by 20%': the target is the change applied to the car's speed when the command is "
+            "given, so only the state history tells it; racellm_env.behaviors.RELATIVE_PHRASINGS)."
         ),
     )
     warmup: float = field(
@@ -103,8 +105,11 @@ class SharedConfig:
             behaviors.check_behavior(name)
         check_track(self.track)
         check_style(self.prompt_style)
-        if self.target_speeds not in ("grid", "continuous"):
-            raise ValueError(f"config.target_speeds must be 'grid' or 'continuous', got {self.target_speeds!r}")
+        if self.target_speeds not in behaviors.TARGET_SPEEDS:
+            raise ValueError(
+                f"config.target_speeds must be one of {', '.join(behaviors.TARGET_SPEEDS)}, "
+                f"got {self.target_speeds!r}"
+            )
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
         if not (isinstance(self.history_samples, int) and 1 <= self.history_samples <= 200):
@@ -239,13 +244,12 @@ def choose_command(
             behavior = (
                 "refvel" if speed is not None else config.behaviors[int(rng.integers(len(config.behaviors)))]
             )
-        continuous = config.target_speeds == "continuous"
-        chosen = behaviors.sample_command(rng, config.split, behavior, speed, continuous)
+        chosen = behaviors.sample_command(rng, config.split, behavior, speed, config.target_speeds)
     return check_command(chosen)
 
 
 def check_command(command: behaviors.Command) -> behaviors.Command:
-    if behaviors.needs_speed(command.behavior):
+    if behaviors.needs_speed(command.behavior) and command.change is None:
         behaviors.check_target_speed(command.target_speed)
     text = command.text
     if not text.strip() or len(text) > MAX_COMMAND_CHARS:

@@ -42,6 +42,11 @@ class DecisionConfig(common.SharedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        if self.target_speeds == "relative":
+            raise ValueError(
+                "target_speeds='relative' is a RaceLLM-v0 option: a decision case draws its parameters before "
+                "the car drives, when a relative command has no target yet; use 'grid' or 'continuous'"
+            )
         common.check_seconds("settle", self.settle)
         weights = np.asarray(self.style_weights, dtype=float)
         if (

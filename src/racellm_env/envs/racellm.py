@@ -105,7 +105,10 @@ class RaceLLMEnv(gym.Env):
     two at once (``"centerline+refvel"``, ``"smooth+refvel"``, ``"centerline+smooth"``; their combined
     error is ``sqrt(((E_a / tol_a)^2 + (E_b / tol_b)^2) / 2)``, see :mod:`racellm_env.behaviors`), with
     their own train and held-out phrasings; ``target_speeds="continuous"`` draws target speeds from
-    0.5-6.0 m/s at 0.01 m/s, never on the 0.1 m/s training grid.
+    0.5-6.0 m/s at 0.01 m/s, never on the 0.1 m/s training grid; ``target_speeds="relative"`` makes
+    ``refvel`` commands ask for a change of the current speed ("Slow down by 20%"): the target is the
+    change applied to the car's speed at the end of the warm-up (the last row of the state history),
+    rounded to 0.01 m/s and clipped to 0.5-6.0 m/s, and ``info["target_speed"]`` reports it.
 
     **Conditions** (``conditions="train"`` or ``"held_out"``; off by default, which is RobotxR1's task
     bit for bit): each reset draws the car's tyre grip, mass, actuation delay and start speed and the
@@ -157,15 +160,16 @@ class RaceLLMEnv(gym.Env):
         super().reset(seed=seed)
         options = common.check_options(options, common.RESET_OPTIONS)
         config = self.config
-        self._command = common.choose_command(self.np_random, config, options)
+        command = common.choose_command(self.np_random, config, options)
         self._conditions, track = common.choose_conditions(self.np_random, config, options)
-        self._task = sim.Task(
-            self._command.behavior, self._command.target_speed, track, config.duration, config.warmup
-        )
         self._start = common.check_params(options.get("params", {}))
         self._sim_seed = int(self.np_random.integers(2**31 - 1))
         self._drive = sim.Drive(track, self._sim_seed, config.solver, self._start, self._conditions)
         self._drive.drive(self._start, config.warmup)
+        self._command = command.resolved(self._drive.speed)  # a relative command's target: from now
+        self._task = sim.Task(
+            self._command.behavior, self._command.target_speed, track, config.duration, config.warmup
+        )
         self._params, self._turn, self._done = dict(self._start), 0, False
         self._trajectory = self._whole_drive(self._drive.samples, 1)
         self._last: dict[str, Any] = {}
@@ -173,6 +177,7 @@ class RaceLLMEnv(gym.Env):
             "command": self._command.text,
             "behavior": self._command.behavior,
             "target_speed": self._command.target_speed,
+            "speed_change": None if command.change is None else dataclasses.asdict(command.change),
             "track": track,
             "conditions": dataclasses.asdict(self._conditions),
             "sim_seed": self._sim_seed,

@@ -44,8 +44,10 @@ class NumericParams(gym.Wrapper, gym.utils.RecordConstructorArgs):
     (:func:`to_params`). It is written as a well-formed answer, so only the driving term varies.
 
     **Observation**: ``Box(float32)`` of the behaviour as one-hot (4; a composed behaviour sets both of
-    its parts), the target speed (0 if none), the
-    current parameters as a normalised action (11), the flattened state history, and, if the env is
+    its parts), the target speed the command names (0 if none), the
+    current parameters as a normalised action (11), the flattened state history, with
+    ``target_speeds="relative"`` the change a relative command asks for (factor and delta, 1 and 0 for
+    other commands; its target is not given, as a driver's command does not say it), and, if the env is
     ``informed``, the episode's conditions (grip, mass, delay, start speed; the track is not given).
 
     **Reward**: the driving term ``clip((E_default - E) / E_default, -4, 4)`` alone. Start, end and info
@@ -59,14 +61,18 @@ class NumericParams(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"NumericParams wraps a RaceLLMEnv, got {type(env.unwrapped).__name__}")
         history = env.observation_space["history"].shape
         self._informed = env.unwrapped.config.informed
+        self._relative = env.unwrapped.config.target_speeds == "relative"
         size = len(behaviors.BEHAVIORS) + 1 + len(param_table.NAMES) + history[0] * history[1]
-        size += len(CONDITIONS) if self._informed else 0
+        size += 2 * self._relative + (len(CONDITIONS) if self._informed else 0)
         self.action_space = spaces.Box(-1.0, 1.0, (len(param_table.NAMES),), np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         observation, info = self.env.reset(seed=seed, options=options)
-        self._behavior, self._speed = info["behavior"], info["target_speed"]
+        change = info["speed_change"]
+        self._behavior = info["behavior"]
+        self._speed = info["target_speed"] if change is None else None  # a relative command names none
+        self._change = [change["factor"], change["delta"]] if change else [1.0, 0.0]
         self._conditions = [info["conditions"][c.name] for c in CONDITIONS] if self._informed else []
         return self._numeric(observation, info["params"]), info
 
@@ -84,5 +90,6 @@ class NumericParams(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _numeric(self, observation: dict[str, Any], params: dict[str, float]) -> np.ndarray:
         one_hot = [float(name in behaviors.parts(self._behavior)) for name in behaviors.BEHAVIORS]
         speed = 0.0 if self._speed is None else self._speed
-        parts = [one_hot, [speed], to_action(params), observation["history"].ravel(), self._conditions]
+        change = self._change if self._relative else []
+        parts = [one_hot, [speed], to_action(params), observation["history"].ravel(), change, self._conditions]
         return np.concatenate(parts).astype(np.float32)
