@@ -383,10 +383,10 @@ def _curve(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) -
     ):
         right.axhline(value, color="0.3", linestyle=style, linewidth=1, label=f"{label} {value:+.1f}")
     right.set_xticks(range(len(trained)), [tag or group[0]["preset"] for (tag, _), group in trained.items()])
-    right.set_ylabel("held-out AvgImprove % (circles SFT, squares + GRPO)")
-    right.set_title("What GRPO adds, per seed")
+    right.set_ylabel("held-out AvgImprove %")
+    right.set_title("Per seed: SFT (circles) -> GRPO (squares)")
     right.set_xlim(-0.6, len(trained) - 0.4)
-    right.legend(fontsize=8, loc="best")
+    right.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1))  # below: the points use the whole height
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
