@@ -21,7 +21,7 @@ each part weighs by how far it is from adhering. Its penalty combines the parts'
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -411,7 +411,7 @@ class Command:
         """This command with its target speed fixed: a relative one's from ``speed_now``, any other as is."""
         if self.change is None or self.target_speed is not None:
             return self
-        return Command(self.text, self.behavior, self.change.target(speed_now), self.change)
+        return replace(self, target_speed=self.change.target(speed_now))
 
 
 def commands(split: str, behavior: str | None = None) -> tuple[Command, ...]:
