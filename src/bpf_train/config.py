@@ -27,7 +27,7 @@ from bpf_prune import PruneConfig
 from bpf_train.data import TEACHERS
 from bpf_train.models import EMBEDDED
 from bpf_train.presets import PRESETS
-from racellm_env.prompts import PROMPT_STYLES
+from racellm_env.prompts import ANSWER_STYLES, PROMPT_STYLES
 
 MODULES = ("mpc", "decision")
 RECIPES = ("dense", "ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl")
@@ -72,7 +72,8 @@ class RunConfig:
 
         > Parameters that control the prompts and the SFT data
 
-        train_track, history_samples, prompt_style, decision_context, sft_examples, teacher, teacher_budget
+        train_track, history_samples, prompt_style, answer_style, decision_context, sft_examples, teacher,
+        teacher_budget
 
         > Parameters that control the SFT stage
 
@@ -152,6 +153,16 @@ class RunConfig:
             "data",
             "Prompt variant: 'full' (RobotxR1's), 'compact' or 'minimal' (about a quarter of full's tokens).",
             PROMPT_STYLES,
+        ),
+    )
+    answer_style: str = field(
+        default="reasoned",
+        metadata=_help(
+            "data",
+            "Answers the module learns to write: 'reasoned' (a reasoning block, then the answer block, as "
+            "RobotxR1's) or 'bare' (the answer block alone: fewer tokens to decode where the module is "
+            "deployed). The SFT targets, the prompts' answer format and the format reward follow it.",
+            ANSWER_STYLES,
         ),
     )
     decision_context: bool = field(
@@ -384,6 +395,7 @@ class RunConfig:
             "track": track or self.train_track,
             "history_samples": self.history_samples,
             "prompt_style": self.prompt_style,
+            "answer_style": self.answer_style,
             "graded_form": self.graded_form,
         }
         if (module or self.module) == "mpc":

@@ -338,23 +338,26 @@ def sft_examples(
 ) -> list[dict]:
     """``count`` conversational prompt/completion pairs for SFT of ``module`` ('mpc' or 'decision').
 
-    ``env_kwargs`` configure the env that makes the prompts (``split`` must be ``"train"``); MPC answers come
-    from ``teacher`` (see :func:`teacher_rule`), each example's env seed its draw.
+    ``env_kwargs`` configure the env that makes the prompts (``split`` must be ``"train"``) and the answers'
+    ``answer_style``; MPC answers come from ``teacher`` (see :func:`teacher_rule`), each example's env seed
+    its draw.
     """
     _check_training_split(env_kwargs)  # before the teacher search, which can take minutes
     if teacher not in TEACHERS:
         raise ValueError(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
     examples = []
+    style = env_kwargs.get("answer_style", "reasoned")
+    reasoned = prompts.check_answer_style(style) == "reasoned"
     if module == "mpc":
         rule = teacher_rule(teacher, env_kwargs["track"], teacher_budget, progress)
         for env_seed, observation, info in _rows("RaceLLM-v0", count, seed, env_kwargs, progress):
             command = behaviors.Command(info["command"], info["behavior"], info["target_speed"])
             params = rule(command, env_seed)
-            answer = prompts.format_answer(params, reasoning(command, params))
+            answer = prompts.format_answer(params, reasoning(command, params) if reasoned else None)
             examples.append(_pair(observation["prompt"], answer))
     elif module == "decision":
         for _, observation, info in _rows("RaceLLMDecision-v0", count, seed, env_kwargs, progress):
-            verdict = prompts.rule_decision(info["behavior"], info["history_error"], info["target_speed"])
+            verdict = prompts.rule_decision(info["behavior"], info["history_error"], info["target_speed"], style)
             examples.append(_pair(observation["prompt"], verdict))
     else:
         raise ValueError(f"unknown module {module!r}; choose 'mpc' or 'decision'")

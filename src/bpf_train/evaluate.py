@@ -156,7 +156,8 @@ class EvalPrompts(NamedTuple):
 
 
 def evaluation_prompts(config: RunConfig) -> list[EvalPrompts]:
-    """The prompts of every evaluation episode of :func:`evaluate_mpc`, in its order."""
+    """The prompts of every evaluation episode of :func:`evaluate_mpc`, in its order; the decision prompts
+    (for a cascade) ask for answers of the MPC run's ``answer_style`` too."""
     env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
     seconds = env.unwrapped.config.history_seconds
     cases = []
@@ -166,10 +167,13 @@ def evaluation_prompts(config: RunConfig) -> list[EvalPrompts]:
 
         def with_decision(text: str, info=info, history=history) -> str:
             return prompts.mpc_prompt(
-                info["command"], history, seconds, info["params"], text, style=config.prompt_style
-            )
+                info["command"], history, seconds, info["params"], text, config.prompt_style,
+                answer_style=config.answer_style,
+            )  # fmt: skip
 
-        decision = prompts.decision_prompt(info["command"], history, seconds, config.prompt_style)
+        decision = prompts.decision_prompt(
+            info["command"], history, seconds, config.prompt_style, answer_style=config.answer_style
+        )
         cases.append(EvalPrompts(info["command"], observation["prompt"], decision, with_decision))
     env.close()
     return cases
@@ -209,7 +213,8 @@ def evaluate_rule(config: RunConfig, rule: Callable[[behaviors.Command], dict[st
     its answers written with the env's template: the line a trained model is compared with (e.g.
     :func:`racellm_env.behaviors.reference_params`, or the SFT teacher)."""
     episodes = _mpc_episodes(config)
-    answers = [prompts.format_answer(rule(command), "a fixed rule") for _, command in episodes]
+    reasoning = "a fixed rule" if config.answer_style == "reasoned" else None
+    answers = [prompts.format_answer(rule(command), reasoning) for _, command in episodes]
     rows = _drive(config, episodes, answers)
     return {**_summary(rows, [0] * len(rows)), "episodes": rows}
 
@@ -237,7 +242,7 @@ def score_decision(config: RunConfig, answer: Answerer) -> dict:
     answers = answer([p for p, _ in cases])
     rows = []
     for (_, info), (text, tokens) in zip(cases, answers, strict=True):
-        result = judge(text, info["label"])
+        result = judge(text, info["label"], config.answer_style)
         rows.append({"command": info["command"], "label": info["label"], "verdict": result["verdict"], "correct": result["correct"],
                      "format_ok": result["format_reason"] is None, "tokens": tokens, "answer": text})  # fmt: skip
     return {

@@ -21,7 +21,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from racellm_env import params as param_table
-from racellm_env.prompts import ANSWER, PARAMS_NAME, REASONING, VERDICT
+from racellm_env.prompts import PARAMS_NAME, VERDICT, answer_tags
 
 MAX_CANDIDATES = 64
 """``new_mpc_params = {`` occurrences tried before giving up."""
@@ -356,12 +356,12 @@ def check_params(parsed: ParsedParams) -> Validity:
     return Validity(sum(scores) / len(scores), applied, clipped, tuple(issues))
 
 
-def check_format(text: str) -> str | None:
-    """``None`` if ``text`` is exactly one reasoning block then one answer block (whitespace around them
-    allowed), else the reason it is not."""
+def check_format(text: str, answer_style: str = "reasoned") -> str | None:
+    """``None`` if ``text`` is exactly one reasoning block then one answer block (the answer block alone for
+    a ``bare`` answer; whitespace around them allowed), else the reason it is not."""
+    tags = answer_tags(answer_style)
     if not isinstance(text, str):
         return f"the answer must be text, got {type(text).__name__}"
-    tags = [*REASONING, *ANSWER]
     for tag in tags:
         count = text.count(tag)
         if count != 1:
@@ -369,22 +369,24 @@ def check_format(text: str) -> str | None:
     where = [text.index(tag) for tag in tags]
     if where != sorted(where):
         return f"the tags must come in the order {' ... '.join(tags)}"
-    outside = text[: where[0]] + text[where[1] + len(tags[1]) : where[2]] + text[where[3] + len(tags[3]) :]
+    blocks = [(where[i], where[i + 1] + len(tags[i + 1])) for i in range(0, len(tags), 2)]
+    bounds = [0, *(x for block in blocks for x in block), len(text)]  # outside: every other stretch
+    outside = "".join(text[bounds[i] : bounds[i + 1]] for i in range(0, len(bounds), 2))
     if outside.strip():
         return f"text outside the blocks: {_quote(outside.strip())}"
     return None
 
 
-def format_credit(text: str) -> float:
-    """Partial credit for the answer format, 1.0 exactly when :func:`check_format` passes: the share of
-    six checks met (each of the four tags appears exactly once; they come in order; no text outside the
+def format_credit(text: str, answer_style: str = "reasoned") -> float:
+    """Partial credit for the answer format, 1.0 exactly when :func:`check_format` passes: the share of the
+    checks met (each tag of ``answer_style`` appears exactly once; they come in order; no text outside the
     blocks, both counted only once every tag appears exactly once)."""
+    tags = answer_tags(answer_style)
     if not isinstance(text, str):
         return 0.0
-    tags = [*REASONING, *ANSWER]
     once = [text.count(tag) == 1 for tag in tags]
     ordered = all(once) and [text.index(t) for t in tags] == sorted(text.index(t) for t in tags)
-    return (sum(once) + ordered + (ordered and check_format(text) is None)) / (len(tags) + 2)
+    return (sum(once) + ordered + (ordered and check_format(text, answer_style) is None)) / (len(tags) + 2)
 
 
 def extraction_credit(text: str, parsed: ParsedParams) -> float:

@@ -12,7 +12,9 @@ trained model writes exactly what :mod:`racellm_env.parsing` reads. An MPC answe
     </answer>
 
 and a decision answer ends in ``Adhering to Human: True`` or ``Adhering to Human: False`` inside the
-answer block. Every prompt uses only :data:`CHARSET` (printable ASCII and newlines).
+answer block. Answers come in two :data:`ANSWER_STYLES`: ``reasoned`` (RobotxR1's, as above) and ``bare``
+(the answer block alone: a deployed module decodes only what is acted on). Every prompt uses only
+:data:`CHARSET` (printable ASCII and newlines).
 
 Prompts come in three :data:`PROMPT_STYLES`: ``full`` (RobotxR1's content: the state history as a table
 with a legend, the parameter table with meanings, the MPC formulation), ``compact`` (the same without the
@@ -41,6 +43,8 @@ PARAMS_NAME = "new_mpc_params"
 VERDICT = "Adhering to Human"
 PROMPT_STYLES = ("full", "compact", "minimal")
 """Prompt variants, longest first (see the module docstring)."""
+ANSWER_STYLES = ("reasoned", "bare")
+"""Answer variants: a reasoning block then the answer block, or the answer block alone."""
 CHARSET = frozenset(string.printable) - frozenset("\r\x0b\x0c\t")
 """Characters a prompt may contain (and the text spaces' charset)."""
 
@@ -69,18 +73,38 @@ def format_params(params: Mapping[str, float], name: str = PARAMS_NAME) -> str:
     return f"{name} = {{{', '.join(f'{key!r}: {float(params[key])!r}' for key in order)}}}"
 
 
-def format_answer(params: Mapping[str, float], reasoning: str) -> str:
-    """An MPC answer: the reasoning block, then the answer block with the parameter changes."""
+def format_answer(params: Mapping[str, float], reasoning: str | None) -> str:
+    """An MPC answer: the reasoning block (none for a ``bare`` answer: ``reasoning=None``), then the answer
+    block with the parameter changes."""
     return _blocks(reasoning, format_params(params))
 
 
-def format_verdict(adhering: bool, reasoning: str) -> str:
-    """A decision answer: the reasoning block, then ``Adhering to Human: True|False`` in the answer block."""
+def format_verdict(adhering: bool, reasoning: str | None) -> str:
+    """A decision answer: the reasoning block (none when ``reasoning`` is None), then
+    ``Adhering to Human: True|False`` in the answer block."""
     return _blocks(reasoning, f"{VERDICT}: {bool(adhering)}")
 
 
-def _blocks(reasoning: str, answer: str) -> str:
-    return f"{REASONING[0]}\n{reasoning.strip()}\n{REASONING[1]}\n{ANSWER[0]}\n{answer}\n{ANSWER[1]}"
+def _blocks(reasoning: str | None, answer: str) -> str:
+    block = f"{ANSWER[0]}\n{answer}\n{ANSWER[1]}"
+    return block if reasoning is None else f"{REASONING[0]}\n{reasoning.strip()}\n{REASONING[1]}\n{block}"
+
+
+def answer_tags(answer_style: str = "reasoned") -> tuple[str, ...]:
+    """The tags an answer of ``answer_style`` (:data:`ANSWER_STYLES`) holds once each, in order."""
+    return (*REASONING, *ANSWER) if check_answer_style(answer_style) == "reasoned" else ANSWER
+
+
+def check_answer_style(answer_style: str) -> str:
+    """``answer_style`` if it is one of :data:`ANSWER_STYLES`, else a ``ValueError`` listing them."""
+    if answer_style not in ANSWER_STYLES:
+        raise ValueError(f"unknown answer style {answer_style!r}; choose one of {', '.join(ANSWER_STYLES)}")
+    return answer_style
+
+
+def _answer_format(answer: str, answer_style: str) -> str:
+    """The answer format a prompt shows: ``answer`` as a placeholder, with a reasoning block if reasoned."""
+    return _blocks("your reasoning" if check_answer_style(answer_style) == "reasoned" else None, answer)
 
 
 def check_style(style: str) -> str:
@@ -132,14 +156,17 @@ def mpc_prompt(
     decision: str | None = None,
     style: str = "full",
     conditions: str | None = None,
+    answer_style: str = "reasoned",
 ) -> str:
     """The MPC module's prompt in ``style`` (:data:`PROMPT_STYLES`): command, state history, current
-    parameters, parameter table, MPC formulation and answer format, less of them in the shorter styles.
-    ``decision`` is the decision module's answer, when there is one; ``conditions`` the episode's
-    conditions in words, for an informed env (:func:`racellm_env.conditions.describe`)."""
+    parameters, parameter table, MPC formulation and answer format (of ``answer_style``,
+    :data:`ANSWER_STYLES`), less of them in the shorter styles. ``decision`` is the decision module's answer,
+    when there is one; ``conditions`` the episode's conditions in words, for an informed env
+    (:func:`racellm_env.conditions.describe`)."""
     check_style(style)
     current = param_table.validate(current or {})
-    answer_format = _blocks("your reasoning", f"{PARAMS_NAME} = {{'name': value, ...}}")
+    answer_format = _answer_format(f"{PARAMS_NAME} = {{'name': value, ...}}", answer_style)
+    think = "Think about the command and the car's state, then answer" if answer_style == "reasoned" else "Answer"
     if style == "minimal":
         changed = ", ".join(f"{k}={v:g}" for k, v in current.items() if v != param_table.DEFAULTS[k]) or "none"
         return "\n".join(
@@ -167,8 +194,7 @@ def mpc_prompt(
         f"## Current MPC parameters\n{format_params(current, 'current_mpc_params')}",
         f"## MPC parameters you may change\n{param_table.markdown_table(meanings=not compact)}",
         *([] if compact else [f"## MPC formulation\n{formulation_text()}"]),
-        "## Answer format\n"
-        "Think about the command and the car's state, then answer in exactly this format:\n"
+        f"## Answer format\n{think} in exactly this format:\n"
         + answer_format
         + "\nList only the parameters you change, by the names in the table above; the others keep their "
         "current values. Values outside a parameter's range are clipped to it.",
@@ -191,14 +217,24 @@ def adherence_rules() -> str:
 
 
 def decision_prompt(
-    command: str, history: np.ndarray, seconds: float, style: str = "full", conditions: str | None = None
+    command: str,
+    history: np.ndarray,
+    seconds: float,
+    style: str = "full",
+    conditions: str | None = None,
+    answer_style: str = "reasoned",
 ) -> str:
     """The decision module's prompt in ``style`` (:data:`PROMPT_STYLES`): command, state history, the
     adherence rules and the answer format (``compact`` leaves out the history's column legend,
     ``minimal`` shows the history as the three judged series and the rules in one line); ``conditions``
-    as in :func:`mpc_prompt`."""
+    and ``answer_style`` as in :func:`mpc_prompt`."""
     check_style(style)
-    answer_format = _blocks("your reasoning", f"{VERDICT}: True or False")
+    answer_format = _answer_format(f"{VERDICT}: True or False", answer_style)
+    think = (
+        "Think about which behaviour the command asks for and whether the car meets its rule, then answer"
+        if answer_style == "reasoned"
+        else "Answer"
+    )
     if style == "minimal":
         rules = "; ".join(
             f"{b.name}: {b.residual} <= {b.tolerance:g} {b.unit}" for b in behaviors.BEHAVIORS.values()
@@ -221,17 +257,20 @@ def decision_prompt(
             *([f"## Conditions\n{conditions}"] if conditions is not None else []),
             f"## Robot state history\n{history_table(history, seconds, legend=style == 'full')}",
             f"## Rules\n{adherence_rules()}",
-            "## Answer format\nThink about which behaviour the command asks for and whether the car meets "
-            "its rule, then answer in exactly this format:\n" + answer_format,
+            f"## Answer format\n{think} in exactly this format:\n" + answer_format,
         ]
     )
 
 
-def rule_decision(behavior: str, error: float, target_speed: float | None = None) -> str:
+def rule_decision(
+    behavior: str, error: float, target_speed: float | None = None, answer_style: str = "reasoned"
+) -> str:
     """The decision answer of the adherence rule (the decision module's supervised target): the verdict
-    :meth:`~racellm_env.behaviors.Behavior.adheres` with :func:`explain_decision`'s reasoning."""
+    :meth:`~racellm_env.behaviors.Behavior.adheres`, with :func:`explain_decision`'s reasoning unless
+    ``answer_style`` is ``bare``."""
     adhering = behaviors.check_behavior(behavior).adheres(error)
-    return format_verdict(adhering, explain_decision(behavior, error, target_speed))
+    reasoned = check_answer_style(answer_style) == "reasoned"
+    return format_verdict(adhering, explain_decision(behavior, error, target_speed) if reasoned else None)
 
 
 def explain_decision(behavior: str, error: float, target_speed: float | None = None) -> str:

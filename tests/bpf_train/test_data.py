@@ -142,3 +142,17 @@ def test_the_reference_teacher_answers_the_hand_tuned_rule_and_an_unknown_teache
     assert plausible == data.sft_examples("mpc", 4, kwargs, seed=0, teacher="plausible")
     with pytest.raises(ValueError, match="unknown teacher 'gpt'; choose one of search, reference, plausible"):
         data.sft_examples("mpc", 2, kwargs, teacher="gpt")
+
+
+def test_bare_sft_examples_are_the_reasoned_ones_without_their_reasoning():
+    for module in ("mpc", "decision"):
+        kwargs = {**ENV, "prompt_style": "minimal"}
+        reasoned = data.sft_examples(module, 4, kwargs, seed=0, teacher="reference")
+        bare = data.sft_examples(module, 4, {**kwargs, "answer_style": "bare"}, seed=0, teacher="reference")
+        for r, b in zip(reasoned, bare, strict=True):
+            answer, bare_answer = r["completion"][0]["content"], b["completion"][0]["content"]
+            assert bare_answer == answer[answer.index("<answer>") :]
+            assert parsing.check_format(bare_answer, "bare") is None
+            assert "<reasoning>" not in b["prompt"][0]["content"] and "<reasoning>" in r["prompt"][0]["content"]
+    with pytest.raises(ValueError, match="answer_style='none' is not allowed; choose one of reasoned, bare"):
+        resolve("cpu-quick", overrides={"answer_style": "none"})

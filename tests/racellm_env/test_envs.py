@@ -293,3 +293,20 @@ def test_make_vec_without_a_mode_scores_answers_at_every_step_as_same_step_autor
         sync.close()
     assert results[0] == results[1]
     assert len({seed for _, step_seeds in results[0] for seed in step_seeds}) == 6
+
+
+def test_a_bare_env_asks_for_and_scores_the_answer_block_alone():
+    bare, reasoned = make(answer_style="bare"), make()
+    (obs, _), (reasoned_obs, _) = (env.reset(seed=4, options=REVERSE) for env in (bare, reasoned))
+    assert "<reasoning>" not in obs["prompt"] and "<reasoning>" in reasoned_obs["prompt"]
+    params = behaviors.reference_params("reverse")
+    _, reward, _, _, info = bare.step(format_answer(params, None))
+    reasoned.reset(seed=4, options=REVERSE)
+    _, reasoned_reward, _, _, reasoned_info = reasoned.step(format_answer(params, "reverse"))
+    assert reward == reasoned_reward and info["format_reason"] is None  # the same drive, each in its format
+    assert info["reward_terms"] == reasoned_info["reward_terms"]
+    bare.reset(seed=4, options=REVERSE)
+    _, _, _, _, info = bare.step(format_answer(params, "reverse"))
+    assert info["reward_terms"]["format"] == 0.0 and "outside the blocks" in info["format_reason"]
+    with pytest.raises(ValueError, match="unknown answer style 'short'"):
+        make(answer_style="short")

@@ -122,3 +122,14 @@ def test_async_vector_env_with_default_arguments_matches_single_envs(copy):
     singles = [tuple(make().reset(seed=seed)[0]["prompt"] for seed in seeds) for seeds in ([1, 2], [3, 4])]
     assert prompts == singles
     assert list(rewards) == [2.0, 2.0]
+
+
+def test_a_bare_decision_env_scores_the_verdict_alone_in_format():
+    env = make(answer_style="bare")
+    observation, info = env.reset(seed=5)
+    assert "<reasoning>" not in observation["prompt"]
+    _, reward, _, _, info = env.step(format_verdict(info["label"], None))
+    assert reward == 2.0 and info["format_reason"] is None
+    env.reset(seed=5)
+    _, reward, _, _, info = env.step(format_verdict(info["label"], "r"))
+    assert reward == 1.0 and "outside the blocks" in info["format_reason"]

@@ -242,3 +242,16 @@ def test_extraction_and_names_credit_grade_answers_without_a_dict():
     assert extraction_credit("qv should be 1", parse_params("qv should be 1")) == 0.0
     assert names_credit("set 'v_max' lower") == names_credit('{"qn": 3') == 0.5
     assert names_credit("set the speed lower") == names_credit(None) == 0.0
+
+
+def test_a_bare_answer_is_the_answer_block_alone():
+    bare, reasoned = format_answer({"qv": 1.0}, None), format_answer({"qv": 1.0}, "because")
+    assert bare == "<answer>\nnew_mpc_params = {'qv': 1.0}\n</answer>"
+    assert check_format(bare, "bare") is None and format_credit(bare, "bare") == 1.0
+    assert "outside the blocks: '<reasoning>\\nbecause\\n</reasoning>'" in check_format(reasoned, "bare")
+    assert format_credit(reasoned, "bare") == pytest.approx(3 / 4)
+    assert "<reasoning> appears 0 times" in check_format(bare)  # a reasoned answer needs its reasoning
+    assert check_format(format_verdict(False, None), "bare") is None
+    assert parse_params(bare).values == {"qv": 1.0} and parse_verdict(format_verdict(False, None))[0] is False
+    with pytest.raises(ValueError, match="unknown answer style 'short'; choose one of reasoned, bare"):
+        check_format(bare, "short")

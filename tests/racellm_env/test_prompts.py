@@ -9,6 +9,7 @@ from racellm_env.envs.history import COLUMNS, JUDGED
 from racellm_env.parsing import check_format, parse_params, parse_verdict
 from racellm_env.prompts import (
     CHARSET,
+    PROMPT_STYLES,
     decision_prompt,
     explain_decision,
     format_answer,
@@ -135,3 +136,22 @@ def test_styles_are_ordered_by_length(style):
 def test_unknown_prompt_styles_are_refused():
     with pytest.raises(ValueError, match="unknown prompt style 'tiny'; choose one of full, compact, minimal"):
         mpc_prompt("Go", HISTORY, 2.0, style="tiny")
+
+
+@pytest.mark.parametrize("style", PROMPT_STYLES)
+def test_bare_prompts_ask_for_the_answer_block_alone(style):
+    for prompt, placeholder in (
+        (mpc_prompt("Go", HISTORY, 2.0, style=style, answer_style="bare"), "new_mpc_params = {'name': value, ...}"),
+        (decision_prompt("Go", HISTORY, 2.0, style, answer_style="bare"), "Adhering to Human: True or False"),
+    ):
+        assert f"<answer>\n{placeholder}\n</answer>" in prompt
+        assert "<reasoning>" not in prompt and "Think about" not in prompt
+    assert "<reasoning>\nyour reasoning\n</reasoning>" in mpc_prompt("Go", HISTORY, 2.0, style=style)
+    with pytest.raises(ValueError, match="unknown answer style 'terse'"):
+        decision_prompt("Go", HISTORY, 2.0, style, answer_style="terse")
+
+
+def test_a_bare_rule_decision_is_the_verdict_alone():
+    decision = rule_decision("refvel", 0.5, 3.5, answer_style="bare")
+    assert decision == "<answer>\nAdhering to Human: False\n</answer>"
+    assert check_format(decision, "bare") is None and parse_verdict(decision) == (False, None)

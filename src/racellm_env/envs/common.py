@@ -18,7 +18,7 @@ from racellm_env import params as param_table
 from racellm_env.envs.history import COLUMNS
 from racellm_env.envs.text_space import PromptText
 from racellm_env.mpc import SOLVERS
-from racellm_env.prompts import CHARSET, check_style
+from racellm_env.prompts import CHARSET, check_answer_style, check_style
 from racellm_env.tracks import BUILTIN_TRACKS, generator
 
 MAX_COMMAND_CHARS = 1000
@@ -96,6 +96,14 @@ class SharedConfig:
             "format: for small models on CPUs); see racellm_env.prompts."
         ),
     )
+    answer_style: str = field(
+        default="reasoned",
+        metadata=_help(
+            "Answer format the prompt asks for and the format term scores: 'reasoned' (RobotxR1's: a "
+            "<reasoning> block, then the <answer> block) or 'bare' (the <answer> block alone: fewer tokens "
+            "to decode, for deployment); see racellm_env.prompts.ANSWER_STYLES."
+        ),
+    )
 
     def __post_init__(self):
         behaviors.check_split(self.split)
@@ -105,6 +113,7 @@ class SharedConfig:
             behaviors.check_behavior(name)
         check_track(self.track)
         check_style(self.prompt_style)
+        check_answer_style(self.answer_style)
         if self.target_speeds not in behaviors.TARGET_SPEEDS:
             raise ValueError(
                 f"config.target_speeds must be one of {', '.join(behaviors.TARGET_SPEEDS)}, "

@@ -66,7 +66,8 @@ class RaceLLMDecisionEnv(gym.Env):
     """The decision task of RobotxR1: read a command and the car's recent state, say whether it adheres.
 
     **Action**: any ``str``, the LLM's answer, ending in ``Adhering to Human: True`` or ``... False`` in an
-    ``<answer>`` block after a ``<reasoning>`` block (:func:`racellm_env.prompts.format_verdict`). The last
+    ``<answer>`` block after a ``<reasoning>`` block (none with ``answer_style="bare"``;
+    :func:`racellm_env.prompts.format_verdict`). The last
     verdict in the text counts; garbage is legal and scores low.
 
     **Observation**: ``{"prompt": str, "history": float32 array (history_samples, 9)}``: the prompt of
@@ -177,9 +178,9 @@ class RaceLLMDecisionEnv(gym.Env):
             raise ResetNeeded("call reset() before step() (the episode has ended)")
         if not isinstance(action, str):
             raise ValueError(f"RaceLLMDecision-v0 actions are text (str), got {type(action).__name__}")
-        judged = judge(action, self._info["label"])
+        judged = judge(action, self._info["label"], self.config.answer_style)
         form = (
-            parsing.format_credit(action)
+            parsing.format_credit(action, self.config.answer_style)
             if self.config.graded_form
             else float(judged["format_reason"] is None)
         )
@@ -199,6 +200,7 @@ class RaceLLMDecisionEnv(gym.Env):
             self.config.history_seconds,
             self.config.prompt_style,
             common.conditions_text(self.config, self._conditions, self._info["track"]),
+            self.config.answer_style,
         )
         return {"prompt": prompt, "history": self._history.astype(np.float32)}
 
@@ -211,15 +213,15 @@ class RaceLLMDecisionEnv(gym.Env):
         return render.ansi_summary(self._trajectory, {k: self._info[k] for k in keys if k in self._info})
 
 
-def judge(answer: str, label: bool) -> dict[str, Any]:
+def judge(answer: str, label: bool, answer_style: str = "reasoned") -> dict[str, Any]:
     """An answer scored against a label, as ``step`` adds it to ``info``: ``verdict`` (the last one in the
-    text, or None), ``correct`` (a verdict equal to ``label``), ``format_reason`` (None when the format
-    holds) and ``verdict_reason`` (why no verdict was read, or None). Needs no episode."""
+    text, or None), ``correct`` (a verdict equal to ``label``), ``format_reason`` (None when the format of
+    ``answer_style`` holds) and ``verdict_reason`` (why no verdict was read, or None). Needs no episode."""
     verdict, verdict_reason = parsing.parse_verdict(answer)
     return {
         "verdict": verdict,
         "correct": verdict is not None and verdict == label,
-        "format_reason": parsing.check_format(answer),
+        "format_reason": parsing.check_format(answer, answer_style),
         "verdict_reason": verdict_reason,
     }
 

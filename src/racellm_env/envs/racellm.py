@@ -65,8 +65,9 @@ class RaceLLMConfig(common.SharedConfig):
 class RaceLLMEnv(gym.Env):
     """The MPC-tuning task of RobotxR1: read a command and the car's state, answer with MPC parameters.
 
-    **Action**: any ``str``, the LLM's answer. It should hold a ``<reasoning>`` block and an ``<answer>``
-    block with ``new_mpc_params = {'name': value, ...}`` (see :mod:`racellm_env.prompts`); anything else,
+    **Action**: any ``str``, the LLM's answer. It should hold a ``<reasoning>`` block (none with
+    ``answer_style="bare"``) and an ``<answer>`` block with ``new_mpc_params = {'name': value, ...}`` (see
+    :mod:`racellm_env.prompts`); anything else,
     including garbage, is legal and earns a low reward. ``action_space`` is a
     ``Text(4096, charset=CHARSET)`` for sampling; longer or other strings are accepted too.
 
@@ -84,7 +85,8 @@ class RaceLLMEnv(gym.Env):
       error of the default parameters driven over the same turn from the same state. A crash or leaving
       the track is scored by the simulator's penalty for every sample not driven (so it is a large
       ``E``); an answer without a parameter dict scores the floor, -4, without driving;
-    - format = 1 if the answer is exactly one reasoning block then one answer block, else 0;
+    - format = 1 if the answer is exactly one reasoning block then one answer block (the answer block
+      alone with ``answer_style="bare"``), else 0;
     - extraction = 1 if a non-empty ``new_mpc_params`` dict was found, else 0;
     - validity = mean over the dict's entries of 1 (exact name, finite number in bounds), 0.5 (alias) or 0;
       out-of-bounds values are clipped and applied, not rejected (:func:`racellm_env.parsing.check_params`).
@@ -192,12 +194,12 @@ class RaceLLMEnv(gym.Env):
         if not isinstance(action, str):
             raise ValueError(f"RaceLLM-v0 actions are text (str), got {type(action).__name__}")
         config = self.config
-        format_reason = parsing.check_format(action)
+        format_reason = parsing.check_format(action, config.answer_style)
         parsed = parsing.parse_params(action)
         validity = parsing.check_params(parsed)
         if config.graded_form:
             terms = {
-                "format": parsing.format_credit(action),
+                "format": parsing.format_credit(action, config.answer_style),
                 "extraction": parsing.extraction_credit(action, parsed),
                 "validity": validity.score if parsed.found else parsing.names_credit(action),
             }
@@ -272,7 +274,7 @@ class RaceLLMEnv(gym.Env):
         decision = None
         if config.decision_context:
             error = history_error(history, command.behavior, command.target_speed)
-            decision = prompts.rule_decision(command.behavior, error, command.target_speed)
+            decision = prompts.rule_decision(command.behavior, error, command.target_speed, config.answer_style)
         prompt = prompts.mpc_prompt(
             command.text,
             history,
@@ -281,6 +283,7 @@ class RaceLLMEnv(gym.Env):
             decision,
             config.prompt_style,
             common.conditions_text(config, self._conditions, self._task.track),
+            config.answer_style,
         )
         return {"prompt": prompt, "history": history.astype(np.float32)}
 
