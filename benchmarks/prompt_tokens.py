@@ -1,4 +1,5 @@
-"""Tokens of every prompt style, with the chat template, as the embedded model's tokenizer counts them.
+"""Tokens of every prompt style, with the chat template, and of the answers of every answer style, as the
+embedded model's tokenizer counts them.
 
     python benchmarks/prompt_tokens.py                  # history of 3 and 10 samples, all modules
     python benchmarks/prompt_tokens.py --samples 3 --model <folder> --no-page
@@ -7,7 +8,9 @@
 Every SFT example and every GRPO completion pays for its prompt's tokens in the forward and backward
 pass, so on CPUs the prompt style sets most of the cost of a training step. Figures are the median over
 training prompts of 20 seeded resets on the training track (the command and state vary, the length barely).
-Saves benchmarks/results/env/prompt_tokens.json and writes the MPC prompt's table into docs/env.md.
+Answers are the SFT targets of the same 20 training episodes (minimal prompts, 3 history rows; the MPC
+module's from the reference teacher, the decision module's from the adherence rule): what a module trained on
+them decodes per call, the cost of a deployed cascade (``answer_style``). Saves benchmarks/results/env/prompt_tokens.json and writes the MPC prompt's table into docs/env.md.
 """
 
 from __future__ import annotations
@@ -19,8 +22,9 @@ import numpy as np
 
 import racellm_env  # noqa: F401  (registers the envs)
 from bench_results import DOCS, RESULTS, add_arguments, measured, publish
+from bpf_train import data
 from bpf_train.models import EMBEDDED, load_tokenizer
-from racellm_env.prompts import PROMPT_STYLES
+from racellm_env.prompts import ANSWER_STYLES, PROMPT_STYLES
 
 RESETS = 20
 TRACK = "training_ring"
@@ -48,9 +52,18 @@ def prompt_tokens(tokenizer, env_id: str, style: str, samples: int, **options) -
     return int(np.median(counts))
 
 
+def answer_tokens(tokenizer, module: str, answer_style: str) -> int:
+    """Median tokens of ``module``'s SFT targets in ``answer_style`` on :data:`RESETS` training episodes."""
+    env = {"split": "train", "track": TRACK, "history_samples": 3, "prompt_style": "minimal",
+           "answer_style": answer_style}  # fmt: skip
+    examples = data.sft_examples(module, RESETS, env, seed=0, teacher="reference")
+    texts = [example["completion"][0]["content"] for example in examples]
+    return int(np.median([len(tokenizer(text, add_special_tokens=False)["input_ids"]) for text in texts]))
+
+
 def measure(model: str, samples: list[int]) -> dict:
     """``{"model", "resets", "track", "styles", "rows": [{"module", "env_id", "options", "history_rows",
-    "tokens": {style: count}}]}``."""
+    "tokens": {style: count}}], "answers": {module: {answer style: count}}}``."""
     tokenizer = load_tokenizer(model)
     rows = [
         {
@@ -63,7 +76,9 @@ def measure(model: str, samples: list[int]) -> dict:
         for env_id, module, options in MODULES
         for count in samples
     ]  # fmt: skip
-    return {"model": model, "resets": RESETS, "track": TRACK, "styles": list(PROMPT_STYLES), "rows": rows}
+    answers = {m: {a: answer_tokens(tokenizer, m, a) for a in ANSWER_STYLES} for m in ("mpc", "decision")}
+    return {"model": model, "resets": RESETS, "track": TRACK, "styles": list(PROMPT_STYLES), "rows": rows,
+            "answers": answers}  # fmt: skip
 
 
 def full_table(results: dict) -> str:
@@ -97,6 +112,12 @@ def page_table(results: dict) -> str:
     if added:
         span = f"{min(added)}" if min(added) == max(added) else f"{min(added)} to {max(added)}"
         lines += ["", f"`decision_context=True` adds {span} tokens."]
+    if "answers" in results:
+        counts = "; ".join(
+            f"{module} {', '.join(f'`{style}` {n}' for style, n in styles.items())}"
+            for module, styles in results["answers"].items()
+        )
+        lines += ["", f"Answers (the SFT targets, median tokens per answer, by `answer_style`): {counts}."]
     return "\n".join(lines)
 
 
