@@ -14,12 +14,14 @@ delay, start speed and track drawn per episode) and the evaluation commands (``s
   (``conditions="train"``, training commands), then driven on the held-out ones;
 - ``oracle``: per held-out episode, the best of the same candidates (one drive each, as in the search);
 - ``sb3``: stable-baselines3 PPO trained on the numeric wrapper under the training conditions
-  (:mod:`examples.sb3_tune_mpc`), reading the state history and writing all 11 parameters.
+  (:mod:`examples.sb3_tune_mpc`), reading the state history and writing all 11 parameters;
+- ``llm`` (``--llm RUN [RUN ...]``, one run folder per seed): the runs' final models answer every held-out
+  episode's prompt (greedy, in each run's prompt and answer style); the row pools the seeds' episodes, the note
+  gives each seed's AvgImprove. ``--llm-only`` adds it to the saved table without driving the other rows again.
 
 The candidates are the reference rule, the defaults, and ``--candidates - 2`` seeded random edits of
 the reference rule (1 to 4 parameters each scaled by a log-uniform factor in [1/3, 3]; for refvel the
-speed bounds scale the commanded speed), the same for every behaviour and episode. No LLM row: no
-LLM controller of this project has been trained on the conditions yet.
+speed bounds scale the commanded speed), the same for every behaviour and episode.
 
 ``--target-speeds relative`` (the default) makes the refvel commands relative ("Slow down by 20%",
 ``RaceLLM-v0(target_speeds="relative")``): their target is the change applied to the car's speed when
@@ -150,6 +152,42 @@ def row(name: str, kind: str, gains: dict[str, np.ndarray], done: dict[str, np.n
     }
 
 
+def llm_gains(run: Path, seeds, common: dict) -> dict[str, np.ndarray]:
+    """A trained run's improvement on every held-out episode (per behaviour): its final model answers the
+    episode's prompt as the run's own evaluation does (greedy, its prompt and answer styles, its history rows)."""
+    from bpf_train.cli import final_model
+    from bpf_train.config import RunConfig
+    from bpf_train.evaluate import generate
+    from bpf_train.models import load_tokenizer
+    from bpf_train.stages import load_model
+
+    config = RunConfig.load(run / "config.yaml")
+    styles = {"prompt_style": config.prompt_style, "answer_style": config.answer_style,
+              "history_samples": config.history_samples}  # fmt: skip
+    env = gym.make("RaceLLM-v0", conditions="held_out", split="eval", **common, **styles)
+    episodes = [(b, seed) for b in behaviors.BEHAVIORS for seed in seeds]
+    texts = [env.reset(seed=seed, options={"behavior": b})[0]["prompt"] for b, seed in episodes]
+    model_dir = final_model(run)
+    answers = generate(load_model(model_dir, config), load_tokenizer(str(model_dir)), texts, config.completion_tokens)
+    gains: dict[str, list[float]] = {b: [] for b in behaviors.BEHAVIORS}
+    for (b, seed), (answer, _) in zip(episodes, answers, strict=True):
+        env.reset(seed=seed, options={"behavior": b})
+        info = env.step(answer)[4]
+        gains[b].append(info["improvement"] if info["driven"] else -4.0)  # no dict: the evaluation's floor
+    env.close()
+    return {b: np.array(v) for b, v in gains.items()}
+
+
+def llm_row(runs: list[Path], seeds, common: dict) -> tuple[dict, str]:
+    """The ``llm`` row over ``runs`` (their episodes pooled) and a sentence with each run's AvgImprove."""
+    per_run = [llm_gains(run, seeds, common) for run in runs]
+    pooled = {b: np.concatenate([g[b] for g in per_run]) for b in behaviors.BEHAVIORS}
+    scores = [behaviors.avg_improve({b: g[b].mean() for b in g}) for g in per_run]
+    spread = f" ({np.mean(scores):+.1f} ± {np.std(scores, ddof=1):.1f} over runs)" if len(runs) > 1 else ""
+    names = ", ".join(f"`{run}` {score:+.1f}" for run, score in zip(runs, scores, strict=True))
+    return row(f"LLM: {', '.join(run.name for run in runs)}", "llm", pooled), f"LLM row: {names}{spread}."
+
+
 def markdown(rows: list[dict], note: str) -> str:
     names = list(behaviors.BEHAVIORS)
     lines = [
@@ -179,6 +217,8 @@ def main() -> None:
         "--target-speeds", choices=("relative", "grid"), default="relative",
         help="refvel commands: 'relative' (a change of the current speed) or 'grid' (they name their speed)",
     )
+    parser.add_argument("--llm", type=Path, nargs="+", default=[], help="trained run folders (one per seed): the llm row")
+    parser.add_argument("--llm-only", action="store_true", help="add the llm row to the saved table, driving nothing else")
     parser.add_argument("--out", type=Path, default=None, help="default: headroom.json, headroom-grid.json for grid")
     parser.add_argument("--page", type=Path, default=ROOT / "docs/adaptive.md")
     args = parser.parse_args()
@@ -187,6 +227,17 @@ def main() -> None:
     suffix = "" if relative else "-grid"
     out = args.out or ROOT / f"benchmarks/results/adaptive/headroom{suffix}.json"
     common = {"duration": args.duration, "warmup": args.warmup, "target_speeds": args.target_speeds}
+    held_seeds = range(HELD_OUT_SEED, HELD_OUT_SEED + args.episodes)
+    details_path = out.with_name(out.stem + "-episodes.json")
+    if args.llm_only:  # the saved table and note, the llm row measured again
+        if not args.llm:
+            parser.error("--llm-only needs --llm RUN [RUN ...]")
+        rows = [r for r in json.loads(out.read_text()) if r["kind"] != "llm"]
+        details = json.loads(details_path.read_text())
+        seeds = sorted({episode["seed"] for episode in details["held_out_episodes"]})  # the saved table's
+        llm, sentence = llm_row(args.llm, seeds, common)
+        publish(args, out, details_path, suffix, [*rows, llm], {**details, "llm_note": sentence})
+        return
     held_out = gym.make("RaceLLM-v0", conditions="held_out", split="eval", **common)
     train = gym.make("RaceLLM-v0", conditions="train", split="train", **common)
     pool = candidates(args.candidates)
@@ -195,7 +246,6 @@ def main() -> None:
     if relative:
         pool, bases = [*pool, {}], [None, *bases[1:], None]
     searched = len(pool) - relative  # the reference reading the state is not a search candidate
-    held_seeds = range(HELD_OUT_SEED, HELD_OUT_SEED + args.episodes)
     train_seeds = range(TRAIN_SEED, TRAIN_SEED + args.train_episodes)
 
     gains: dict[str, dict[str, np.ndarray]] = {k: {} for k in ("default", "reference", "single", "oracle")}
@@ -235,14 +285,14 @@ def main() -> None:
                 sb3[b].append(info["improvement"])
         rows.append(row(f"SB3 PPO, {args.sb3_timesteps} steps", "sb3", {b: np.array(v) for b, v in sb3.items()}))
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rows, indent=1) + "\n")
     details = {"candidates": pool, "base_speeds": bases, "single_answers": chosen, "held_out_episodes": record}
-    out.with_name(out.stem + "-episodes.json").write_text(json.dumps(details, indent=1) + "\n")
+    if args.llm:
+        llm, details["llm_note"] = llm_row(args.llm, held_seeds, common)
+        rows.append(llm)
     completion = float(np.mean([done["default"][b].mean() for b in behaviors.BEHAVIORS]))
     gap = rows[3]["avg_improve"] - rows[2]["avg_improve"]
     command = " ".join(["python benchmarks/headroom.py", *sys.argv[1:]])
-    note = (
+    details["note"] = (
         f"`{command}`: refvel commands {'relative to the current speed' if relative else 'naming their speed'}, "
         f"{args.episodes} held-out episodes per behaviour, {args.train_episodes} training episodes "
         f"per behaviour for the single-answer search, {args.candidates} candidates, "
@@ -253,6 +303,15 @@ def main() -> None:
         f"episodes on the track (target >= {TARGET_COMPLETION:.0%}: {'met' if completion >= TARGET_COMPLETION else 'missed'}). "
         "Single answers chosen: " + "; ".join(f"{b} {chosen[b]}" for b in behaviors.BEHAVIORS) + "."
     )
+    publish(args, out, details_path, suffix, rows, details)
+
+
+def publish(args, out: Path, details_path: Path, suffix: str, rows: list[dict], details: dict) -> None:
+    """Write the rows, the episodes' details and the page's table (its note, then the llm row's sentence)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=1) + "\n")
+    details_path.write_text(json.dumps(details, indent=1) + "\n")
+    note = " ".join(filter(None, (details["note"], details.get("llm_note"))))
     write_block(args.page, "conditions", conditions.markdown_table())
     write_block(args.page, f"headroom{suffix}", markdown(rows, note))
     print(markdown(rows, note))

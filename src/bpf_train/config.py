@@ -27,6 +27,7 @@ from bpf_prune import PruneConfig
 from bpf_train.data import TEACHERS
 from bpf_train.models import EMBEDDED
 from bpf_train.presets import PRESETS
+from racellm_env.behaviors import TARGET_SPEEDS
 from racellm_env.prompts import ANSWER_STYLES, PROMPT_STYLES
 
 MODULES = ("mpc", "decision")
@@ -72,8 +73,8 @@ class RunConfig:
 
         > Parameters that control the prompts and the SFT data
 
-        train_track, history_samples, prompt_style, answer_style, decision_context, sft_examples, teacher,
-        teacher_budget
+        train_track, history_samples, prompt_style, answer_style, conditions, target_speeds, decision_context,
+        sft_examples, teacher, teacher_budget
 
         > Parameters that control the SFT stage
 
@@ -163,6 +164,26 @@ class RunConfig:
             "RobotxR1's) or 'bare' (the answer block alone: fewer tokens to decode where the module is "
             "deployed). The SFT targets, the prompts' answer format and the format reward follow it.",
             ANSWER_STYLES,
+        ),
+    )
+    conditions: bool = field(
+        default=False,
+        metadata=_help(
+            "data",
+            "Draw every episode's conditions (tyre grip, mass, actuation delay, start speed and track; "
+            "racellm_env.conditions): training episodes from their train split, evaluation episodes from "
+            "the held-out one, so train_track and eval_track are not used. Off: the nominal car on those "
+            "tracks (RobotxR1's task).",
+        ),
+    )
+    target_speeds: str = field(
+        default="grid",
+        metadata=_help(
+            "data",
+            "Target speeds of the refvel commands (RaceLLM-v0's option): 'grid', 'continuous' (training "
+            "speeds off the grid) or 'relative' (a change of the current speed, e.g. 'Slow down by 20%'; the "
+            "evaluation then gives the five held-out relative commands; MPC module only).",
+            TARGET_SPEEDS,
         ),
     )
     decision_context: bool = field(
@@ -353,6 +374,11 @@ class RunConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}={value!r} must be a positive number")
+        if self.target_speeds == "relative" and self.module != "mpc":
+            raise ValueError(
+                "target_speeds='relative' is for the mpc module: the decision env draws a case's parameters "
+                "before the car drives, when a relative command has no target yet"
+            )
         if not 0 < self.sft_share < 1:
             raise ValueError(f"sft_share={self.sft_share!r} must be in (0, 1)")
         group = self.group_size
@@ -397,6 +423,8 @@ class RunConfig:
             "prompt_style": self.prompt_style,
             "answer_style": self.answer_style,
             "graded_form": self.graded_form,
+            "conditions": ("train" if split == "train" else "held_out") if self.conditions else "off",
+            "target_speeds": self.target_speeds,
         }
         if (module or self.module) == "mpc":
             kwargs["decision_context"] = self.decision_context

@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import defaultdict
@@ -84,7 +85,7 @@ def _until_eos(row: torch.Tensor, eos: int) -> torch.Tensor:
 def _mpc_episodes(config: RunConfig) -> list[tuple[int, behaviors.Command]]:
     return [
         (EVAL_SEED + e, command)
-        for command in behaviors.commands("eval")
+        for command in behaviors.commands("eval", speeds=config.target_speeds)
         for e in range(config.eval_episodes)
     ]
 
@@ -93,14 +94,14 @@ def _drive(config: RunConfig, episodes, answers: list[str]) -> list[dict]:
     env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
     rows = []
     for (seed, command), answer in zip(episodes, answers, strict=True):
-        env.reset(seed=seed, options={"command": command})
+        _, start = env.reset(seed=seed, options={"command": command})
         _, reward, _, _, info = env.step(answer)
         rows.append(
             {
                 "seed": seed,
                 "command": command.text,
                 "behavior": command.behavior,
-                "target_speed": command.target_speed,
+                "target_speed": start["target_speed"],  # a relative command's, resolved from the state
                 "answer": answer,
                 "parsed": info["driven"],
                 "params": info["parsed_params"],
@@ -113,6 +114,20 @@ def _drive(config: RunConfig, episodes, answers: list[str]) -> list[dict]:
         )
     env.close()
     return rows
+
+
+def _resolved(config: RunConfig, episodes) -> list[behaviors.Command]:
+    """The episodes' commands with their targets fixed: a relative command's from the car's speed at its
+    reset, as the env resolves it (the others as they are)."""
+    if all(command.change is None for _, command in episodes):
+        return [command for _, command in episodes]
+    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
+    found = []
+    for seed, command in episodes:
+        _, info = env.reset(seed=seed, options={"command": command})
+        found.append(dataclasses.replace(command, target_speed=info["target_speed"]))
+    env.close()
+    return found
 
 
 def _summary(rows: list[dict], tokens: list[int]) -> dict:
@@ -214,7 +229,7 @@ def evaluate_rule(config: RunConfig, rule: Callable[[behaviors.Command], dict[st
     :func:`racellm_env.behaviors.reference_params`, or the SFT teacher)."""
     episodes = _mpc_episodes(config)
     reasoning = "a fixed rule" if config.answer_style == "reasoned" else None
-    answers = [prompts.format_answer(rule(command), reasoning) for _, command in episodes]
+    answers = [prompts.format_answer(rule(command), reasoning) for command in _resolved(config, episodes)]
     rows = _drive(config, episodes, answers)
     return {**_summary(rows, [0] * len(rows)), "episodes": rows}
 

@@ -414,20 +414,25 @@ class Command:
         return replace(self, target_speed=self.change.target(speed_now))
 
 
-def commands(split: str, behavior: str | None = None) -> tuple[Command, ...]:
+def commands(split: str, behavior: str | None = None, speeds: str = "grid") -> tuple[Command, ...]:
     """Every command of a split (``"train"`` or ``"eval"``), optionally of one behaviour only.
 
     Training ``refvel`` phrasings are rendered at every speed of :data:`TRAIN_SPEEDS`; evaluation ones
     each at its speed of :data:`EVAL_SPEEDS`, so the evaluation split has exactly five commands per
-    behaviour, as in the paper.
+    behaviour, as in the paper. With ``speeds="relative"`` the ``refvel`` commands are the split's
+    :data:`RELATIVE_PHRASINGS` instead (five in the evaluation split too), their targets unresolved.
     """
     check_split(split)
+    if speeds not in TARGET_SPEEDS:
+        raise ValueError(f"speeds must be one of {', '.join(TARGET_SPEEDS)}, got {speeds!r}")
     names = [check_behavior(behavior).name] if behavior is not None else list(BEHAVIORS)
     found = []
     for name in names:
-        if split == "eval":
-            speeds = EVAL_SPEEDS if name == "refvel" else (None,) * len(EVAL_PHRASINGS[name])
-            found += [_command(p, name, v) for p, v in zip(EVAL_PHRASINGS[name], speeds, strict=True)]
+        if name == "refvel" and speeds == "relative":
+            found += [Command(text, name, change=change) for text, change in RELATIVE_PHRASINGS[split]]
+        elif split == "eval":
+            targets = EVAL_SPEEDS if name == "refvel" else (None,) * len(EVAL_PHRASINGS[name])
+            found += [_command(p, name, v) for p, v in zip(EVAL_PHRASINGS[name], targets, strict=True)]
         elif name == "refvel":
             found += [_command(p, name, v) for p in TRAIN_PHRASINGS[name] for v in TRAIN_SPEEDS]
         else:

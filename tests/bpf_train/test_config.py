@@ -43,6 +43,8 @@ def test_yaml_round_trip_and_flag_names(tmp_path):
         ({"sft_steps": 0}, "sft_steps=0 must be a positive integer"),
         ({"num_generations": 1}, "at least 2"),
         ({"prune_importance": "hessian"}, "importance='hessian'"),
+        ({"target_speeds": "fast"}, "target_speeds='fast' is not allowed; choose one of grid, continuous, relative"),
+        ({"module": "decision", "target_speeds": "relative"}, "target_speeds='relative' is for the mpc module"),
     ],
 )
 def test_bad_values_name_the_key(values, message):
@@ -100,3 +102,11 @@ def test_every_field_is_documented_and_listed_under_its_section():
         own = [name for name in sections[title] if name != "prune"]
         expected = own + [f"prune_{f.name}" for f in dataclasses.fields(PruneConfig)] * (section == "pruning")
         assert groups[section] == expected
+
+
+def test_conditions_draw_training_episodes_from_the_train_split_and_evaluation_from_the_held_out_one():
+    config = resolve("cpu-quick", overrides={"conditions": True, "target_speeds": "relative"})
+    assert config.env_kwargs("train")["conditions"] == "train"
+    assert config.env_kwargs("eval", config.eval_track)["conditions"] == "held_out"
+    assert {config.env_kwargs(split)["target_speeds"] for split in ("train", "eval")} == {"relative"}
+    assert resolve("cpu-quick").env_kwargs("train")["conditions"] == "off"

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from bpf_train.config import resolve
-from bpf_train.evaluate import _mpc_episodes, _summary, decision_cases, evaluation_prompts
+from bpf_train.evaluate import _mpc_episodes, _summary, decision_cases, evaluate_rule, evaluation_prompts
 from bpf_train.rewards import _spread
-from racellm_env import prompts
+from racellm_env import behaviors, prompts
 
 
 def rows(behavior, gains, answers):
@@ -75,3 +75,20 @@ def test_decision_cases_are_the_decision_env_reset_with_the_evaluation_seeds():
     observation, info = env.reset(seed=10_004)
     env.close()
     assert cases[4][0] == observation["prompt"] and cases[4][1]["label"] == info["label"]
+
+
+def test_relative_evaluation_asks_the_held_out_relative_commands_and_a_rule_answers_their_resolved_targets():
+    overrides = {"eval_episodes": 1, "target_speeds": "relative", "eval_track": "training_ring"}
+    config = resolve("cpu-quick", overrides=overrides)
+    refvel = [command for _, command in _mpc_episodes(config) if command.behavior == "refvel"]
+    assert [c.text for c in refvel] == [text for text, _ in behaviors.RELATIVE_PHRASINGS["eval"]]
+    assert all(c.target_speed is None and c.change is not None for c in refvel)
+    asked = []
+
+    def rule(command):
+        asked.append(command)
+        return behaviors.reference_params(command.behavior, command.target_speed)
+
+    rows = evaluate_rule(config, rule)["episodes"]
+    assert [c.target_speed for c in asked] == [row["target_speed"] for row in rows]  # resolved, as driven
+    assert all(row["target_speed"] is not None and row["improvement"] > 0 for row in rows if row["behavior"] == "refvel")

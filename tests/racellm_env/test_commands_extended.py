@@ -154,3 +154,15 @@ def test_a_relative_command_takes_its_target_from_the_state_history_and_rows_reb
 def test_the_decision_env_refuses_relative_commands():
     with pytest.raises(ValueError, match="target_speeds='relative' is a RaceLLM-v0 option"):
         gym.make("RaceLLMDecision-v0", target_speeds="relative")
+
+
+def test_relative_command_lists_replace_the_refvel_commands_by_the_splits_relative_ones():
+    for split in ("train", "eval"):
+        relative = behaviors.commands(split, speeds="relative")
+        grid = behaviors.commands(split)
+        assert [c for c in relative if c.behavior != "refvel"] == [c for c in grid if c.behavior != "refvel"]
+        texts = [c.text for c in relative if c.behavior == "refvel"]
+        assert texts == [text for text, _ in behaviors.RELATIVE_PHRASINGS[split]]
+    assert len(behaviors.commands("eval", speeds="relative")) == 20
+    with pytest.raises(ValueError, match="speeds must be one of grid, continuous, relative, got 'fast'"):
+        behaviors.commands("eval", speeds="fast")
