@@ -191,6 +191,8 @@ def main(options: argparse.Namespace) -> None:
         print(bpf.reports[-1].summary())
     if options.record is not None:
         record.write(Path(options.record), state)
+    # before the interpreter exits: gloo's worker threads outliving it abort the process (SIGABRT)
+    state.destroy_process_group()
 
 
 def parse(argv=None) -> argparse.Namespace:

@@ -146,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     command = args.pop("command")
     try:
         if command in ("run", "sft", "rl"):
+            from accelerate import PartialState
+
             from bpf_train.run import run
 
             config_file, preset = args.pop("config_file", None), args.pop("preset", None)
@@ -156,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
                     command
                 ],
             )
+            # under `accelerate launch`: gloo's worker threads outliving the interpreter abort the process
+            PartialState().destroy_process_group()
         elif command == "eval" and args["gguf"]:
             if args["decision_run"]:
                 raise ValueError("--gguf evaluates one module's files; it takes no --decision-run")
