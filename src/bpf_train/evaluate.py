@@ -90,11 +90,17 @@ def _mpc_episodes(config: RunConfig) -> list[tuple[int, behaviors.Command]]:
     ]
 
 
-def _drive(config: RunConfig, episodes, answers: list[str]) -> list[dict]:
+def _drive(config: RunConfig, episodes, answers: list[str] | Callable[[behaviors.Command], str]) -> list[dict]:
+    """Each episode reset and driven with its answer; ``answers`` may instead write each answer from the
+    episode's command as reset, a relative command's target resolved from the car's speed."""
     env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
     rows = []
-    for (seed, command), answer in zip(episodes, answers, strict=True):
+    for i, (seed, command) in enumerate(episodes):
         _, start = env.reset(seed=seed, options={"command": command})
+        if callable(answers):
+            answer = answers(dataclasses.replace(command, target_speed=start["target_speed"]))
+        else:
+            answer = answers[i]
         _, reward, _, _, info = env.step(answer)
         rows.append(
             {
@@ -114,20 +120,6 @@ def _drive(config: RunConfig, episodes, answers: list[str]) -> list[dict]:
         )
     env.close()
     return rows
-
-
-def _resolved(config: RunConfig, episodes) -> list[behaviors.Command]:
-    """The episodes' commands with their targets fixed: a relative command's from the car's speed at its
-    reset, as the env resolves it (the others as they are)."""
-    if all(command.change is None for _, command in episodes):
-        return [command for _, command in episodes]
-    env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
-    found = []
-    for seed, command in episodes:
-        _, info = env.reset(seed=seed, options={"command": command})
-        found.append(dataclasses.replace(command, target_speed=info["target_speed"]))
-    env.close()
-    return found
 
 
 def _summary(rows: list[dict], tokens: list[int]) -> dict:
@@ -229,8 +221,7 @@ def evaluate_rule(config: RunConfig, rule: Callable[[behaviors.Command], dict[st
     :func:`racellm_env.behaviors.reference_params`, or the SFT teacher)."""
     episodes = _mpc_episodes(config)
     reasoning = "a fixed rule" if config.answer_style == "reasoned" else None
-    answers = [prompts.format_answer(rule(command), reasoning) for command in _resolved(config, episodes)]
-    rows = _drive(config, episodes, answers)
+    rows = _drive(config, episodes, lambda command: prompts.format_answer(rule(command), reasoning))
     return {**_summary(rows, [0] * len(rows)), "episodes": rows}
 
 

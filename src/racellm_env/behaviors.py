@@ -423,8 +423,7 @@ def commands(split: str, behavior: str | None = None, speeds: str = "grid") -> t
     :data:`RELATIVE_PHRASINGS` instead (five in the evaluation split too), their targets unresolved.
     """
     check_split(split)
-    if speeds not in TARGET_SPEEDS:
-        raise ValueError(f"speeds must be one of {', '.join(TARGET_SPEEDS)}, got {speeds!r}")
+    check_target_speeds(speeds)
     names = [check_behavior(behavior).name] if behavior is not None else list(BEHAVIORS)
     found = []
     for name in names:
@@ -457,8 +456,7 @@ def sample_command(
     drives; composed ones keep the grid).
     """
     check_split(split)
-    if speeds not in TARGET_SPEEDS:
-        raise ValueError(f"speeds must be one of {', '.join(TARGET_SPEEDS)}, got {speeds!r}")
+    check_target_speeds(speeds)
     name = check_behavior(behavior).name if behavior is not None else str(rng.choice(list(BEHAVIORS)))
     if target_speed is not None and not needs_speed(name):
         raise ValueError(f"target_speed is only for the refvel behaviour (alone or composed), not {name!r}")
@@ -493,6 +491,13 @@ def continuous_speed(rng: np.random.Generator) -> float:
 def normalize_command(text: str) -> str:
     """A command's words, lower-cased, without punctuation: what the overlap check compares."""
     return " ".join("".join(c if c.isalnum() or c == "." else " " for c in text.lower()).split()).strip(".")
+
+
+def check_target_speeds(speeds: str, name: str = "speeds") -> str:
+    """``speeds`` if it is one of :data:`TARGET_SPEEDS`, else a ``ValueError`` naming the option ``name``."""
+    if speeds not in TARGET_SPEEDS:
+        raise ValueError(f"{name} must be one of {', '.join(TARGET_SPEEDS)}, got {speeds!r}")
+    return speeds
 
 
 def check_split(split: str) -> str:

@@ -114,11 +114,7 @@ class SharedConfig:
         check_track(self.track)
         check_style(self.prompt_style)
         check_answer_style(self.answer_style)
-        if self.target_speeds not in behaviors.TARGET_SPEEDS:
-            raise ValueError(
-                f"config.target_speeds must be one of {', '.join(behaviors.TARGET_SPEEDS)}, "
-                f"got {self.target_speeds!r}"
-            )
+        behaviors.check_target_speeds(self.target_speeds, "config.target_speeds")
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
         if not (isinstance(self.history_samples, int) and 1 <= self.history_samples <= 200):
