@@ -478,6 +478,11 @@ def test_an_arm_sharing_a_lost_dense_arms_steps_names_the_rebuild_first(tmp_path
                        r"--rebuild"):  # fmt: skip
         run_arms(tmp_path, tiny_model_dir, "mpc", "ptp@0.3")
     assert not ptp.exists()  # nothing trained
+    # A dense arm trained again serves bpf-rl and ptp+r once its SFT stage is done; ptp waits for its RL model.
+    (plain.folder("mpc", "dense", 0.0, 0) / "sft" / "final").mkdir(parents=True)
+    assert not arms.lacks_shared_models(plain, "mpc", "bpf-rl", 0)
+    assert not arms.lacks_shared_models(plain, "mpc", "ptp+r", 0)
+    assert arms.lacks_shared_models(plain, "mpc", "ptp", 0)
 
 
 def assert_same_model(actual_dir, expected_dir):

@@ -129,10 +129,11 @@ def run_arm(study: Study, module: str, recipe: str, ratio: float, seed: int, reb
     if out.is_file() and not again:
         print(f"{out.name}: done")
         return out
-    lost = lost_models(study, [(module, "dense", 0.0, seed)] if recipe in SHARED_SFT else [])
-    if lost and not (folder / "rl").exists():  # it would train the steps it shares again, on its own clock
+    if recipe in SHARED_SFT and not (folder / "rl").exists() and lacks_shared_models(study, module, recipe, seed):
+        # it would train the steps it shares again, on its own clock
         raise SystemExit(f"{folder.name} shares the dense arm's steps, but {study.work} no longer holds its "
-                         "models; train them again first: " + "; ".join(rebuild_commands(study, lost)))  # fmt: skip
+                         "models; train them again first: "
+                         + "; ".join(rebuild_commands(study, [(module, "dense", 0.0, seed)])))  # fmt: skip
     if not (folder / RESULTS).is_file() or again:
         with run_lock(folder):  # the steps copied in by share() are the arm's too
             if (folder / RESULTS).is_file():  # finished, its models deleted: its answers are kept beside it
@@ -160,6 +161,17 @@ def run_arm(study: Study, module: str, recipe: str, ratio: float, seed: int, reb
     }
     write(out, summary)
     return out
+
+
+def lacks_shared_models(study: Study, module: str, recipe: str, seed: int) -> bool:
+    """Whether the dense arm's results exist but its folder lacks a model the arm ``recipe`` copies from it: its
+    SFT model (ptp, ptp+r, bpf-rl) and, for ptp, its RL model. A dense arm being trained again serves bpf-rl
+    and ptp+r as soon as its SFT stage is done."""
+    dense = study.folder(module, "dense", 0.0, seed)
+    stages = ("sft", "rl") if recipe == "ptp" else ("sft",)
+    return study.result(module, "dense", 0.0, seed).is_file() and not all(
+        (dense / stage / FINAL).is_dir() for stage in stages
+    )
 
 
 def lost_models(study: Study, wanted: list[tuple[str, str, float, int]]) -> list[tuple[str, str, float, int]]:
