@@ -72,6 +72,28 @@ def test_quantized_models_run(qtype, smol_tokenizer, tmp_path):
         assert len(runner.greedy(ids, 4)) == 4
 
 
+def test_embedding_type_overrides_the_quant_types_choice_for_the_embedding_alone(smol_tokenizer, tmp_path):
+    model = tiny_model("llama", hidden_size=256, head_dim=64, intermediate_size=256, num_hidden_layers=2)
+    plain, kept = (
+        export_model(config, model, smol_tokenizer).quantized.tensor_types
+        for config in (
+            ExportConfig(output=str(tmp_path / "plain.gguf"), quant="Q4_K_M"),
+            ExportConfig(output=str(tmp_path / "kept.gguf"), quant="Q4_K_M", embedding_type="F16"),
+        )
+    )
+    assert plain["token_embd.weight"] != "F16" and kept["token_embd.weight"] == "F16"
+    assert {n: t for n, t in kept.items() if n != "token_embd.weight"} == {
+        n: t for n, t in plain.items() if n != "token_embd.weight"
+    }
+    with pytest.raises(ValueError, match="unknown tensor type 'F12'; for example F32, F16"):
+        export_model(ExportConfig(output=str(tmp_path / "x.gguf"), quant="Q8_0", embedding_type="F12"), model,
+                     smol_tokenizer)  # fmt: skip
+    with pytest.raises(ValueError, match="--embedding-type sets a quantizer's rounding; a F16 export rounds"):
+        export_model(ExportConfig(output=str(tmp_path / "x.gguf"), quant="F16", embedding_type="F16"), model,
+                     smol_tokenizer)  # fmt: skip
+    assert not (tmp_path / "x.gguf").exists()
+
+
 def test_bench_reports_sizes_and_medians(smol_tokenizer, tmp_path):
     dense = export_gguf(tiny_model("llama"), smol_tokenizer, tmp_path / "dense.gguf", align_mlp=0)
     small = export_gguf(

@@ -11,7 +11,7 @@ from bpf_prune.export import DTYPES, ExportReport, export_gguf
 from bpf_train.deploy.bench import BenchResult, bench_models
 from bpf_train.deploy.config import BenchConfig, ExportConfig
 from bpf_train.deploy.imatrix import pad_to, read_imatrix
-from bpf_train.deploy.quantize import QuantizeResult, file_type, quantize, tensor_shapes
+from bpf_train.deploy.quantize import QuantizeResult, file_type, quantize, tensor_shapes, tensor_type
 
 
 @dataclass
@@ -47,11 +47,14 @@ def export_model(config: ExportConfig, model=None, tokenizer=None) -> ExportResu
     output.parent.mkdir(parents=True, exist_ok=True)
     dtype = config.quant.lower()
     if dtype in DTYPES:
-        if config.imatrix:
-            raise ValueError(f"--imatrix weighs a quantizer's rounding; a {config.quant} export rounds nothing")
+        if config.imatrix or config.embedding_type:
+            option = "--imatrix weighs" if config.imatrix else "--embedding-type sets"
+            raise ValueError(f"{option} a quantizer's rounding; a {config.quant} export rounds nothing")
         report = export_gguf(model, tokenizer, output, dtype=dtype, align_mlp=config.align_mlp)
         return ExportResult(path=output, export=report, quantized=None)
-    file_type(config.quant)  # an unknown quant type fails before the export, not after it
+    file_type(config.quant)  # an unknown quant or tensor type fails before the export, not after it
+    if config.embedding_type:
+        tensor_type(config.embedding_type)
     importance = read_imatrix(config.imatrix) if config.imatrix else None
     with tempfile.TemporaryDirectory(dir=output.parent, prefix=".export-") as scratch:
         report = export_gguf(
@@ -60,7 +63,8 @@ def export_model(config: ExportConfig, model=None, tokenizer=None) -> ExportResu
         if importance is not None:
             rows = {name: shape[0] for name, shape in tensor_shapes(report.path).items()}
             importance = pad_to(importance, rows, report.padded)
-        quantized = quantize(report.path, output, config.quant, threads=config.threads, imatrix=importance)
+        quantized = quantize(report.path, output, config.quant, threads=config.threads, imatrix=importance,
+                             embedding_type=config.embedding_type)  # fmt: skip
     return ExportResult(path=output, export=dataclasses.replace(report, path=output), quantized=quantized)
 
 

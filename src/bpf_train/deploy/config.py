@@ -42,6 +42,14 @@ class ExportConfig:
             "folder's export only; written beside the output). Empty: none. Q8_0 ignores it."
         },
     )
+    embedding_type: str = field(
+        default="",
+        metadata={
+            "help": "Store the token embedding and the output matrix (tied in SmolLM2) in this GGML type "
+            "(F16, Q8_0, ...) instead of the quant type's choice, as llama-quantize's --token-embedding-type "
+            "and --output-tensor-type do. Empty: the quant type's own."
+        },
+    )
     threads: int = field(default=2, metadata={"help": "CPU threads for llama.cpp's quantizer."})
 
 

@@ -86,6 +86,16 @@ def file_type(qtype: str) -> int:
     return int(value)
 
 
+def tensor_type(name: str) -> int:
+    """llama.cpp's ``GGML_TYPE_*`` value for a tensor type name such as ``F16`` or ``Q8_0``."""
+    llama_cpp = require_llama_cpp()
+
+    value = getattr(llama_cpp, f"GGML_TYPE_{name.upper()}", None)
+    if value is None or name.upper() == "COUNT":
+        raise ValueError(f"unknown tensor type {name!r}; for example F32, F16, BF16, Q8_0, Q6_K")
+    return int(value)
+
+
 def quantize(
     source: str | Path,
     target: str | Path,
@@ -93,10 +103,13 @@ def quantize(
     *,
     threads: int = 2,
     imatrix: Mapping[str, np.ndarray] | None = None,
+    embedding_type: str = "",
 ) -> QuantizeResult:
     """Quantize the GGUF file ``source`` (F32/F16/BF16) into ``target`` as ``qtype`` with llama.cpp's quantizer,
     weighting each matrix's rounding error by ``imatrix`` (tensor name -> importance per input column, as
-    :func:`bpf_train.deploy.imatrix.read_imatrix` gives it) when given."""
+    :func:`bpf_train.deploy.imatrix.read_imatrix` gives it) when given. ``embedding_type`` (a GGML type such as
+    ``F16`` or ``Q8_0``; empty: ``qtype``'s own choice) stores the token embedding and the output matrix in that
+    type instead, as ``llama-quantize --token-embedding-type T --output-tensor-type T`` does."""
     llama_cpp = require_llama_cpp()
 
     source, target = Path(source), Path(target)
@@ -105,6 +118,8 @@ def quantize(
     params = llama_cpp.llama_model_quantize_default_params()
     params.ftype = file_type(qtype)
     params.nthread = threads
+    if embedding_type:
+        params.token_embedding_type = params.output_tensor_type = tensor_type(embedding_type)
     if imatrix:
         entries, _keep = _imatrix_entries(llama_cpp, imatrix)
         params.imatrix = entries
