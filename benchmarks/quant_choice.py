@@ -1,15 +1,18 @@
 """Choose a run's deployed quantization by measurement: score, file size and decode speed of each export.
 
     python benchmarks/quant_choice.py runs/study/mpc-dense-0-s0
-    python benchmarks/quant_choice.py RUN --quants Q8_0 Q6_K Q5_K_M --align-mlp 0 256 --imatrix none task
+    python benchmarks/quant_choice.py RUN --quants Q8_0 Q6_K Q5_K_M F16 --align-mlp 0 256 --imatrix none task \
+        --embedding-types default F16
 
 For a run folder (a ``bpf-train`` run of the MPC or decision module), every combination of ``--quants``,
-``--align-mlp`` and ``--imatrix`` (``none``, or ``task``: the importance matrix of the run's final model on its
-own training prompts and answers, :func:`bpf_train.deploy.imatrix.task_imatrix`) is exported once under
+``--align-mlp``, ``--imatrix`` (``none``, or ``task``: the importance matrix of the run's final model on its
+own training prompts and answers, :func:`bpf_train.deploy.imatrix.task_imatrix`) and ``--embedding-types``
+(``default``: the quant type's own; or a GGML type for the token embedding and output matrix, ``bpf-train export
+--embedding-type``) is exported once under
 ``--gguf`` and evaluated on llama.cpp on the run's own held-out evaluation (``bpf-train eval RUN --gguf``, kept
 in the run's ``results.json``), beside the fp32 evaluation (computed first if the run has none). Exports whose
 files are byte-identical (Q8_0 ignores the importance matrix; an MLP already aligned is not padded) are
-evaluated and timed once. Decode speed: llama-bench style, all files side by side (``bpf_train.deploy.bench_models``).
+evaluated and timed once; F16 and F32 round nothing, so they are exported once, unaligned, as they are. Decode speed: llama-bench style, all files side by side (``bpf_train.deploy.bench_models``).
 The choice is the smallest file whose score stays within ``--tolerance`` points of fp32 (issue 43's target).
 
 Writes ``--results/quant_choice-<run>.json`` (with the command and versions) and the tables of every
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -35,9 +39,11 @@ from bpf_train.run import _versions
 
 ROOT = Path(__file__).resolve().parent.parent
 BLOCK = "quant-choice"
+DEFAULT = "default"
+UNROUNDED = ("F16", "F32")
 
 
-def export_all(run: Path, quants, aligns, imatrices, gguf_dir: Path, prompts: int) -> list[dict]:
+def export_all(run: Path, quants, aligns, imatrices, embeddings, gguf_dir: Path, prompts: int) -> list[dict]:
     """Every export of the grid (written once), with its file and the first export of an identical file;
     the importance matrix is computed on ``prompts`` training prompts."""
     model = str(final_model(run))
@@ -46,16 +52,20 @@ def export_all(run: Path, quants, aligns, imatrices, gguf_dir: Path, prompts: in
         task_imatrix(run, matrix, prompts)
     rows, by_digest = [], {}
     for quant in quants:
-        for align in aligns:
-            for imatrix in imatrices:
-                output = gguf_dir / f"{run.name}-{quant}-align{align}-{imatrix}.gguf"
-                config = ExportConfig(model=model, output=str(output), quant=quant, align_mlp=align, threads=1,
-                                      imatrix=str(matrix) if imatrix == "task" else "")  # fmt: skip
-                path = export_once(config)
-                digest = hashlib.sha256(path.read_bytes()).hexdigest()
-                rows.append({"quant": quant, "align_mlp": align, "imatrix": imatrix, "file": path.name,
-                             "file_mib": path.stat().st_size / 2**20, "same_as": by_digest.get(digest)})  # fmt: skip
-                by_digest.setdefault(digest, path.name)
+        rounds = quant.upper() not in UNROUNDED
+        grid = itertools.product(aligns, imatrices, embeddings) if rounds else [(0, "none", DEFAULT)]
+        for align, imatrix, embedding in grid:
+            suffix = "" if embedding == DEFAULT else f"-emb{embedding}"
+            output = gguf_dir / f"{run.name}-{quant}-align{align}-{imatrix}{suffix}.gguf"
+            config = ExportConfig(model=model, output=str(output), quant=quant, align_mlp=align, threads=1,
+                                  imatrix=str(matrix) if imatrix == "task" else "",
+                                  embedding_type="" if embedding == DEFAULT else embedding)  # fmt: skip
+            path = export_once(config)
+            digest = hashlib.sha256(path.read_bytes()).hexdigest()
+            rows.append({"quant": quant, "align_mlp": align, "imatrix": imatrix, "embedding_type": embedding,
+                         "file": path.name, "file_mib": path.stat().st_size / 2**20,
+                         "same_as": by_digest.get(digest)})  # fmt: skip
+            by_digest.setdefault(digest, path.name)
     return rows
 
 
@@ -104,9 +114,9 @@ def table(result: dict) -> str:
     lines = [
         f"**{result['run']}** ({result['module']}, fp32 {name} {shown}; `{result['command']}`)",
         "",
-        f"| quant | align-mlp | imatrix | file MiB | decode tok/CPU-s | {name} | vs fp32 (points) | format kept "
-        "| tokens/answer | answers as fp32 |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+        f"| quant | align-mlp | imatrix | embedding | file MiB | decode tok/CPU-s | {name} | vs fp32 (points) "
+        "| format kept | tokens/answer | answers as fp32 |",
+        "|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     chosen = result["chosen"]
     for r in result["rows"]:
@@ -114,7 +124,8 @@ def table(result: dict) -> str:
         mark = " **(chosen)**" if chosen and r["file"] == chosen["file"] else ""
         same = f" (= {r['same_as']})" if r["same_as"] else ""
         lines.append(
-            f"| {r['quant']}{mark} | {r['align_mlp']} | {r['imatrix']}{same} | {r['file_mib']:.1f} "
+            f"| {r['quant']}{mark} | {r['align_mlp']} | {r['imatrix']}{same} | {r.get('embedding_type', DEFAULT)} "
+            f"| {r['file_mib']:.1f} "
             f"| {r['decode_tok_cpu_s']:.1f} | {score} | {r['delta']:+.1f} | {r['format_rate']:.1%} "
             f"| {r['tokens_per_answer']:.1f} | {r['same_answers']} |"
         )
@@ -130,9 +141,11 @@ def table(result: dict) -> str:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="a bpf-train run folder (with config.yaml)")
-    parser.add_argument("--quants", nargs="+", default=["Q8_0", "Q6_K", "Q5_K_M"])
+    parser.add_argument("--quants", nargs="+", default=["Q8_0", "Q6_K", "Q5_K_M", "F16"])
     parser.add_argument("--align-mlp", type=int, nargs="+", default=[0, 256], help="export MLP padding (0: none)")
     parser.add_argument("--imatrix", nargs="+", default=["none", "task"], choices=["none", "task"])
+    parser.add_argument("--embedding-types", nargs="+", default=[DEFAULT, "F16"],
+                        help="token embedding / output types ('default': the quant type's own)")
     parser.add_argument("--imatrix-prompts", type=int, default=32, help="training prompts of the matrix")
     parser.add_argument("--tolerance", type=float, default=2.0, help="points of fp32 a choice may lose")
     parser.add_argument("--threads", type=int, default=1, help="llama.cpp threads (evaluation and speed)")
@@ -149,7 +162,8 @@ def main(argv: list[str] | None = None) -> None:
     if score not in (json.loads(results_file.read_text()) if results_file.is_file() else {}).get("eval", {}):
         cli_main(["eval", str(args.run)])  # the fp32 line every export is compared with
     args.gguf.mkdir(parents=True, exist_ok=True)
-    rows = export_all(args.run, args.quants, args.align_mlp, args.imatrix, args.gguf, args.imatrix_prompts)
+    rows = export_all(args.run, args.quants, args.align_mlp, args.imatrix, args.embedding_types, args.gguf,
+                      args.imatrix_prompts)  # fmt: skip
     measure(args.run, rows, args.gguf, args.threads, args.repetitions)
     fp32 = json.loads(results_file.read_text())["eval"]
     result = {
