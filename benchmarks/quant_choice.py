@@ -32,7 +32,7 @@ from bpf_train.cli import final_model
 from bpf_train.cli import main as cli_main
 from bpf_train.config import RunConfig
 from bpf_train.deploy import ExportConfig, bench_models, export_once
-from bpf_train.deploy.fidelity import SCORES, deployed, deployed_results, evaluate_gguf, record
+from bpf_train.deploy.fidelity import SCORES, deployed, deployed_results, evaluate_gguf, format_delta, record
 from bpf_train.deploy.imatrix import task_imatrix
 from bpf_train.pages import write_block
 from bpf_train.run import _versions
@@ -126,7 +126,8 @@ def table(result: dict) -> str:
         lines.append(
             f"| {r['quant']}{mark} | {r['align_mlp']} | {r['imatrix']}{same} | {r.get('embedding_type', DEFAULT)} "
             f"| {r['file_mib']:.1f} "
-            f"| {r['decode_tok_cpu_s']:.1f} | {score} | {r['delta']:+.1f} | {r['format_rate']:.1%} "
+            f"| {r['decode_tok_cpu_s']:.1f} | {score} | {format_delta(r['delta'], r.get('delta_se'))} "
+            f"| {r['format_rate']:.1%} "
             f"| {r['tokens_per_answer']:.1f} | {r['same_answers']} |"
         )
     if result["fp32_format_rate"] == 0:

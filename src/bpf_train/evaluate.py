@@ -19,7 +19,7 @@ import dataclasses
 import math
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from typing import NamedTuple
 
 import gymnasium
@@ -122,14 +122,26 @@ def _drive(config: RunConfig, episodes, answers: list[str] | Callable[[behaviors
     return rows
 
 
+def episode_gain(row: dict) -> float:
+    """An evaluation episode's improvement over the default MPC as AvgImprove counts it: an answer that could not
+    be parsed drives nothing and scores the env's floor (-4)."""
+    return row["improvement"] if row["parsed"] else -4.0
+
+
+def combined_se(groups: Mapping[str, Sequence[float]]) -> float:
+    """The standard error, in percent, of AvgImprove (the mean over behaviours of each one's mean) from each
+    behaviour's per-episode values (a gain, or a paired difference of gains)."""
+    spread = [np.std(v, ddof=1) / np.sqrt(len(v)) if len(v) > 1 else math.nan for v in groups.values()]
+    return 100 * float(np.sqrt(np.sum(np.square(spread)))) / len(spread)
+
+
 def _summary(rows: list[dict], tokens: list[int]) -> dict:
     by_behavior: dict[str, list[dict]] = defaultdict(list)
     for row in rows:
         by_behavior[row["behavior"]].append(row)
     per_behavior = {}
     for name, group in by_behavior.items():
-        # An answer that could not be parsed drives nothing: it scores the env's floor improvement (-4).
-        gains = np.array([r["improvement"] if r["parsed"] else -4.0 for r in group])
+        gains = np.array([episode_gain(r) for r in group])
         errors = [r["error"] for r in group if r["parsed"]]
         per_behavior[name] = {
             "improvement": float(np.mean(gains)),
@@ -141,10 +153,9 @@ def _summary(rows: list[dict], tokens: list[int]) -> dict:
             "error_name": behaviors.BEHAVIORS[name].error_name,
             "distinct_answers": len({tuple(sorted(r["params"].items())) for r in group if r["parsed"]}),
         }
-    spread = [v["improvement_se"] for v in per_behavior.values()]
     return {
         "avg_improve": behaviors.avg_improve({name: v["improvement"] for name, v in per_behavior.items()}),
-        "avg_improve_se": 100 * float(np.sqrt(np.sum(np.square(spread)))) / len(spread),
+        "avg_improve_se": combined_se({n: [episode_gain(r) for r in g] for n, g in by_behavior.items()}),
         "per_behavior": per_behavior,
         "parse_rate": float(np.mean([r["parsed"] for r in rows])),
         "tokens_per_answer": float(np.mean(tokens)),

@@ -131,9 +131,10 @@ def test_bench_sim_renders_the_page_table():
     assert bench_sim.page_table(SIM) == SIM_TABLE
 
 
-def _export_row(quant, embedding, mib, delta, same_as=None):
+def _export_row(quant, embedding, mib, delta, same_as=None, delta_se=2.5):
     return {"quant": quant, "align_mlp": 0, "imatrix": "none", "embedding_type": embedding, "file": f"{quant}-{embedding}.gguf",
-            "file_mib": mib, "same_as": same_as, "score": 56.0 + delta, "delta": delta, "format_rate": 1.0,
+            "file_mib": mib, "same_as": same_as, "score": 56.0 + delta, "delta": delta, "delta_se": delta_se,
+            "format_rate": 1.0,
             "tokens_per_answer": 134.0, "decode_tok_cpu_s": 70.0, "same_answers": "3/40"}  # fmt: skip
 
 
@@ -146,10 +147,10 @@ def test_quant_choice_picks_the_smallest_file_within_the_tolerance_and_marks_it(
     result = {"run": "r", "module": "mpc", "score_name": "AvgImprove", "fp32": 56.0, "fp32_format_rate": 1.0,
               "tolerance": 2.0, "rows": rows, "chosen": quant_choice.choose(rows, 2.0, 1.0), "command": "c"}  # fmt: skip
     table = quant_choice.table(result)
-    assert "| Q8_0 **(chosen)** | 0 | none | F16 | 160.0 | 70.0 | +55.0 | -1.0 | 100.0% | 134.0 | 3/40 |" in table
+    assert "| Q8_0 **(chosen)** | 0 | none | F16 | 160.0 | 70.0 | +55.0 | -1.0 ± 2.5 | 100.0% | 134.0 | 3/40 |" in table
     assert table.endswith("Smallest file within 2.0 points of fp32: Q8_0-F16.gguf (160.0 MiB).")
-    del rows[0]["embedding_type"]  # a result written before the embedding type was a choice
-    assert "| Q8_0 | 0 | none | default | 138.1 |" in quant_choice.table(result)
+    del rows[0]["embedding_type"], rows[0]["delta_se"]  # a result written before either was measured
+    assert "| Q8_0 | 0 | none | default | 138.1 | 70.0 | +53.9 | -2.1 | 100.0% |" in quant_choice.table(result)
 
 
 def test_prompt_tokens_renders_styles_by_history_and_what_the_decision_context_adds():

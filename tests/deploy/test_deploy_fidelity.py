@@ -32,7 +32,7 @@ def test_an_f32_export_scores_what_the_fp32_model_scores(module, smol_tokenizer,
         assert deployed[key] == fp32[key], key
     assert deployed["tokens_per_answer"] > 1 and deployed["file"] == str(gguf)
     table = format_fidelity_table(run, ["model-f32.gguf"])
-    assert "| model-f32.gguf |" in table and "| +0.0 |" in table  # no difference from fp32
+    assert "| model-f32.gguf |" in table and "| +0.0 ± 0.0 |" in table  # the same answers: no difference at all
 
 
 def test_export_with_eval_and_bench_with_the_run_show_the_deployed_score(smol_tokenizer, tmp_path, capsys):

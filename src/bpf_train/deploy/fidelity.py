@@ -10,11 +10,14 @@ the keys of the fp32 one (``results.json["eval"]``) and is kept beside it, in
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
+
+import numpy as np
 
 from bpf_train.config import RunConfig
 from bpf_train.deploy.runner import LlamaCppRunner
-from bpf_train.evaluate import Answerer, score_decision, score_mpc
+from bpf_train.evaluate import Answerer, combined_se, episode_gain, score_decision, score_mpc
 from bpf_train.progress import track
 
 RESULTS = "results.json"
@@ -108,10 +111,31 @@ def deployed(run_dir: str | Path, names: list[str]) -> dict[str, dict]:
         rows[name] = {
             "score": result[score],
             "delta": None if fp32 is None else _points(config.module, result[score] - fp32),
+            "delta_se": None if fp32 is None else paired_se(config.module, results["eval"], result),
             "format_rate": result[kept],
             "tokens_per_answer": result["tokens_per_answer"],
         }
     return rows
+
+
+def paired_se(module: str, fp32: dict, deployed: dict) -> float:
+    """The standard error, in points, of the deployed score's difference from fp32, paired by episode or case
+    (both answer the same ones): MPC, per behaviour over each episode's gain difference
+    (:func:`bpf_train.evaluate.combined_se`); decision, over each case's difference in correctness."""
+    if module == "mpc":
+        groups: dict[str, list[float]] = {}
+        for ours, theirs in zip(fp32["episodes"], deployed["episodes"], strict=True):
+            groups.setdefault(ours["behavior"], []).append(episode_gain(theirs) - episode_gain(ours))
+        return combined_se(groups)
+    differences = [float(t["correct"]) - float(o["correct"]) for o, t in zip(fp32["cases"], deployed["cases"], strict=True)]
+    return 100 * float(np.std(differences, ddof=1) / np.sqrt(len(differences)))
+
+
+def format_delta(delta: float | None, se: float | None = None) -> str:
+    """A difference from fp32 in points as a table cell, with its paired standard error where there is one."""
+    if delta is None:
+        return "n/a"
+    return f"{delta:+.1f}" + (f" ± {se:.1f}" if se is not None and math.isfinite(se) else "")
 
 
 def _points(module: str, difference: float) -> float:
@@ -127,7 +151,7 @@ def fidelity_columns(run_dir: str | Path, names: list[str]) -> dict[str, dict[st
     return {
         file: {
             name: f"{row['score']:+.1f}" if config.module == "mpc" else f"{row['score']:.1%}",
-            "vs fp32 (points)": "n/a" if row["delta"] is None else f"{row['delta']:+.1f}",
+            "vs fp32 (points)": format_delta(row["delta"], row["delta_se"]),
             "format kept": f"{row['format_rate']:.1%}",
             "tokens/answer": f"{row['tokens_per_answer']:.1f}",
         }
