@@ -49,6 +49,11 @@ def _parser() -> argparse.ArgumentParser:
         "result goes to results.json's eval_gguf under its file name, the fp32 eval stays as it is.",
     )  # fmt: skip
     evaluate.add_argument("--threads", type=int, default=1, help="llama.cpp threads of --gguf evaluations.")
+    evaluate.add_argument(
+        "--exact-kv", action="store_true",
+        help="Keep llama.cpp's KV cache in F32 instead of its default F16 (--gguf); the result is kept under "
+        "'<file name>@f32-kv', beside the default one.",
+    )  # fmt: skip
     plot = sub.add_parser(
         "plot", help="Pareto figure of runs (parameters vs AvgImprove) and their reward curves."
     )
@@ -111,13 +116,13 @@ def _evaluate(run_dir: Path, decision_run: Path | None) -> None:
     console.print_json(json.dumps(shown, default=str))
 
 
-def _evaluate_gguf(run_dir: Path, files: list[Path], threads: int) -> None:
+def _evaluate_gguf(run_dir: Path, files: list[Path], threads: int, exact_kv: bool = False) -> None:
     """Evaluate each GGUF export of the run on llama.cpp, keep it in results.json and print the table."""
-    from bpf_train.deploy.fidelity import evaluate_gguf, format_fidelity_table, record
+    from bpf_train.deploy.fidelity import evaluate_gguf, format_fidelity_table, record, result_name
 
     for path in files:
-        record(run_dir, evaluate_gguf(run_dir, path, threads=threads))
-    print(format_fidelity_table(run_dir, [path.name for path in files]))
+        record(run_dir, evaluate_gguf(run_dir, path, threads=threads, exact_kv=exact_kv))
+    print(format_fidelity_table(run_dir, [result_name(path, exact_kv) for path in files]))
 
 
 def _deployed_columns(run_dir: Path, models: list[str]) -> dict[str, dict[str, str]]:
@@ -163,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         elif command == "eval" and args["gguf"]:
             if args["decision_run"]:
                 raise ValueError("--gguf evaluates one module's files; it takes no --decision-run")
-            _evaluate_gguf(args["run_dir"], args["gguf"], args["threads"])
+            _evaluate_gguf(args["run_dir"], args["gguf"], args["threads"], args["exact_kv"])
         elif command == "eval":
             _evaluate(args["run_dir"], args["decision_run"])
         elif command == "plot":

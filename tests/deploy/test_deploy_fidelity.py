@@ -8,7 +8,7 @@ import pytest
 from deploy_models import tiny_run
 
 from bpf_train.cli import main
-from bpf_train.deploy.fidelity import evaluate_gguf, format_fidelity_table, record
+from bpf_train.deploy.fidelity import format_fidelity_table
 
 
 @pytest.mark.parametrize("module", ["mpc", "decision"])
@@ -20,10 +20,10 @@ def test_an_f32_export_scores_what_the_fp32_model_scores(module, smol_tokenizer,
     assert main(["export", str(run), "--quant", "F32", "--align-mlp", "0", "--output", str(gguf)]) == 0
     assert "eval_gguf" not in json.loads((run / "results.json").read_text()), "export evaluates only with --eval"
     # An F32 KV cache: llama.cpp's F16 one rounds enough to turn this random model's greedy answers.
-    record(run, evaluate_gguf(run, gguf, exact_kv=True))
+    assert main(["eval", str(run), "--gguf", str(gguf), "--exact-kv"]) == 0
     results = json.loads((run / "results.json").read_text())
     assert results["eval"] == fp32, "the fp32 evaluation stays as it was"
-    deployed = results["eval_gguf"]["model-f32.gguf"]
+    deployed = results["eval_gguf"]["model-f32.gguf@f32-kv"]  # kept beside the default F16 KV cache's
     rows = "episodes" if module == "mpc" else "cases"
     # Random answers hold lone bytes of UTF-8 characters: transformers writes U+FFFD for one, llama.cpp nothing.
     assert [r["answer"] for r in deployed[rows]] == [r["answer"].replace("\ufffd", "") for r in fp32[rows]]
@@ -31,8 +31,8 @@ def test_an_f32_export_scores_what_the_fp32_model_scores(module, smol_tokenizer,
     for key in (*keys, "tokens_per_answer"):
         assert deployed[key] == fp32[key], key
     assert deployed["tokens_per_answer"] > 1 and deployed["file"] == str(gguf)
-    table = format_fidelity_table(run, ["model-f32.gguf"])
-    assert "| model-f32.gguf |" in table and "| +0.0 ± 0.0 |" in table  # the same answers: no difference at all
+    table = format_fidelity_table(run, ["model-f32.gguf@f32-kv"])
+    assert "| model-f32.gguf@f32-kv |" in table and "| +0.0 ± 0.0 |" in table  # the same answers: no difference at all
 
 
 def test_export_with_eval_and_bench_with_the_run_show_the_deployed_score(smol_tokenizer, tmp_path, capsys):

@@ -4,7 +4,7 @@ The file answers the same evaluation prompts as the trained model (:func:`bpf_tr
 episodes; :func:`bpf_train.evaluate.score_decision`: the same held-out decision cases) with greedy chat
 completions in llama.cpp (the chat template stored in the file), and is scored by the same code. The result has
 the keys of the fp32 one (``results.json["eval"]``) and is kept beside it, in
-``results.json["eval_gguf"][<file name>]``, without touching it.
+``results.json["eval_gguf"][<file name>]`` (``<file name>@f32-kv`` with an F32 KV cache), without touching it.
 """
 
 from __future__ import annotations
@@ -79,12 +79,18 @@ def evaluate_gguf(run_dir: str | Path, gguf: str | Path, *, threads: int = 1, ex
     return {"file": str(gguf), "file_mib": size, "threads": threads, "exact_kv": exact_kv, **result}
 
 
+def result_name(gguf: str | Path, exact_kv: bool = False) -> str:
+    """The name a GGUF file's evaluation is kept under: its file name, with ``@f32-kv`` when llama.cpp kept its
+    KV cache in F32."""
+    return Path(gguf).name + ("@f32-kv" if exact_kv else "")
+
+
 def record(run_dir: str | Path, result: dict) -> None:
-    """Keep ``result`` (of :func:`evaluate_gguf`) in the run's ``results.json`` under ``eval_gguf``, by file name;
-    every other entry (the fp32 ``eval`` among them) stays as it is."""
+    """Keep ``result`` (of :func:`evaluate_gguf`) in the run's ``results.json`` under ``eval_gguf``, by
+    :func:`result_name`; every other entry (the fp32 ``eval`` among them) stays as it is."""
     path = Path(run_dir) / RESULTS
     results = json.loads(path.read_text()) if path.is_file() else {}
-    results.setdefault(KEY, {})[Path(result["file"]).name] = result
+    results.setdefault(KEY, {})[result_name(result["file"], result.get("exact_kv", False))] = result
     path.write_text(json.dumps(results, indent=1, default=str))
 
 
