@@ -93,6 +93,8 @@ def _mpc_episodes(config: RunConfig) -> list[tuple[int, behaviors.Command]]:
 def _drive(config: RunConfig, episodes, answers: list[str] | Callable[[behaviors.Command], str]) -> list[dict]:
     """Each episode reset and driven with its answer; ``answers`` may instead write each answer from the
     episode's command as reset, a relative command's target resolved from the car's speed."""
+    if not callable(answers) and len(answers) != len(episodes):
+        raise ValueError(f"{len(answers)} answers for {len(episodes)} evaluation episodes")
     env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
     rows = []
     for i, (seed, command) in enumerate(episodes):
