@@ -130,10 +130,15 @@ def episode_gain(row: dict) -> float:
     return row["improvement"] if row["parsed"] else -4.0
 
 
+def standard_error(values: Sequence[float]) -> float:
+    """The standard error of the mean of ``values`` (NaN for fewer than two)."""
+    return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else math.nan
+
+
 def combined_se(groups: Mapping[str, Sequence[float]]) -> float:
     """The standard error, in percent, of AvgImprove (the mean over behaviours of each one's mean) from each
     behaviour's per-episode values (a gain, or a paired difference of gains)."""
-    spread = [np.std(v, ddof=1) / np.sqrt(len(v)) if len(v) > 1 else math.nan for v in groups.values()]
+    spread = [standard_error(v) for v in groups.values()]
     return 100 * float(np.sqrt(np.sum(np.square(spread)))) / len(spread)
 
 
@@ -141,15 +146,13 @@ def _summary(rows: list[dict], tokens: list[int]) -> dict:
     by_behavior: dict[str, list[dict]] = defaultdict(list)
     for row in rows:
         by_behavior[row["behavior"]].append(row)
+    gains = {name: [episode_gain(r) for r in group] for name, group in by_behavior.items()}
     per_behavior = {}
     for name, group in by_behavior.items():
-        gains = np.array([episode_gain(r) for r in group])
         errors = [r["error"] for r in group if r["parsed"]]
         per_behavior[name] = {
-            "improvement": float(np.mean(gains)),
-            "improvement_se": float(np.std(gains, ddof=1) / np.sqrt(len(gains)))
-            if len(gains) > 1
-            else math.nan,
+            "improvement": float(np.mean(gains[name])),
+            "improvement_se": standard_error(gains[name]),
             "error": float(np.mean(errors)) if errors else math.nan,
             "default_error": float(np.mean([r["default_error"] for r in group if r["parsed"]] or [math.nan])),
             "error_name": behaviors.BEHAVIORS[name].error_name,
@@ -157,7 +160,7 @@ def _summary(rows: list[dict], tokens: list[int]) -> dict:
         }
     return {
         "avg_improve": behaviors.avg_improve({name: v["improvement"] for name, v in per_behavior.items()}),
-        "avg_improve_se": combined_se({n: [episode_gain(r) for r in g] for n, g in by_behavior.items()}),
+        "avg_improve_se": combined_se(gains),
         "per_behavior": per_behavior,
         "parse_rate": float(np.mean([r["parsed"] for r in rows])),
         "tokens_per_answer": float(np.mean(tokens)),

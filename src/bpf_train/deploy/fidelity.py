@@ -13,11 +13,9 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
-
 from bpf_train.config import RunConfig
 from bpf_train.deploy.runner import LlamaCppRunner
-from bpf_train.evaluate import Answerer, combined_se, episode_gain, score_decision, score_mpc
+from bpf_train.evaluate import Answerer, combined_se, episode_gain, score_decision, score_mpc, standard_error
 from bpf_train.progress import track
 
 RESULTS = "results.json"
@@ -134,7 +132,7 @@ def paired_se(module: str, fp32: dict, deployed: dict) -> float:
             groups.setdefault(ours["behavior"], []).append(episode_gain(theirs) - episode_gain(ours))
         return combined_se(groups)
     differences = [float(t["correct"]) - float(o["correct"]) for o, t in zip(fp32["cases"], deployed["cases"], strict=True)]
-    return 100 * float(np.std(differences, ddof=1) / np.sqrt(len(differences)))
+    return 100 * standard_error(differences)
 
 
 def format_delta(delta: float | None, se: float | None = None) -> str:
