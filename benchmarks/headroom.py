@@ -72,6 +72,8 @@ SCALE = 3.0
 BASE_SPEEDS = (2.0, 7.5)
 """Range of the candidates' guesses of the current speed for relative commands, m/s (the cars' speeds at
 the end of the warm-up lie in about 3.5-7 m/s on the held-out suite)."""
+SUITES = {"paper": tuple(behaviors.BEHAVIORS), "composed": tuple(behaviors.ALL_BEHAVIORS)}
+"""The behaviours of each held-out suite (``--suite``)."""
 EDITABLE = ("qv", "qn", "qalpha", "qac", "qddelta", "alat_max", "a_min", "a_max", "v_min", "v_max", "track_safety_margin")
 
 
@@ -152,7 +154,7 @@ def row(name: str, kind: str, gains: dict[str, np.ndarray], done: dict[str, np.n
     }
 
 
-def llm_gains(run: Path, seeds, common: dict) -> dict[str, np.ndarray]:
+def llm_gains(run: Path, names, seeds, common: dict) -> dict[str, np.ndarray]:
     """A trained run's improvement on every held-out episode (per behaviour): its final model answers the
     episode's prompt as the run's own evaluation does (greedy, its prompt and answer styles, its history rows)."""
     from bpf_train.cli import final_model
@@ -165,11 +167,11 @@ def llm_gains(run: Path, seeds, common: dict) -> dict[str, np.ndarray]:
     styles = {"prompt_style": config.prompt_style, "answer_style": config.answer_style,
               "history_samples": config.history_samples}  # fmt: skip
     env = gym.make("RaceLLM-v0", conditions="held_out", split="eval", **common, **styles)
-    episodes = [(b, seed) for b in behaviors.BEHAVIORS for seed in seeds]
+    episodes = [(b, seed) for b in names for seed in seeds]
     texts = [env.reset(seed=seed, options={"behavior": b})[0]["prompt"] for b, seed in episodes]
     model_dir = final_model(run)
     answers = generate(load_model(model_dir, config), load_tokenizer(str(model_dir)), texts, config.completion_tokens)
-    gains: dict[str, list[float]] = {b: [] for b in behaviors.BEHAVIORS}
+    gains: dict[str, list[float]] = {b: [] for b in names}
     for (b, seed), (answer, _) in zip(episodes, answers, strict=True):
         env.reset(seed=seed, options={"behavior": b})
         info = env.step(answer)[4]
@@ -178,10 +180,10 @@ def llm_gains(run: Path, seeds, common: dict) -> dict[str, np.ndarray]:
     return {b: np.array(v) for b, v in gains.items()}
 
 
-def llm_row(runs: list[Path], seeds, common: dict) -> tuple[dict, str]:
+def llm_row(runs: list[Path], names, seeds, common: dict) -> tuple[dict, str]:
     """The ``llm`` row over ``runs`` (their episodes pooled) and a sentence with each run's AvgImprove."""
-    per_run = [llm_gains(run, seeds, common) for run in runs]
-    pooled = {b: np.concatenate([g[b] for g in per_run]) for b in behaviors.BEHAVIORS}
+    per_run = [llm_gains(run, names, seeds, common) for run in runs]
+    pooled = {b: np.concatenate([g[b] for g in per_run]) for b in names}
     scores = [behaviors.avg_improve({b: g[b].mean() for b in g}) for g in per_run]
     spread = f" ({np.mean(scores):+.1f} ± {np.std(scores, ddof=1):.1f} over runs)" if len(runs) > 1 else ""
     names = ", ".join(f"`{run}` {score:+.1f}" for run, score in zip(runs, scores, strict=True))
@@ -189,7 +191,7 @@ def llm_row(runs: list[Path], seeds, common: dict) -> tuple[dict, str]:
 
 
 def markdown(rows: list[dict], note: str) -> str:
-    names = list(behaviors.BEHAVIORS)
+    names = list(rows[0]["per_behavior"])
     lines = [
         "| row | kind | AvgImprove % | " + " | ".join(names) + " |",
         "|---|---|---|" + "---|" * len(names),
@@ -217,16 +219,24 @@ def main() -> None:
         "--target-speeds", choices=("relative", "grid"), default="relative",
         help="refvel commands: 'relative' (a change of the current speed) or 'grid' (they name their speed)",
     )
+    parser.add_argument(
+        "--suite", choices=tuple(SUITES), default="paper",
+        help="behaviours: 'paper' (the four) or 'composed' (the four and the composed ones, two at once)",
+    )
     parser.add_argument("--llm", type=Path, nargs="+", default=[], help="trained run folders (one per seed): the llm row")
     parser.add_argument("--llm-only", action="store_true", help="add the llm row to the saved table, driving nothing else")
-    parser.add_argument("--out", type=Path, default=None, help="default: headroom.json, headroom-grid.json for grid")
+    parser.add_argument(
+        "--out", type=Path, default=None,
+        help="default: headroom.json, with -grid for grid and -composed for the composed suite",
+    )
     parser.add_argument("--page", type=Path, default=ROOT / "docs/adaptive.md")
     args = parser.parse_args()
     started = time.time()
     relative = args.target_speeds == "relative"
-    suffix = "" if relative else "-grid"
+    names = SUITES[args.suite]
+    suffix = ("" if relative else "-grid") + ("" if args.suite == "paper" else f"-{args.suite}")
     out = args.out or ROOT / f"benchmarks/results/adaptive/headroom{suffix}.json"
-    common = {"duration": args.duration, "warmup": args.warmup, "target_speeds": args.target_speeds}
+    common = {"duration": args.duration, "warmup": args.warmup, "target_speeds": args.target_speeds, "behaviors": names}
     held_seeds = range(HELD_OUT_SEED, HELD_OUT_SEED + args.episodes)
     details_path = out.with_name(out.stem + "-episodes.json")
     if args.llm_only:  # the saved table and note, the llm row measured again
@@ -235,7 +245,7 @@ def main() -> None:
         rows = [r for r in json.loads(out.read_text()) if r["kind"] != "llm"]
         details = json.loads(details_path.read_text())
         seeds = sorted({episode["seed"] for episode in details["held_out_episodes"]})  # the saved table's
-        llm, sentence = llm_row(args.llm, seeds, common)
+        llm, sentence = llm_row(args.llm, names, seeds, common)
         publish(args, out, details_path, suffix, [*rows, llm], {**details, "llm_note": sentence})
         return
     held_out = gym.make("RaceLLM-v0", conditions="held_out", split="eval", **common)
@@ -251,11 +261,11 @@ def main() -> None:
     gains: dict[str, dict[str, np.ndarray]] = {k: {} for k in ("default", "reference", "single", "oracle")}
     done: dict[str, dict[str, np.ndarray]] = {k: {} for k in gains}
     chosen, record = {}, []
-    for b in behaviors.BEHAVIORS:
+    for b in names:
         train_gains, _, _ = score_matrix(train, train_seeds, b, pool[:searched], bases)
         best = int(np.argmax(train_gains.mean(axis=1)))
         chosen[b] = pool[best]
-        if relative and b == "refvel" and bases[best] is not None:
+        if relative and behaviors.needs_speed(b) and bases[best] is not None:
             chosen[b] = {**pool[best], "base_speed": bases[best]}
         test_gains, test_done, episodes = score_matrix(held_out, held_seeds, b, pool, bases)
         for j, episode in enumerate(episodes):
@@ -277,8 +287,8 @@ def main() -> None:
     if args.sb3_timesteps:
         model = sb3_tune_mpc.train("ppo", args.sb3_timesteps, seed=0, config={"conditions": "train", **common})
         numeric = sb3_tune_mpc.numeric_env({"conditions": "held_out", "split": "eval", **common})
-        sb3 = {b: [] for b in behaviors.BEHAVIORS}
-        for b in behaviors.BEHAVIORS:
+        sb3 = {b: [] for b in names}
+        for b in names:
             for seed in held_seeds:
                 observation, _ = numeric.reset(seed=seed, options={"behavior": b})
                 info = numeric.step(model.predict(observation, deterministic=True)[0])[4]
@@ -287,9 +297,9 @@ def main() -> None:
 
     details = {"candidates": pool, "base_speeds": bases, "single_answers": chosen, "held_out_episodes": record}
     if args.llm:
-        llm, details["llm_note"] = llm_row(args.llm, held_seeds, common)
+        llm, details["llm_note"] = llm_row(args.llm, names, held_seeds, common)
         rows.append(llm)
-    completion = float(np.mean([done["default"][b].mean() for b in behaviors.BEHAVIORS]))
+    completion = float(np.mean([done["default"][b].mean() for b in names]))
     gap = rows[3]["avg_improve"] - rows[2]["avg_improve"]
     command = " ".join(["python benchmarks/headroom.py", *sys.argv[1:]])
     details["note"] = (
@@ -301,7 +311,7 @@ def main() -> None:
         f"Oracle - best single answer: {gap:+.1f} points (target >= {TARGET_GAP:g}: "
         f"{'met' if gap >= TARGET_GAP else 'missed'}). The default MPC finishes {completion:.0%} of the held-out "
         f"episodes on the track (target >= {TARGET_COMPLETION:.0%}: {'met' if completion >= TARGET_COMPLETION else 'missed'}). "
-        "Single answers chosen: " + "; ".join(f"{b} {chosen[b]}" for b in behaviors.BEHAVIORS) + "."
+        "Single answers chosen: " + "; ".join(f"{b} {chosen[b]}" for b in names) + "."
     )
     publish(args, out, details_path, suffix, rows, details)
 

@@ -393,6 +393,28 @@ RELATIVE_PHRASINGS: Mapping[str, tuple[tuple[str, SpeedChange], ...]] = {
 the change of the current speed it asks for. No phrasing is in both splits, and the evaluation changes
 (-25%, +15%, -0.75 m/s, -35%, none) are off the training ones (:data:`RELATIVE_PERCENTS`, :data:`RELATIVE_DELTAS`)."""
 
+COMPOSED_RELATIVE_PHRASINGS: Mapping[str, Mapping[str, tuple[str, ...]]] = {
+    "train": {
+        "centerline+refvel": (
+            "Stay in the middle of the track and {change}",
+            "Keep to the centre and {change}",
+            "Follow the centreline and {change}",
+        ),
+        "smooth+refvel": (
+            "Drive gently and {change}",
+            "Cruise smoothly and {change}",
+            "Keep the accelerations low and {change}",
+        ),
+    },
+    "eval": {
+        "centerline+refvel": ("Stay directly on the middle of the track and {change}", "on the center line, {change}"),
+        "smooth+refvel": ("Drive smoothly and {change}", "smoothly, {change}"),
+    },
+}
+"""Templates of the composed behaviours with a speed under ``speeds="relative"``: ``{change}`` is one of the
+split's :data:`RELATIVE_PHRASINGS`, its first letter lower-cased ("Stay in the middle of the track and slow
+down by 20%")."""
+
 
 @dataclass(frozen=True)
 class Command:
@@ -414,28 +436,54 @@ class Command:
         return replace(self, target_speed=self.change.target(speed_now))
 
 
-def commands(split: str, behavior: str | None = None, speeds: str = "grid") -> tuple[Command, ...]:
-    """Every command of a split (``"train"`` or ``"eval"``), optionally of one behaviour only.
+def relative_commands(split: str, behavior: str) -> tuple[Command, ...]:
+    """The split's relative commands of a behaviour with a speed (``speeds="relative"``), targets unresolved.
 
-    Training ``refvel`` phrasings are rendered at every speed of :data:`TRAIN_SPEEDS`; evaluation ones
-    each at its speed of :data:`EVAL_SPEEDS`, so the evaluation split has exactly five commands per
-    behaviour, as in the paper. With ``speeds="relative"`` the ``refvel`` commands are the split's
-    :data:`RELATIVE_PHRASINGS` instead (five in the evaluation split too), their targets unresolved.
+    ``refvel``'s are :data:`RELATIVE_PHRASINGS`; a composed behaviour's put each of them into its
+    :data:`COMPOSED_RELATIVE_PHRASINGS` templates: every template for training, one each (in turn) for the
+    evaluation split, which so has five commands per behaviour, as the others.
+    """
+    check_split(split)
+    if not needs_speed(behavior):
+        raise ValueError(f"relative commands change a speed: {behavior!r} has none")
+    changes = RELATIVE_PHRASINGS[split]
+    if behavior == "refvel":
+        return tuple(Command(text, behavior, change=change) for text, change in changes)
+    templates = COMPOSED_RELATIVE_PHRASINGS[split][behavior]
+    if split == "eval":
+        pairs = [(templates[i % len(templates)], phrase) for i, phrase in enumerate(changes)]
+    else:
+        pairs = [(template, phrase) for template in templates for phrase in changes]
+    return tuple(
+        Command(template.format(change=text[0].lower() + text[1:]), behavior, change=change)
+        for template, (text, change) in pairs
+    )
+
+
+def commands(split: str, behavior: str | None = None, speeds: str = "grid") -> tuple[Command, ...]:
+    """Every command of a split (``"train"`` or ``"eval"``), of the paper's four or of one behaviour
+    (a composed one too).
+
+    Training phrasings with a speed are rendered at every speed of :data:`TRAIN_SPEEDS`; evaluation ones
+    in turn at the speeds of :data:`EVAL_SPEEDS`, so the evaluation split has exactly five ``refvel``
+    commands, as in the paper (and five of each composed behaviour with a speed). With
+    ``speeds="relative"`` the commands with a speed are the split's :func:`relative_commands` instead
+    (five per behaviour in the evaluation split too), their targets unresolved.
     """
     check_split(split)
     check_target_speeds(speeds)
     names = [check_behavior(behavior).name] if behavior is not None else list(BEHAVIORS)
     found = []
     for name in names:
-        if name == "refvel" and speeds == "relative":
-            found += [Command(text, name, change=change) for text, change in RELATIVE_PHRASINGS[split]]
+        phrasings = _phrasings(split, name)
+        if needs_speed(name) and speeds == "relative":
+            found += relative_commands(split, name)
+        elif not needs_speed(name):
+            found += [_command(p, name, None) for p in phrasings]
         elif split == "eval":
-            targets = EVAL_SPEEDS if name == "refvel" else (None,) * len(EVAL_PHRASINGS[name])
-            found += [_command(p, name, v) for p, v in zip(EVAL_PHRASINGS[name], targets, strict=True)]
-        elif name == "refvel":
-            found += [_command(p, name, v) for p in TRAIN_PHRASINGS[name] for v in TRAIN_SPEEDS]
+            found += [_command(phrasings[i % len(phrasings)], name, v) for i, v in enumerate(EVAL_SPEEDS)]
         else:
-            found += [_command(p, name, None) for p in TRAIN_PHRASINGS[name]]
+            found += [_command(p, name, v) for p in phrasings for v in TRAIN_SPEEDS]
     return tuple(found)
 
 
@@ -451,22 +499,19 @@ def sample_command(
 
     ``target_speed`` (behaviours with a speed only) renders a phrasing at that speed instead of the
     split's own. ``speeds`` (:data:`TARGET_SPEEDS`) says where other speeds come from: ``"grid"``, the
-    split's own; ``"continuous"``, :data:`CONTINUOUS_SPEEDS`; ``"relative"``, a plain ``refvel`` command
-    is one of :data:`RELATIVE_PHRASINGS` (a change of the current speed, resolved by the env once the car
-    drives; composed ones keep the grid).
+    split's own; ``"continuous"``, :data:`CONTINUOUS_SPEEDS`; ``"relative"``, a command with a speed is
+    one of :func:`relative_commands` (a change of the current speed, resolved by the env once the car
+    drives; ``refvel``'s and the composed ones').
     """
     check_split(split)
     check_target_speeds(speeds)
     name = check_behavior(behavior).name if behavior is not None else str(rng.choice(list(BEHAVIORS)))
     if target_speed is not None and not needs_speed(name):
         raise ValueError(f"target_speed is only for the refvel behaviour (alone or composed), not {name!r}")
-    if name in COMPOSED:
-        phrasings = COMPOSED_PHRASINGS[split][name]
-    else:
-        phrasings = (EVAL_PHRASINGS if split == "eval" else TRAIN_PHRASINGS)[name]
-    if name == "refvel" and target_speed is None and speeds == "relative":
-        text, change = RELATIVE_PHRASINGS[split][int(rng.integers(len(RELATIVE_PHRASINGS[split])))]
-        return Command(text, name, change=change)
+    phrasings = _phrasings(split, name)
+    if needs_speed(name) and target_speed is None and speeds == "relative":
+        relative = relative_commands(split, name)
+        return relative[int(rng.integers(len(relative)))]
     index = int(rng.integers(len(phrasings)))
     if not needs_speed(name):
         return _command(phrasings[index], name, None)
@@ -505,6 +550,12 @@ def check_split(split: str) -> str:
     if split not in SPLITS:
         raise ValueError(f"unknown command split {split!r}; choose 'train' or 'eval'")
     return split
+
+
+def _phrasings(split: str, name: str) -> tuple[str, ...]:
+    if name in COMPOSED:
+        return COMPOSED_PHRASINGS[split][name]
+    return (EVAL_PHRASINGS if split == "eval" else TRAIN_PHRASINGS)[name]
 
 
 def _command(phrasing: str, behavior: str, target_speed: float | None) -> Command:

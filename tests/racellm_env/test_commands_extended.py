@@ -166,3 +166,44 @@ def test_relative_command_lists_replace_the_refvel_commands_by_the_splits_relati
     assert len(behaviors.commands("eval", speeds="relative")) == 20
     with pytest.raises(ValueError, match="speeds must be one of grid, continuous, relative, got 'fast'"):
         behaviors.commands("eval", speeds="fast")
+
+
+def test_composed_commands_with_a_speed_are_relative_too_and_held_out():
+    for name in ("centerline+refvel", "smooth+refvel"):
+        train = behaviors.commands("train", name, speeds="relative")
+        held_out = behaviors.commands("eval", name, speeds="relative")
+        assert len(held_out) == 5 and len(train) == 3 * len(RELATIVE_PHRASINGS["train"])
+        assert not {normalize_command(c.text) for c in train} & {normalize_command(c.text) for c in held_out}
+        assert [c.change for c in held_out] == [change for _, change in RELATIVE_PHRASINGS["eval"]]
+        assert all(c.target_speed is None and c.behavior == name for c in (*train, *held_out))
+    sampled = sample_command(np.random.default_rng(0), "train", "smooth+refvel", speeds="relative")
+    assert sampled in behaviors.commands("train", "smooth+refvel", speeds="relative")
+    assert behaviors.commands("eval", "centerline+refvel", speeds="relative")[0].text == (
+        "Stay directly on the middle of the track and reduce your current speed by 25%"
+    )
+    assert behaviors.commands("eval", "centerline+smooth", speeds="relative") == behaviors.commands(
+        "eval", "centerline+smooth"
+    )
+    with pytest.raises(ValueError, match="relative commands change a speed: 'smooth' has none"):
+        behaviors.relative_commands("eval", "smooth")
+
+
+def test_a_composed_relative_command_resolves_its_target_from_the_state():
+    env = gym.make("RaceLLM-v0", behaviors=("centerline+refvel",), target_speeds="relative", **SHORT)
+    observation, info = env.reset(seed=5)
+    speed_now = float(observation["history"][-1, NAMES.index("v")])
+    assert info["target_speed"] == SpeedChange(**info["speed_change"]).target(speed_now)
+    answer = format_answer(reference_params("centerline+refvel", info["target_speed"]), "both")
+    assert env.step(answer)[4]["improvement"] > 0
+
+
+def test_composed_command_lists_give_every_phrasing_and_five_evaluation_speeds():
+    held_out = behaviors.commands("eval", "smooth+refvel")
+    assert [c.target_speed for c in held_out] == list(behaviors.EVAL_SPEEDS)
+    assert {c.text.replace(f"{c.target_speed:g}", "{speed}") for c in held_out} == set(
+        COMPOSED_PHRASINGS["eval"]["smooth+refvel"]
+    )
+    assert len(behaviors.commands("train", "centerline+refvel")) == 4 * len(TRAIN_SPEEDS)
+    assert [c.text for c in behaviors.commands("train", "centerline+smooth")] == list(
+        COMPOSED_PHRASINGS["train"]["centerline+smooth"]
+    )

@@ -54,9 +54,9 @@ class SharedConfig:
         metadata=_help(
             "Target speeds of sampled commands: 'grid' (the split's own: 1.0-5.0 m/s in 0.1 steps for "
             "train, the paper's five for eval), 'continuous' (0.5-6.0 m/s at 0.01 m/s, never on the "
-            "training grid) or 'relative' (refvel commands ask for a change of the current speed, e.g. "
-            "'Slow down by 20%': the target is the change applied to the car's speed when the command is "
-            "given, so only the state history tells it; racellm_env.behaviors.RELATIVE_PHRASINGS)."
+            "training grid) or 'relative' (refvel commands, alone or composed, ask for a change of the "
+            "current speed, e.g. 'Slow down by 20%': the target is the change applied to the car's speed when the command is "
+            "given, so only the state history tells it; racellm_env.behaviors.relative_commands)."
         ),
     )
     warmup: float = field(

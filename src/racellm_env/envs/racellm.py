@@ -108,7 +108,8 @@ class RaceLLMEnv(gym.Env):
     error is ``sqrt(((E_a / tol_a)^2 + (E_b / tol_b)^2) / 2)``, see :mod:`racellm_env.behaviors`), with
     their own train and held-out phrasings; ``target_speeds="continuous"`` draws target speeds from
     0.5-6.0 m/s at 0.01 m/s, never on the 0.1 m/s training grid; ``target_speeds="relative"`` makes
-    ``refvel`` commands ask for a change of the current speed ("Slow down by 20%"): the target is the
+    the commands with a speed (``refvel``, alone or composed) ask for a change of the current speed
+    ("Slow down by 20%", "Stay in the middle of the track and slow down by 20%"): the target is the
     change applied to the car's speed at the end of the warm-up (the last row of the state history),
     rounded to 0.01 m/s and clipped to 0.5-6.0 m/s, and ``info["target_speed"]`` reports it.
 
