@@ -32,9 +32,14 @@ candidate, base speed included, on the training episodes; the oracle the best on
 The reference row alone applies the rule to the true target (it reads the current speed). With
 ``grid`` the commands name their speed and every candidate copies it.
 
+``--suite composed`` adds the composed behaviours (two at once, :data:`racellm_env.behaviors.COMPOSED`) to the
+paper's four; under ``relative`` the two with a speed ask for a change of it too, and their candidates carry
+a base speed as refvel's do.
+
 AvgImprove as in the paper and ``bpf_train.evaluate``: the mean over behaviours of the mean
 ``(E_default - E) / E_default`` over episodes, in percent, with its standard error over episodes.
-Writes ``benchmarks/results/adaptive/headroom.json`` (``headroom-grid.json`` for grid; a list of rows
+Writes ``benchmarks/results/adaptive/headroom.json`` (``headroom-grid.json`` for grid, ``-composed`` added
+for the composed suite; a list of rows
 ``{name, kind, avg_improve, avg_improve_se, per_behavior}``, ``per_behavior`` in fractions), beside it
 ``headroom-episodes.json``
 (the candidates, the chosen single answers, and every held-out episode's command, track, conditions and
