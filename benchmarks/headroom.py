@@ -1,8 +1,9 @@
 """The headroom table of the adaptive benchmark: what reading the state is worth on held-out conditions.
 
-    python benchmarks/headroom.py                      # the full benchmark (hours on 2 busy cores)
+    python benchmarks/headroom.py                      # the full benchmark: seven behaviours (hours on a core)
     python benchmarks/headroom.py --episodes 6 --train-episodes 4 --candidates 12 --sb3-timesteps 256
-    python benchmarks/headroom.py --target-speeds grid  # refvel commands name their speed, as the paper's
+    python benchmarks/headroom.py --suite paper        # the paper's four behaviours only
+    python benchmarks/headroom.py --suite paper --target-speeds grid  # refvel commands name their speed
 
 Every row answers the same held-out episodes: RaceLLM-v0 with ``conditions="held_out"`` (grip, mass,
 delay, start speed and track drawn per episode) and the evaluation commands (``split="eval"``), episode
@@ -32,14 +33,14 @@ candidate, base speed included, on the training episodes; the oracle the best on
 The reference row alone applies the rule to the true target (it reads the current speed). With
 ``grid`` the commands name their speed and every candidate copies it.
 
-``--suite composed`` adds the composed behaviours (two at once, :data:`racellm_env.behaviors.COMPOSED`) to the
-paper's four; under ``relative`` the two with a speed ask for a change of it too, and their candidates carry
-a base speed as refvel's do.
+The suite (``--suite``) is ``composed`` by default: the paper's four behaviours and the composed ones (two at
+once, :data:`racellm_env.behaviors.COMPOSED`); under ``relative`` the two composed ones with a speed ask for a
+change of it too, and their candidates carry a base speed as refvel's do. ``paper`` keeps the four.
 
 AvgImprove as in the paper and ``bpf_train.evaluate``: the mean over behaviours of the mean
 ``(E_default - E) / E_default`` over episodes, in percent, with its standard error over episodes.
-Writes ``benchmarks/results/adaptive/headroom.json`` (``headroom-grid.json`` for grid, ``-composed`` added
-for the composed suite; a list of rows
+Writes ``benchmarks/results/adaptive/headroom.json`` (``headroom-grid.json`` for grid, ``-paper`` added
+for the paper's suite; a list of rows
 ``{name, kind, avg_improve, avg_improve_se, per_behavior}``, ``per_behavior`` in fractions), beside it
 ``headroom-episodes.json``
 (the candidates, the chosen single answers, and every held-out episode's command, track, conditions and
@@ -225,21 +226,21 @@ def main() -> None:
         help="refvel commands: 'relative' (a change of the current speed) or 'grid' (they name their speed)",
     )
     parser.add_argument(
-        "--suite", choices=tuple(SUITES), default="paper",
-        help="behaviours: 'paper' (the four) or 'composed' (the four and the composed ones, two at once)",
+        "--suite", choices=tuple(SUITES), default="composed",
+        help="behaviours: 'composed' (the paper's four and the composed ones, two at once) or 'paper' (the four)",
     )
     parser.add_argument("--llm", type=Path, nargs="+", default=[], help="trained run folders (one per seed): the llm row")
     parser.add_argument("--llm-only", action="store_true", help="add the llm row to the saved table, driving nothing else")
     parser.add_argument(
         "--out", type=Path, default=None,
-        help="default: headroom.json, with -grid for grid and -composed for the composed suite",
+        help="default: headroom.json, with -grid for grid and -paper for the paper's suite",
     )
     parser.add_argument("--page", type=Path, default=ROOT / "docs/adaptive.md")
     args = parser.parse_args()
     started = time.time()
     relative = args.target_speeds == "relative"
     names = SUITES[args.suite]
-    suffix = ("" if relative else "-grid") + ("" if args.suite == "paper" else f"-{args.suite}")
+    suffix = ("" if relative else "-grid") + ("" if args.suite == "composed" else f"-{args.suite}")
     out = args.out or ROOT / f"benchmarks/results/adaptive/headroom{suffix}.json"
     common = {"duration": args.duration, "warmup": args.warmup, "target_speeds": args.target_speeds, "behaviors": names}
     held_seeds = range(HELD_OUT_SEED, HELD_OUT_SEED + args.episodes)
@@ -308,7 +309,7 @@ def main() -> None:
     gap = rows[3]["avg_improve"] - rows[2]["avg_improve"]
     command = " ".join(["python benchmarks/headroom.py", *sys.argv[1:]])
     details["note"] = (
-        f"`{command}`: refvel commands {'relative to the current speed' if relative else 'naming their speed'}, "
+        f"`{command}`: commands with a speed {'relative to the current speed' if relative else 'naming it'}, "
         f"{args.episodes} held-out episodes per behaviour, {args.train_episodes} training episodes "
         f"per behaviour for the single-answer search, {args.candidates} candidates, "
         f"{'one lap' if args.duration is None else f'{args.duration:g} s'} driven after a {args.warmup:g} s "
