@@ -27,7 +27,7 @@ from bpf_prune import PruneConfig
 from bpf_train.data import TEACHERS
 from bpf_train.models import EMBEDDED
 from bpf_train.presets import PRESETS
-from racellm_env.behaviors import TARGET_SPEEDS
+from racellm_env.behaviors import BEHAVIORS, TARGET_SPEEDS, check_behavior
 from racellm_env.prompts import ANSWER_STYLES, PROMPT_STYLES
 
 MODULES = ("mpc", "decision")
@@ -73,8 +73,8 @@ class RunConfig:
 
         > Parameters that control the prompts and the SFT data
 
-        train_track, history_samples, prompt_style, answer_style, conditions, target_speeds, decision_context,
-        sft_examples, teacher, teacher_budget
+        train_track, history_samples, prompt_style, answer_style, conditions, behaviors, target_speeds,
+        decision_context, sft_examples, teacher, teacher_budget
 
         > Parameters that control the SFT stage
 
@@ -176,13 +176,24 @@ class RunConfig:
             "tracks (RobotxR1's task).",
         ),
     )
+    behaviors: list[str] = field(
+        default_factory=lambda: list(BEHAVIORS),
+        metadata=_help(
+            "data",
+            "Behaviours of the training and evaluation commands (RaceLLM-v0's option): the paper's four "
+            "(centerline refvel reverse smooth) and the composed ones, two at once (centerline+refvel "
+            "smooth+refvel centerline+smooth; racellm_env.behaviors.COMPOSED). Each training command's "
+            "behaviour is drawn uniformly; the evaluation gives each one's five held-out commands.",
+        ),
+    )
     target_speeds: str = field(
         default="grid",
         metadata=_help(
             "data",
             "Target speeds of the refvel commands (RaceLLM-v0's option): 'grid', 'continuous' (training "
-            "speeds off the grid) or 'relative' (a change of the current speed, e.g. 'Slow down by 20%'; the "
-            "evaluation then gives the five held-out relative commands; MPC module only).",
+            "speeds off the grid) or 'relative' (a change of the current speed, e.g. 'Slow down by 20%', "
+            "composed behaviours' too; the evaluation then gives the five held-out relative commands of each "
+            "behaviour with a speed; MPC module only).",
             TARGET_SPEEDS,
         ),
     )
@@ -374,6 +385,12 @@ class RunConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}={value!r} must be a positive number")
+        if isinstance(self.behaviors, str | tuple):
+            self.behaviors = [self.behaviors] if isinstance(self.behaviors, str) else list(self.behaviors)
+        if not self.behaviors or len(set(self.behaviors)) != len(self.behaviors):
+            raise ValueError(f"behaviors={self.behaviors!r} must name at least one behaviour, each once")
+        for name in self.behaviors:
+            check_behavior(name)
         if self.target_speeds == "relative" and self.module != "mpc":
             raise ValueError(
                 "target_speeds='relative' is for the mpc module: the decision env draws a case's parameters "
@@ -424,6 +441,7 @@ class RunConfig:
             "answer_style": self.answer_style,
             "graded_form": self.graded_form,
             "conditions": ("train" if split == "train" else "held_out") if self.conditions else "off",
+            "behaviors": tuple(self.behaviors),
             "target_speeds": self.target_speeds,
         }
         if (module or self.module) == "mpc":

@@ -236,7 +236,7 @@ def plausible_params(
     Values have two significant digits and stay inside their bounds; ``v_min <= v_max``
     (an answer asking for a minimum speed above its maximum is not plausible).
     """
-    rng = np.random.default_rng([draw, list(behaviors.BEHAVIORS).index(command.behavior)])
+    rng = np.random.default_rng([draw, list(behaviors.ALL_BEHAVIORS).index(command.behavior)])
     reference = behaviors.reference_params(command.behavior, command.target_speed)
     keys = list(reference)
     if rng.random() < noise.miss and len(keys) > 1:  # an answer changes at least one parameter
@@ -281,7 +281,9 @@ def teacher_rule(teacher: str, track: str, budget: int = 40, progress: Progress 
     is the search teacher's (see :func:`teacher_params`)."""
     if teacher == "search":
         found = teacher_params(track, budget, progress)
-        return lambda command, draw: found[command.behavior].params(command.target_speed)
+        return lambda command, draw: behaviors.merge_parts(
+            {part: found[part].params(command.target_speed) for part in behaviors.parts(command.behavior)}
+        )
     if teacher == "reference":
         return lambda command, draw: behaviors.reference_params(command.behavior, command.target_speed)
     if teacher == "plausible":
@@ -305,8 +307,8 @@ def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
     """The teacher's reasoning: which behaviour the command asks for (and its target speed), the step
     the answer's parameters follow from. Kept to one sentence: every token of an answer costs the robot
     decode time."""
-    goal = f"The driver wants the car to {behaviors.BEHAVIORS[command.behavior].description}"
-    if command.behavior == "refvel":
+    goal = f"The driver wants the car to {behaviors.ALL_BEHAVIORS[command.behavior].description}"
+    if behaviors.needs_speed(command.behavior):
         goal += f" of {command.target_speed:g} m/s"
     return f"{goal}." if params else f"{goal}. The defaults already do it."
 

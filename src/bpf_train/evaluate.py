@@ -85,7 +85,8 @@ def _until_eos(row: torch.Tensor, eos: int) -> torch.Tensor:
 def _mpc_episodes(config: RunConfig) -> list[tuple[int, behaviors.Command]]:
     return [
         (EVAL_SEED + e, command)
-        for command in behaviors.commands("eval", speeds=config.target_speeds)
+        for name in config.behaviors
+        for command in behaviors.commands("eval", name, speeds=config.target_speeds)
         for e in range(config.eval_episodes)
     ]
 
@@ -155,7 +156,7 @@ def _summary(rows: list[dict], tokens: list[int]) -> dict:
             "improvement_se": standard_error(gains[name]),
             "error": float(np.mean(errors)) if errors else math.nan,
             "default_error": float(np.mean([r["default_error"] for r in group if r["parsed"]] or [math.nan])),
-            "error_name": behaviors.BEHAVIORS[name].error_name,
+            "error_name": behaviors.ALL_BEHAVIORS[name].error_name,
             "distinct_answers": len({tuple(sorted(r["params"].items())) for r in group if r["parsed"]}),
         }
     return {

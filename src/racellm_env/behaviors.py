@@ -565,6 +565,15 @@ def _command(phrasing: str, behavior: str, target_speed: float | None) -> Comman
     return Command(phrasing.format(speed=f"{speed:g}"), behavior, speed)
 
 
+def merge_parts(answers: Mapping[str, Mapping[str, float]]) -> dict[str, float]:
+    """A composed behaviour's parameter changes from its parts' (part name -> changes): ``refvel``'s last, so
+    the commanded speed's bounds win over the other part's."""
+    merged: dict[str, float] = {}
+    for part in sorted(answers, key=lambda part: part == "refvel"):
+        merged.update(answers[part])
+    return merged
+
+
 def reference_params(behavior: str, target_speed: float | None = None) -> dict[str, float]:
     """MPC parameter changes that realise a behaviour on the built-in tracks (a hand-tuned reference).
 
@@ -576,10 +585,9 @@ def reference_params(behavior: str, target_speed: float | None = None) -> dict[s
     """
     name = check_behavior(behavior).name
     if name in COMPOSED:
-        merged: dict[str, float] = {}
-        for part in sorted(COMPOSED[name], key=lambda part: part == "refvel"):  # refvel last
-            merged.update(reference_params(part, target_speed if part == "refvel" else None))
-        return merged
+        return merge_parts(
+            {part: reference_params(part, target_speed if part == "refvel" else None) for part in COMPOSED[name]}
+        )
     if name == "centerline":
         return {"track_safety_margin": 0.7}
     if name == "refvel":

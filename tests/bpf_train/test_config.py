@@ -45,6 +45,9 @@ def test_yaml_round_trip_and_flag_names(tmp_path):
         ({"prune_importance": "hessian"}, "importance='hessian'"),
         ({"target_speeds": "fast"}, "target_speeds='fast' is not allowed; choose one of grid, continuous, relative"),
         ({"module": "decision", "target_speeds": "relative"}, "target_speeds='relative' is for the mpc module"),
+        ({"behaviors": ["fly"]}, "unknown behaviour 'fly'; choose one of centerline, refvel"),
+        ({"behaviors": ["smooth", "smooth"]}, "must name at least one behaviour, each once"),
+        ({"behaviors": []}, "must name at least one behaviour, each once"),
     ],
 )
 def test_bad_values_name_the_key(values, message):
@@ -110,3 +113,16 @@ def test_conditions_draw_training_episodes_from_the_train_split_and_evaluation_f
     assert config.env_kwargs("eval", config.eval_track)["conditions"] == "held_out"
     assert {config.env_kwargs(split)["target_speeds"] for split in ("train", "eval")} == {"relative"}
     assert resolve("cpu-quick").env_kwargs("train")["conditions"] == "off"
+
+
+def test_behaviors_reach_the_envs_and_round_trip_through_yaml_and_flags(tmp_path):
+    assert resolve("cpu-quick").env_kwargs("train")["behaviors"] == ("centerline", "refvel", "reverse", "smooth")
+    config = resolve("cpu-quick", overrides={"behaviors": ["centerline+refvel", "smooth"]})
+    assert config.env_kwargs("eval", config.eval_track)["behaviors"] == ("centerline+refvel", "smooth")
+    config.save(tmp_path / "config.yaml")
+    assert RunConfig.load(tmp_path / "config.yaml") == config
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert vars(parser.parse_args(["--behaviors", "smooth+refvel", "reverse"])) == {
+        "behaviors": ["smooth+refvel", "reverse"]
+    }

@@ -156,3 +156,24 @@ def test_bare_sft_examples_are_the_reasoned_ones_without_their_reasoning():
             assert "<reasoning>" not in b["prompt"][0]["content"] and "<reasoning>" in r["prompt"][0]["content"]
     with pytest.raises(ValueError, match="answer_style='none' is not allowed; choose one of reasoned, bare"):
         resolve("cpu-quick", overrides={"answer_style": "none"})
+
+
+def test_teachers_answer_composed_commands_by_merging_their_parts(monkeypatch):
+    searched = {
+        "centerline": data.Teacher("centerline", {"track_safety_margin": 0.5, "qn": 2.0}, 0.3),
+        "refvel": data.Teacher("refvel", {"qv": 3.0}, 0.2),
+        "smooth": data.Teacher("smooth", {"a_max": 1.5}, 0.4),
+        "reverse": data.Teacher("reverse", {}, 0.1),
+    }
+    monkeypatch.setattr(data, "teacher_params", lambda track, budget, progress: searched)
+    rule = data.teacher_rule("search", "training_ring")
+    command = behaviors.Command("Keep to the centre and hold 2.5 m/s", "centerline+refvel", 2.5)
+    assert rule(command, 0) == {"track_safety_margin": 0.5, "qn": 2.0, "qv": 3.0, "v_min": 2.5, "v_max": 2.5}
+    kwargs = {**ENV, "behaviors": ("smooth+refvel", "centerline+smooth"), "target_speeds": "relative"}
+    for example in data.sft_examples("mpc", 6, kwargs, seed=0, teacher="plausible"):
+        text = example["completion"][0]["content"]
+        assert parsing.check_format(text) is None
+        reasoning = text.split("</reasoning>")[0]
+        with_speed = behaviors.ALL_BEHAVIORS["smooth+refvel"].description in reasoning
+        assert with_speed or behaviors.ALL_BEHAVIORS["centerline+smooth"].description in reasoning
+        assert with_speed == (" m/s." in reasoning)  # a resolved relative target, in the reasoning

@@ -92,3 +92,12 @@ def test_relative_evaluation_asks_the_held_out_relative_commands_and_a_rule_answ
     rows = evaluate_rule(config, rule)["episodes"]
     assert [c.target_speed for c in asked] == [row["target_speed"] for row in rows]  # resolved, as driven
     assert all(row["target_speed"] is not None and row["improvement"] > 0 for row in rows if row["behavior"] == "refvel")
+
+
+def test_an_evaluation_of_composed_behaviours_asks_each_ones_five_held_out_commands():
+    overrides = {"eval_episodes": 2, "target_speeds": "relative", "behaviors": ["centerline+refvel", "reverse"]}
+    episodes = _mpc_episodes(resolve("cpu-quick", overrides=overrides))
+    expected = [*behaviors.commands("eval", "centerline+refvel", speeds="relative"), *behaviors.commands("eval", "reverse")]
+    assert [command for _, command in episodes] == [command for command in expected for _ in range(2)]
+    paper = _mpc_episodes(resolve("cpu-quick", overrides={"eval_episodes": 1}))
+    assert [command for _, command in paper] == list(behaviors.commands("eval"))  # the paper's four, as before
