@@ -84,6 +84,15 @@ def test_every_recipe_runs_prunes_on_schedule_and_evaluates(tmp_path, tiny_model
         run(config)
 
 
+def test_a_run_on_composed_relative_commands_trains_and_evaluates_them(tmp_path, tiny_model_dir):
+    suite = {"target_speeds": "relative", "behaviors": ["smooth+refvel", "reverse"]}  # conditions: tested in the env
+    results = run(config_for(tmp_path, tiny_model_dir, "dense", **suite))
+    evaluation = results["eval"]
+    assert set(evaluation["per_behavior"]) == {"smooth+refvel", "reverse"} and len(evaluation["episodes"]) == 10
+    assert all(e["target_speed"] is not None for e in evaluation["episodes"] if e["behavior"] == "smooth+refvel")
+    assert math.isfinite(evaluation["avg_improve"])
+
+
 def test_decision_module_runs_and_reports_accuracy(tmp_path, tiny_model_dir):
     results = run(config_for(tmp_path, tiny_model_dir, "bpf-rl", module="decision"))
     evaluation = results["eval"]
