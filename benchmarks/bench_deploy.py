@@ -38,6 +38,7 @@ import torch
 from bpf_prune import Pruner, calibration_batch, next_token_loss
 from bpf_train.deploy import (
     CascadeCase,
+    CascadePair,
     ExportConfig,
     LlamaCppRunner,
     bench_models,
@@ -180,7 +181,7 @@ def main() -> None:
             runners = {name: stack.enter_context(LlamaCppRunner(files[name], n_ctx=4096, threads=args.threads))
                        for name in args.cascade_models}  # fmt: skip
             done = run_cascades(
-                {name: (runner, runner) for name, runner in runners.items()}, cases,
+                {name: CascadePair(runner, runner, cases) for name, runner in runners.items()},
                 decision_max_tokens=args.cascade_tokens, mpc_max_tokens=args.cascade_tokens,
             )  # fmt: skip
         rows = [dataclasses.replace(r, case=f"{name} / {r.case}") for name, rs in done.items() for r in rs]

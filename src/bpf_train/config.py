@@ -152,7 +152,8 @@ class RunConfig:
         default="full",
         metadata=_help(
             "data",
-            "Prompt variant: 'full' (RobotxR1's), 'compact' or 'minimal' (about a quarter of full's tokens).",
+            "Prompt variant: 'full' (RobotxR1's), 'compact', 'minimal' (about a quarter of full's tokens) or "
+            "'cacheable' (minimal's lines, those every prompt shares first: for llama.cpp's prompt cache).",
             PROMPT_STYLES,
         ),
     )

@@ -16,11 +16,14 @@ answer block. Answers come in two :data:`ANSWER_STYLES`: ``reasoned`` (RobotxR1'
 (the answer block alone: a deployed module decodes only what is acted on). Every prompt uses only
 :data:`CHARSET` (printable ASCII and newlines).
 
-Prompts come in three :data:`PROMPT_STYLES`: ``full`` (RobotxR1's content: the state history as a table
+Prompts come in four :data:`PROMPT_STYLES`: ``full`` (RobotxR1's content: the state history as a table
 with a legend, the parameter table with meanings, the MPC formulation), ``compact`` (the same without the
-formulation, the legend and the meanings) and ``minimal`` (for small models on CPUs, where every prompt
+formulation, the legend and the meanings), ``minimal`` (for small models on CPUs, where every prompt
 token is paid in every SFT and GRPO step: the command, the state columns every behaviour is judged on as
-one line, the parameters' names and those that differ from their defaults, and the answer format).
+one line, the parameters' names and those that differ from their defaults, and the answer format) and
+``cacheable`` (``minimal``'s lines with those every prompt shares first, the role, the parameter names or
+rules and the answer format, and the command, state, changed parameters and decision last: a deployed
+module's prompt cache, llama.cpp's, then serves the shared part from the previous call).
 ``python benchmarks/prompt_tokens.py`` prints their token counts.
 """
 
@@ -41,7 +44,7 @@ REASONING = ("<reasoning>", "</reasoning>")
 ANSWER = ("<answer>", "</answer>")
 PARAMS_NAME = "new_mpc_params"
 VERDICT = "Adhering to Human"
-PROMPT_STYLES = ("full", "compact", "minimal")
+PROMPT_STYLES = ("full", "compact", "minimal", "cacheable")
 """Prompt variants, longest first (see the module docstring)."""
 ANSWER_STYLES = ("reasoned", "bare")
 """Answer variants: a reasoning block then the answer block, or the answer block alone."""
@@ -167,20 +170,22 @@ def mpc_prompt(
     current = param_table.validate(current or {})
     answer_format = _answer_format(f"{PARAMS_NAME} = {{'name': value, ...}}", answer_style)
     think = "Think about the command and the car's state, then answer" if answer_style == "reasoned" else "Answer"
-    if style == "minimal":
+    if style in ("minimal", "cacheable"):
         changed = ", ".join(f"{k}={v:g}" for k, v in current.items() if v != param_table.DEFAULTS[k]) or "none"
-        return "\n".join(
-            [
-                _MINIMAL_MPC_ROLE,
-                f"Command: {command}",
-                *([f"Conditions: {conditions}"] if conditions is not None else []),
-                state_series(history, seconds),
-                *([f"Decision module: {' '.join(decision.split())}"] if decision is not None else []),
-                f"Parameters: {', '.join(param_table.NAMES)}; changed from their defaults: {changed}",
-                "Answer in this format, listing only the parameters you change:",
-                answer_format,
-            ]
-        )
+        situation = [
+            f"Command: {command}",
+            *([f"Conditions: {conditions}"] if conditions is not None else []),
+            state_series(history, seconds),
+            *([f"Decision module: {' '.join(decision.split())}"] if decision is not None else []),
+        ]
+        instructions = ["Answer in this format, listing only the parameters you change:", answer_format]
+        if style == "cacheable":
+            names = f"Parameters: {', '.join(param_table.NAMES)}"
+            lines = [names, *instructions, *situation, f"Changed from their defaults: {changed}"]
+        else:
+            names = f"Parameters: {', '.join(param_table.NAMES)}; changed from their defaults: {changed}"
+            lines = [*situation, names, *instructions]
+        return "\n".join([_MINIMAL_MPC_ROLE, *lines])
     compact = style == "compact"
     sections = [
         _MPC_ROLE,
@@ -226,7 +231,8 @@ def decision_prompt(
 ) -> str:
     """The decision module's prompt in ``style`` (:data:`PROMPT_STYLES`): command, state history, the
     adherence rules and the answer format (``compact`` leaves out the history's column legend,
-    ``minimal`` shows the history as the three judged series and the rules in one line); ``conditions``
+    ``minimal`` shows the history as the three judged series and the rules in one line, ``cacheable`` the
+    same with the rules and answer format first); ``conditions``
     and ``answer_style`` as in :func:`mpc_prompt`."""
     check_style(style)
     answer_format = _answer_format(f"{VERDICT}: True or False", answer_style)
@@ -235,21 +241,22 @@ def decision_prompt(
         if answer_style == "reasoned"
         else "Answer"
     )
-    if style == "minimal":
+    if style in ("minimal", "cacheable"):
         rules = "; ".join(
             f"{b.name}: {b.residual} <= {b.tolerance:g} {b.unit}" for b in behaviors.BEHAVIORS.values()
         )
-        return "\n".join(
-            [
-                _MINIMAL_DECISION_ROLE,
-                f"Command: {command}",
-                *([f"Conditions: {conditions}"] if conditions is not None else []),
-                state_series(history, seconds),
-                f"Rules (root mean square over the samples; V is the commanded speed): {rules}",
-                "Answer in this format:",
-                answer_format,
-            ]
-        )
+        situation = [
+            f"Command: {command}",
+            *([f"Conditions: {conditions}"] if conditions is not None else []),
+            state_series(history, seconds),
+        ]
+        shared = [
+            f"Rules (root mean square over the samples; V is the commanded speed): {rules}",
+            "Answer in this format:",
+            answer_format,
+        ]
+        lines = [*shared, *situation] if style == "cacheable" else [*situation, *shared]
+        return "\n".join([_MINIMAL_DECISION_ROLE, *lines])
     return "\n\n".join(
         [
             _DECISION_ROLE,

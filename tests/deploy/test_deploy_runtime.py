@@ -3,6 +3,8 @@ benchmark and cascade latency, all on the real llama.cpp."""
 
 from __future__ import annotations
 
+from contextlib import ExitStack
+
 import numpy as np
 import pytest
 from deploy_models import PROMPT, exact_runner, hf_logits, prune, tiny_model
@@ -11,6 +13,7 @@ from bpf_prune.export import export_gguf
 from bpf_train.deploy import (
     BenchConfig,
     CascadeCase,
+    CascadePair,
     ExportConfig,
     LlamaCppRunner,
     bench,
@@ -161,9 +164,10 @@ def test_cascades_side_by_side_take_turns_and_match_one_pair_alone(smol_tokenize
     ]
     calls = []
     with LlamaCppRunner(report.path, n_ctx=256, threads=1) as runner:
-        pairs = {name: (_Recording(runner, calls, f"{name} decision"), _Recording(runner, calls, f"{name} mpc"))
+        pairs = {name: CascadePair(_Recording(runner, calls, f"{name} decision"),
+                                   _Recording(runner, calls, f"{name} mpc"), cases)
                  for name in ("a", "b")}  # fmt: skip
-        together = run_cascades(pairs, cases, decision_max_tokens=6, mpc_max_tokens=5)
+        together = run_cascades(pairs, decision_max_tokens=6, mpc_max_tokens=5)
         alone = run_cascade(runner, runner, cases, decision_max_tokens=6, mpc_max_tokens=5)
     # Case by case, each pair in turn, the first pair rotating: a then b, b then a, a then b.
     turns = [call.split()[0] for call in calls[::2]]
@@ -174,7 +178,9 @@ def test_cascades_side_by_side_take_turns_and_match_one_pair_alone(smol_tokenize
         assert [(r.decision.text, r.mpc.text) for r in results] == [
             (r.decision.text, r.mpc.text) for r in alone
         ]
-    assert run_cascades({}, cases) == {}
+    assert run_cascades({}) == {}
+    with pytest.raises(ValueError, match=r"as many cases each; got \{'a': 3, 'b': 2\}"):
+        run_cascades({"a": CascadePair(runner, runner, cases), "b": CascadePair(runner, runner, cases[:2])})
 
 
 def test_the_prompt_cache_keeps_the_shared_prefix_and_changes_no_token(smol_tokenizer, tmp_path):
@@ -185,12 +191,13 @@ def test_the_prompt_cache_keeps_the_shared_prefix_and_changes_no_token(smol_toke
                     lambda text: f"{instructions}The decision module said: {text}")
         for i in range(3)
     ]  # fmt: skip
-    answers = {}
-    for reuse in (False, True):
-        with exact_runner(report.path, n_ctx=512) as decision, exact_runner(report.path, n_ctx=512) as mpc:
-            answers[reuse] = run_cascade(decision, mpc, cases, decision_max_tokens=8, mpc_max_tokens=8,
-                                         reuse_prefix=reuse)  # fmt: skip
-    cold, cached = answers[False], answers[True]
+    with ExitStack() as stack:  # side by side, each pair with runners of its own
+        runners = [stack.enter_context(exact_runner(report.path, n_ctx=512)) for _ in range(4)]
+        answers = run_cascades(
+            {"cold": CascadePair(*runners[:2], cases), "cached": CascadePair(*runners[2:], cases, reuse_prefix=True)},
+            decision_max_tokens=8, mpc_max_tokens=8,
+        )  # fmt: skip
+    cold, cached = answers["cold"], answers["cached"]
     assert [(r.decision.text, r.mpc.text) for r in cached] == [(r.decision.text, r.mpc.text) for r in cold]
     assert all(r.decision.reused_tokens == r.mpc.reused_tokens == 0 for r in cold)
     shared = len(smol_tokenizer(instructions).input_ids) - 1  # its last token may merge with what follows

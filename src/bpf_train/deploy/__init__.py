@@ -8,6 +8,7 @@ no llama.cpp; quantization, the runner, benchmarks and the cascade need the ``de
 from bpf_train.deploy.bench import BenchResult, bench_models, format_bench_table
 from bpf_train.deploy.cascade import (
     CascadeCase,
+    CascadePair,
     CascadeResult,
     format_cascade_table,
     run_cascade,
@@ -24,6 +25,7 @@ __all__ = [
     "BenchConfig",
     "BenchResult",
     "CascadeCase",
+    "CascadePair",
     "CascadeResult",
     "Completion",
     "ExportConfig",

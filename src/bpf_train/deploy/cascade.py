@@ -7,7 +7,7 @@ reports its generated tokens next to its seconds.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 from bpf_train.deploy.prompts import Prompt
@@ -34,10 +34,21 @@ class CascadeResult:
         return self.decision.seconds + self.mpc.seconds
 
 
+@dataclass(frozen=True)
+class CascadePair:
+    """A decision runner and an MPC runner, the cases they answer, and whether both stages keep llama.cpp's KV
+    cache of the prefix each prompt shares with its runner's previous call (see :meth:`LlamaCppRunner.chat`)."""
+
+    decision: LlamaCppRunner
+    mpc: LlamaCppRunner
+    cases: Sequence[CascadeCase]
+    reuse_prefix: bool = False
+
+
 def run_cascade(
     decision: LlamaCppRunner,
     mpc: LlamaCppRunner,
-    cases: list[CascadeCase],
+    cases: Sequence[CascadeCase],
     *,
     decision_max_tokens: int = 256,
     mpc_max_tokens: int = 256,
@@ -46,37 +57,39 @@ def run_cascade(
     """Run every case: the decision model answers its prompt, then the MPC model answers the prompt built
     from that answer; greedy decoding, each stage from a cold KV cache, or with ``reuse_prefix`` from the KV
     cache of the prefix its prompt shares with its runner's previous call (llama.cpp's prompt cache: the
-    instructions and parameter table every command repeats; see :meth:`LlamaCppRunner.chat`)."""
+    instructions and parameter table every command repeats)."""
     (results,) = run_cascades(
-        {"": (decision, mpc)}, cases, decision_max_tokens=decision_max_tokens, mpc_max_tokens=mpc_max_tokens,
-        reuse_prefix=reuse_prefix,
+        {"": CascadePair(decision, mpc, cases, reuse_prefix)},
+        decision_max_tokens=decision_max_tokens, mpc_max_tokens=mpc_max_tokens,
     ).values()  # fmt: skip
     return results
 
 
 def run_cascades(
-    pairs: Mapping[str, tuple[LlamaCppRunner, LlamaCppRunner]],
-    cases: list[CascadeCase],
-    *,
-    decision_max_tokens: int = 256,
-    mpc_max_tokens: int = 256,
-    reuse_prefix: bool = False,
+    pairs: Mapping[str, CascadePair], *, decision_max_tokens: int = 256, mpc_max_tokens: int = 256
 ) -> dict[str, list[CascadeResult]]:
-    """Run every case through every named (decision, MPC) pair side by side, as :func:`run_cascade` does for
-    one: case by case, each pair in turn, the order rotated by one pair per case, so that a slow spell of a
-    shared machine falls on every pair alike (separate runs of one model on such a machine can differ by
-    10-20%, as much as a 10% prune saves). A runner may serve several pairs. Returns each pair's results in
-    case order."""
+    """Run every named pair's cases side by side, as :func:`run_cascade` does for one: case by case (the
+    pairs' ``i``-th cases in turn, so every pair needs as many), each pair in turn, the order rotated by one
+    pair per case, so that a slow spell of a shared machine falls on every pair alike (separate runs of one
+    model on such a machine can differ by 10-20%, as much as a 10% prune saves). A runner may serve several
+    pairs; a pair that reuses prompt prefixes then reuses whatever its runners' previous call left, so give it
+    runners of its own to time what it alone would do. Returns each pair's results in case order."""
     names = list(pairs)
-    if not names:
-        return {}
+    counts = {name: len(pairs[name].cases) for name in names}
+    if len(set(counts.values())) > 1:
+        raise ValueError(f"cascade pairs side by side need as many cases each; got {counts}")
     results: dict[str, list[CascadeResult]] = {name: [] for name in names}
-    for index, case in enumerate(cases):
+    for index in range(next(iter(counts.values()), 0)):
         shift = index % len(names)
         for name in names[shift:] + names[:shift]:
-            decision, mpc = pairs[name]
-            first = decision.chat(case.decision_prompt, decision_max_tokens, reuse_prefix=reuse_prefix)
-            second = mpc.chat(case.build_mpc_prompt(first.text), mpc_max_tokens, reuse_prefix=reuse_prefix)
+            pair = pairs[name]
+            case = pair.cases[index]
+            first = pair.decision.chat(
+                case.decision_prompt, decision_max_tokens, reuse_prefix=pair.reuse_prefix
+            )
+            second = pair.mpc.chat(
+                case.build_mpc_prompt(first.text), mpc_max_tokens, reuse_prefix=pair.reuse_prefix
+            )
             results[name].append(CascadeResult(case=case.name, decision=first, mpc=second))
     return results
 

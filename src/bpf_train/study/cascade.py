@@ -87,7 +87,7 @@ def time_pairs(study: Study, seed: int, args) -> None:
     ``seed`` whose results are in and whose run folders hold their models, and writes each pair's latency
     with the pairs it was timed with (``timed_with``); skipped where those pairs were timed together already.
     Pairs whose models are gone keep their latency."""
-    from bpf_train.deploy import CascadeCase, LlamaCppRunner, run_cascades
+    from bpf_train.deploy import CascadeCase, CascadePair, LlamaCppRunner, run_cascades
     from bpf_train.evaluate import evaluation_prompts
 
     pairs = {}
@@ -115,7 +115,7 @@ def time_pairs(study: Study, seed: int, args) -> None:
         runners = {f: stack.enter_context(LlamaCppRunner(f, n_ctx=args.n_ctx, threads=args.threads))
                    for f in dict.fromkeys(f for both in files.values() for f in both)}  # fmt: skip
         done = run_cascades(
-            {label: (runners[d], runners[m]) for label, (d, m) in files.items()}, cases,
+            {label: CascadePair(runners[d], runners[m], cases) for label, (d, m) in files.items()},
             decision_max_tokens=configs["decision"].completion_tokens,
             mpc_max_tokens=configs["mpc"].completion_tokens,
         )  # fmt: skip

@@ -92,8 +92,9 @@ class SharedConfig:
         default="full",
         metadata=_help(
             "Prompt variant: 'full' (RobotxR1's content), 'compact' (no MPC formulation, column legend or "
-            "parameter meanings) or 'minimal' (command, judged state series, current parameters, answer "
-            "format: for small models on CPUs); see racellm_env.prompts."
+            "parameter meanings), 'minimal' (command, judged state series, current parameters, answer "
+            "format: for small models on CPUs) or 'cacheable' (minimal's lines, those every prompt shares "
+            "first, so that a deployed model's prompt cache serves them); see racellm_env.prompts."
         ),
     )
     answer_style: str = field(
