@@ -106,7 +106,8 @@ def test_minimal_prompts_carry_command_judged_state_names_and_answer_format():
         )
         assert f"{name} {values} {column.unit}" in prompt
     assert (
-        "Parameters: " + ", ".join(param_table.NAMES) in prompt and "changed from their defaults: v_max=3.5" in prompt
+        "Parameters: " + ", ".join(param_table.NAMES) in prompt
+        and "changed from their defaults: v_max=3.5" in prompt
     )
     assert "new_mpc_params = {'name': value, ...}" in prompt and not parse_params(prompt).found
     assert "changed from their defaults: none" in mpc_prompt("Go", HISTORY, 2.0, style="minimal")
@@ -124,6 +125,27 @@ def test_minimal_decision_prompt_states_every_rule_on_the_columns_it_shows():
         assert f"{b.name}: {b.residual} <= {b.tolerance:g} {b.unit}" in prompt
 
 
+@pytest.mark.parametrize("answer_style", ["reasoned", "bare"])
+def test_cacheable_prompts_are_minimal_ones_with_the_shared_lines_first(answer_style):
+    verdict = format_verdict(False, None)
+    for build in (
+        lambda command, history, current, style: mpc_prompt(
+            command, history, 2.0, current, verdict, style, answer_style=answer_style
+        ),
+        lambda command, history, current, style: decision_prompt(
+            command, history, 2.0, style, answer_style=answer_style
+        ),
+    ):
+        minimal = build("Drive smoothly", HISTORY, {"v_max": 3.5}, "minimal")
+        cacheable = build("Drive smoothly", HISTORY, {"v_max": 3.5}, "cacheable")
+        split = minimal.replace("; changed from their defaults: ", "\nChanged from their defaults: ")
+        assert sorted(cacheable.splitlines()) == sorted(split.splitlines()), "the same lines, reordered"
+        other = build("Reverse the vehicle", HISTORY + 1, {"qv": 2.0}, "cacheable")
+        lines, others = cacheable.splitlines(), other.splitlines()
+        shared = next(i for i, (a, b) in enumerate(zip(lines, others, strict=True)) if a != b)
+        assert shared >= 4 and lines[shared - 1] == "</answer>" and lines[shared].startswith("Command: ")
+
+
 @pytest.mark.parametrize("style", ["full", "compact", "minimal"])
 def test_styles_are_ordered_by_length(style):
     lengths = [
@@ -134,14 +156,19 @@ def test_styles_are_ordered_by_length(style):
 
 
 def test_unknown_prompt_styles_are_refused():
-    with pytest.raises(ValueError, match="unknown prompt style 'tiny'; choose one of full, compact, minimal"):
+    with pytest.raises(
+        ValueError, match=r"unknown prompt style 'tiny'; choose one of full, compact, minimal, cacheable$"
+    ):
         mpc_prompt("Go", HISTORY, 2.0, style="tiny")
 
 
 @pytest.mark.parametrize("style", PROMPT_STYLES)
 def test_bare_prompts_ask_for_the_answer_block_alone(style):
     for prompt, placeholder in (
-        (mpc_prompt("Go", HISTORY, 2.0, style=style, answer_style="bare"), "new_mpc_params = {'name': value, ...}"),
+        (
+            mpc_prompt("Go", HISTORY, 2.0, style=style, answer_style="bare"),
+            "new_mpc_params = {'name': value, ...}",
+        ),
         (decision_prompt("Go", HISTORY, 2.0, style, answer_style="bare"), "Adhering to Human: True or False"),
     ):
         assert f"<answer>\n{placeholder}\n</answer>" in prompt
