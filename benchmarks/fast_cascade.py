@@ -128,7 +128,9 @@ def fp32(pair: Pair) -> None:
     config = pair.configs["mpc"]
     started = time.perf_counter()
     models = {module: load_model(final_model(run), pair.configs[module]) for module, run in pair.runs.items()}
-    result = evaluate_mpc(models["mpc"], pair.tokenizer(), config, decision_model=models["decision"])
+    result = evaluate_mpc(
+        models["mpc"], pair.tokenizer(), config, models["decision"], pair.configs["decision"]
+    )
     _write(pair.result("fp32"), {"label": pair.label, "runs": pair.runs, "cascade": result,
                                  "seconds": time.perf_counter() - started})  # fmt: skip
 
@@ -138,7 +140,9 @@ def scores(pair: Pair) -> None:
     from bpf_train.evaluate import score_decision, score_mpc
 
     started = time.perf_counter()
-    cascade = score_mpc(pair.configs["mpc"], pair.answerer("mpc"), decide=pair.answerer("decision"))
+    cascade = score_mpc(
+        pair.configs["mpc"], pair.answerer("mpc"), pair.answerer("decision"), pair.configs["decision"]
+    )
     decision = score_decision(pair.configs["decision"], pair.answerer("decision"))
     fp32_decision = json.loads((pair.runs["decision"] / "results.json").read_text())["eval"]
     _write(pair.result("scores"), {
@@ -155,7 +159,7 @@ def latency(pairs: list[Pair], args) -> None:
 
     def cases(pair: Pair) -> list[CascadeCase]:
         config = pair.configs["mpc"]
-        prompts = evaluation_prompts(config)[:: config.eval_episodes][: args.cases]
+        prompts = evaluation_prompts(config, pair.configs["decision"])[:: config.eval_episodes][: args.cases]
         return [CascadeCase(p.command, p.decision, p.with_decision) for p in prompts]
 
     variants = {

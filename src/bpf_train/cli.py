@@ -105,8 +105,11 @@ def _evaluate(run_dir: Path, decision_run: Path | None) -> None:
         result = evaluate_decision(model, tokenizer, config)
         key = "eval"
     else:
-        decision = load_model(final_model(decision_run), config) if decision_run else None
-        result = evaluate_mpc(model, tokenizer, config, decision_model=decision)
+        decision_config = RunConfig.load(decision_run / "config.yaml") if decision_run else None
+        decision = load_model(final_model(decision_run), decision_config) if decision_run else None
+        result = evaluate_mpc(
+            model, tokenizer, config, decision_model=decision, decision_config=decision_config
+        )
         key = "eval_cascade" if decision_run else "eval"
     results_path = run_dir / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
@@ -142,7 +145,9 @@ def _task_imatrix(source: Path, is_run: bool, output: Path) -> Path:
     from bpf_train.deploy.imatrix import task_imatrix
 
     if not is_run:
-        raise ValueError(f"--imatrix {TASK_IMATRIX} needs a run folder (with config.yaml); {source} is not one")
+        raise ValueError(
+            f"--imatrix {TASK_IMATRIX} needs a run folder (with config.yaml); {source} is not one"
+        )
     return task_imatrix(source, output.with_name(output.name + ".imatrix.gguf"))
 
 
@@ -187,7 +192,9 @@ def main(argv: list[str] | None = None) -> int:
             source, evaluate = Path(args.pop("source")), args.pop("eval")
             is_run = (source / "config.yaml").is_file()
             if evaluate and not is_run:
-                raise ValueError(f"--eval needs a run folder (with config.yaml) to evaluate on; {source} is not one")
+                raise ValueError(
+                    f"--eval needs a run folder (with config.yaml) to evaluate on; {source} is not one"
+                )
             config = ExportConfig(model=str(final_model(source)) if is_run else str(source), **args)
             if config.imatrix == TASK_IMATRIX:
                 config.imatrix = str(_task_imatrix(source, is_run, Path(config.output)))
@@ -201,7 +208,9 @@ def main(argv: list[str] | None = None) -> int:
 
             run_dir = args.pop("run")
             results = bench(BenchConfig(**args))
-            print(format_bench_table(results, _deployed_columns(run_dir, args["models"]) if run_dir else None))
+            print(
+                format_bench_table(results, _deployed_columns(run_dir, args["models"]) if run_dir else None)
+            )
     except (ValueError, FileNotFoundError, TypeError, MissingExtraError) as error:
         print(f"bpf-train {command}: error: {error}", file=sys.stderr)
         return 2

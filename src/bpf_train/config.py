@@ -162,8 +162,9 @@ class RunConfig:
         metadata=_help(
             "data",
             "Answers the module learns to write: 'reasoned' (a reasoning block, then the answer block, as "
-            "RobotxR1's) or 'bare' (the answer block alone: fewer tokens to decode where the module is "
-            "deployed). The SFT targets, the prompts' answer format and the format reward follow it.",
+            "RobotxR1's), 'brief' (one line of working in the reasoning block) or 'bare' (the answer block "
+            "alone: fewer tokens to decode where the module is deployed). The SFT targets, the prompts' "
+            "answer format and the format reward follow it.",
             ANSWER_STYLES,
         ),
     )

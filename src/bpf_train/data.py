@@ -303,13 +303,21 @@ def _write_atomically(path: Path, text: str) -> None:
         raise
 
 
-def reasoning(command: behaviors.Command, params: dict[str, float]) -> str:
-    """The teacher's reasoning: which behaviour the command asks for (and its target speed), the step
-    the answer's parameters follow from. Kept to one sentence: every token of an answer costs the robot
-    decode time."""
+def reasoning(
+    command: behaviors.Command, params: dict[str, float], answer_style: str = "reasoned"
+) -> str | None:
+    """The teacher's reasoning in ``answer_style``: which behaviour the command asks for (and its target
+    speed), the step the answer's parameters follow from, in one sentence (``reasoned``: every token of an
+    answer costs the robot decode time) or as the behaviour's name (``brief``: ``refvel 3.5 m/s``); None for
+    ``bare``."""
+    style = prompts.check_answer_style(answer_style)
+    if style == "bare":
+        return None
+    speed = f" {command.target_speed:g} m/s" if behaviors.needs_speed(command.behavior) else ""
+    if style == "brief":
+        return command.behavior + speed
     goal = f"The driver wants the car to {behaviors.ALL_BEHAVIORS[command.behavior].description}"
-    if behaviors.needs_speed(command.behavior):
-        goal += f" of {command.target_speed:g} m/s"
+    goal += f" of{speed}" if speed else ""
     return f"{goal}." if params else f"{goal}. The defaults already do it."
 
 
@@ -348,18 +356,19 @@ def sft_examples(
     if teacher not in TEACHERS:
         raise ValueError(f"unknown teacher {teacher!r}; choose one of {', '.join(TEACHERS)}")
     examples = []
-    style = env_kwargs.get("answer_style", "reasoned")
-    reasoned = prompts.check_answer_style(style) == "reasoned"
+    style = prompts.check_answer_style(env_kwargs.get("answer_style", "reasoned"))
     if module == "mpc":
         rule = teacher_rule(teacher, env_kwargs["track"], teacher_budget, progress)
         for env_seed, observation, info in _rows("RaceLLM-v0", count, seed, env_kwargs, progress):
             command = behaviors.Command(info["command"], info["behavior"], info["target_speed"])
             params = rule(command, env_seed)
-            answer = prompts.format_answer(params, reasoning(command, params) if reasoned else None)
+            answer = prompts.format_answer(params, reasoning(command, params, style))
             examples.append(_pair(observation["prompt"], answer))
     elif module == "decision":
         for _, observation, info in _rows("RaceLLMDecision-v0", count, seed, env_kwargs, progress):
-            verdict = prompts.rule_decision(info["behavior"], info["history_error"], info["target_speed"], style)
+            verdict = prompts.rule_decision(
+                info["behavior"], info["history_error"], info["target_speed"], style
+            )
             examples.append(_pair(observation["prompt"], verdict))
     else:
         raise ValueError(f"unknown module {module!r}; choose 'mpc' or 'decision'")

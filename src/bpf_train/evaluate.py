@@ -91,7 +91,9 @@ def _mpc_episodes(config: RunConfig) -> list[tuple[int, behaviors.Command]]:
     ]
 
 
-def _drive(config: RunConfig, episodes, answers: list[str] | Callable[[behaviors.Command], str]) -> list[dict]:
+def _drive(
+    config: RunConfig, episodes, answers: list[str] | Callable[[behaviors.Command], str]
+) -> list[dict]:
     """Each episode reset and driven with its answer; ``answers`` may instead write each answer from the
     episode's command as reset, a relative command's target resolved from the car's speed."""
     if not callable(answers) and len(answers) != len(episodes):
@@ -179,9 +181,11 @@ class EvalPrompts(NamedTuple):
     with_decision: Callable[[str], str]
 
 
-def evaluation_prompts(config: RunConfig) -> list[EvalPrompts]:
+def evaluation_prompts(config: RunConfig, decision_config: RunConfig | None = None) -> list[EvalPrompts]:
     """The prompts of every evaluation episode of :func:`evaluate_mpc`, in its order; the decision prompts
-    (for a cascade) ask for answers of the MPC run's ``answer_style`` too."""
+    (for a cascade) in the prompt and answer style of ``decision_config``, the decision module's run (default:
+    the MPC run's)."""
+    decision_config = decision_config or config
     env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
     seconds = env.unwrapped.config.history_seconds
     cases = []
@@ -196,17 +200,27 @@ def evaluation_prompts(config: RunConfig) -> list[EvalPrompts]:
             )  # fmt: skip
 
         decision = prompts.decision_prompt(
-            info["command"], history, seconds, config.prompt_style, answer_style=config.answer_style
+            info["command"],
+            history,
+            seconds,
+            decision_config.prompt_style,
+            answer_style=decision_config.answer_style,
         )
         cases.append(EvalPrompts(info["command"], observation["prompt"], decision, with_decision))
     env.close()
     return cases
 
 
-def evaluate_mpc(model, tokenizer, config: RunConfig, decision_model=None) -> dict:
-    """AvgImprove of the MPC module on the evaluation commands (through the decision module if given)."""
-    decide = None if decision_model is None else transformers_answerer(decision_model, tokenizer, config)
-    return score_mpc(config, transformers_answerer(model, tokenizer, config), decide)
+def evaluate_mpc(
+    model, tokenizer, config: RunConfig, decision_model=None, decision_config: RunConfig | None = None
+) -> dict:
+    """AvgImprove of the MPC module on the evaluation commands (through the decision module if given, prompted
+    as ``decision_config``, its run's, says: default the MPC run's)."""
+    decision_config = decision_config or config
+    decide = (
+        None if decision_model is None else transformers_answerer(decision_model, tokenizer, decision_config)
+    )
+    return score_mpc(config, transformers_answerer(model, tokenizer, config), decide, decision_config)
 
 
 def transformers_answerer(model, tokenizer, config: RunConfig) -> Answerer:
@@ -214,9 +228,14 @@ def transformers_answerer(model, tokenizer, config: RunConfig) -> Answerer:
     return lambda prompts_: generate(model, tokenizer, prompts_, config.completion_tokens)
 
 
-def score_mpc(config: RunConfig, answer: Answerer, decide: Answerer | None = None) -> dict:
+def score_mpc(
+    config: RunConfig,
+    answer: Answerer,
+    decide: Answerer | None = None,
+    decision_config: RunConfig | None = None,
+) -> dict:
     """:func:`evaluate_mpc`'s result for any answerer (and, for the cascade, a decision module's answerer)."""
-    cases = evaluation_prompts(config)
+    cases = evaluation_prompts(config, decision_config)
     started = time.perf_counter()
     stages = {}
     if decide is None:
@@ -237,7 +256,7 @@ def evaluate_rule(config: RunConfig, rule: Callable[[behaviors.Command], dict[st
     its answers written with the env's template: the line a trained model is compared with (e.g.
     :func:`racellm_env.behaviors.reference_params`, or the SFT teacher)."""
     episodes = _mpc_episodes(config)
-    reasoning = "a fixed rule" if config.answer_style == "reasoned" else None
+    reasoning = None if config.answer_style == "bare" else "a fixed rule"
     rows = _drive(config, episodes, lambda command: prompts.format_answer(rule(command), reasoning))
     return {**_summary(rows, [0] * len(rows)), "episodes": rows}
 

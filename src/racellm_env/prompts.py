@@ -12,8 +12,10 @@ trained model writes exactly what :mod:`racellm_env.parsing` reads. An MPC answe
     </answer>
 
 and a decision answer ends in ``Adhering to Human: True`` or ``Adhering to Human: False`` inside the
-answer block. Answers come in two :data:`ANSWER_STYLES`: ``reasoned`` (RobotxR1's, as above) and ``bare``
-(the answer block alone: a deployed module decodes only what is acted on). Every prompt uses only
+answer block. Answers come in three :data:`ANSWER_STYLES`: ``reasoned`` (RobotxR1's, as above), ``brief``
+(the reasoning block holds only the working in one line, ``refvel: rms(v - 3.5) = 0.412 m/s > 0.3 m/s``, so
+that the verdict still follows from a written computation) and ``bare`` (the answer block alone: a deployed
+module decodes only what is acted on). Every prompt uses only
 :data:`CHARSET` (printable ASCII and newlines).
 
 Prompts come in four :data:`PROMPT_STYLES`: ``full`` (RobotxR1's content: the state history as a table
@@ -46,8 +48,11 @@ PARAMS_NAME = "new_mpc_params"
 VERDICT = "Adhering to Human"
 PROMPT_STYLES = ("full", "compact", "minimal", "cacheable")
 """Prompt variants, longest first (see the module docstring)."""
-ANSWER_STYLES = ("reasoned", "bare")
-"""Answer variants: a reasoning block then the answer block, or the answer block alone."""
+ANSWER_STYLES = ("reasoned", "brief", "bare")
+"""Answer variants: a reasoning block then the answer block, the same with one line of working, or the answer
+block alone."""
+_REASONING_PLACEHOLDER = {"reasoned": "your reasoning", "brief": "your working, in one line", "bare": None}
+"""The reasoning block a prompt's answer format shows, by answer style (None: no block)."""
 CHARSET = frozenset(string.printable) - frozenset("\r\x0b\x0c\t")
 """Characters a prompt may contain (and the text spaces' charset)."""
 
@@ -95,7 +100,7 @@ def _blocks(reasoning: str | None, answer: str) -> str:
 
 def answer_tags(answer_style: str = "reasoned") -> tuple[str, ...]:
     """The tags an answer of ``answer_style`` (:data:`ANSWER_STYLES`) holds once each, in order."""
-    return (*REASONING, *ANSWER) if check_answer_style(answer_style) == "reasoned" else ANSWER
+    return ANSWER if check_answer_style(answer_style) == "bare" else (*REASONING, *ANSWER)
 
 
 def check_answer_style(answer_style: str) -> str:
@@ -106,8 +111,8 @@ def check_answer_style(answer_style: str) -> str:
 
 
 def _answer_format(answer: str, answer_style: str) -> str:
-    """The answer format a prompt shows: ``answer`` as a placeholder, with a reasoning block if reasoned."""
-    return _blocks("your reasoning" if check_answer_style(answer_style) == "reasoned" else None, answer)
+    """The answer format a prompt shows: ``answer`` as a placeholder, after the answer style's reasoning block."""
+    return _blocks(_REASONING_PLACEHOLDER[check_answer_style(answer_style)], answer)
 
 
 def check_style(style: str) -> str:
@@ -169,7 +174,11 @@ def mpc_prompt(
     check_style(style)
     current = param_table.validate(current or {})
     answer_format = _answer_format(f"{PARAMS_NAME} = {{'name': value, ...}}", answer_style)
-    think = "Think about the command and the car's state, then answer" if answer_style == "reasoned" else "Answer"
+    think = {
+        "reasoned": "Think about the command and the car's state, then answer",
+        "brief": "Write the behaviour the command asks for in one line, then answer",
+        "bare": "Answer",
+    }[answer_style]
     if style in ("minimal", "cacheable"):
         changed = ", ".join(f"{k}={v:g}" for k, v in current.items() if v != param_table.DEFAULTS[k]) or "none"
         situation = [
@@ -236,11 +245,11 @@ def decision_prompt(
     and ``answer_style`` as in :func:`mpc_prompt`."""
     check_style(style)
     answer_format = _answer_format(f"{VERDICT}: True or False", answer_style)
-    think = (
-        "Think about which behaviour the command asks for and whether the car meets its rule, then answer"
-        if answer_style == "reasoned"
-        else "Answer"
-    )
+    think = {
+        "reasoned": "Think about which behaviour the command asks for and whether the car meets its rule, then answer",
+        "brief": "Write the behaviour's rule with the value over the samples in one line, then answer",
+        "bare": "Answer",
+    }[answer_style]
     if style in ("minimal", "cacheable"):
         rules = "; ".join(
             f"{b.name}: {b.residual} <= {b.tolerance:g} {b.unit}" for b in behaviors.BEHAVIORS.values()
@@ -273,11 +282,20 @@ def rule_decision(
     behavior: str, error: float, target_speed: float | None = None, answer_style: str = "reasoned"
 ) -> str:
     """The decision answer of the adherence rule (the decision module's supervised target): the verdict
-    :meth:`~racellm_env.behaviors.Behavior.adheres`, with :func:`explain_decision`'s reasoning unless
-    ``answer_style`` is ``bare``."""
+    :meth:`~racellm_env.behaviors.Behavior.adheres`, after :func:`explain_decision`'s reasoning (``reasoned``),
+    :func:`brief_decision`'s working (``brief``) or none (``bare``)."""
     adhering = behaviors.check_behavior(behavior).adheres(error)
-    reasoned = check_answer_style(answer_style) == "reasoned"
-    return format_verdict(adhering, explain_decision(behavior, error, target_speed) if reasoned else None)
+    explain = {"reasoned": explain_decision, "brief": brief_decision, "bare": None}[check_answer_style(answer_style)]
+    return format_verdict(adhering, None if explain is None else explain(behavior, error, target_speed))
+
+
+def brief_decision(behavior: str, error: float, target_speed: float | None = None) -> str:
+    """A decision verdict's working in one line (the ``brief`` answer style):
+    ``refvel: rms(v - 3.5) = 0.412 m/s > 0.3 m/s``."""
+    b = behaviors.check_behavior(behavior)
+    residual = b.residual.replace("V", f"{target_speed:g}") if behaviors.needs_speed(behavior) else b.residual
+    relation = "<=" if b.adheres(error) else ">"
+    return f"{b.name}: rms({residual}) = {error:.3f} {b.unit} {relation} {b.tolerance:g} {b.unit}"
 
 
 def explain_decision(behavior: str, error: float, target_speed: float | None = None) -> str:

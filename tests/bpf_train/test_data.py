@@ -120,21 +120,27 @@ def test_a_plausible_teacher_answers_like_an_llm_right_in_direction_wrong_in_siz
         params = data.plausible_params(command, draw)
         text = prompts.format_answer(params, data.reasoning(command, params))
         parsed = parsing.parse_params(text)
-        assert parsing.check_format(text) is None and parsed.found and parsing.check_params(parsed).score == 1.0
+        assert (
+            parsing.check_format(text) is None and parsed.found and parsing.check_params(parsed).score == 1.0
+        )
         assert params == data.plausible_params(command, draw)  # seeded by the draw
         answers[command.behavior].append((command, params))
     for name, pairs in answers.items():
         reference = [behaviors.reference_params(c.behavior, c.target_speed) for c, _ in pairs]
         assert len({tuple(sorted(p.items())) for _, p in pairs}) >= 3, name
         assert np.mean([data.moves_key_parameters(c, p) for c, p in pairs]) >= 0.8, name
-        assert any(set(p) - set(r) for (_, p), r in zip(pairs, reference, strict=True)), f"{name}: no extra change"
+        assert any(set(p) - set(r) for (_, p), r in zip(pairs, reference, strict=True)), (
+            f"{name}: no extra change"
+        )
         assert sum(p != r for (_, p), r in zip(pairs, reference, strict=True)) > len(pairs) / 2, name
 
 
 def test_the_reference_teacher_answers_the_hand_tuned_rule_and_an_unknown_teacher_is_named():
     kwargs = {**ENV, "prompt_style": "minimal"}
     rows = data.rl_prompts("mpc", 4, kwargs, seed=0)  # the SFT rows of the same seed
-    for row, example in zip(rows, data.sft_examples("mpc", 4, kwargs, seed=0, teacher="reference"), strict=True):
+    for row, example in zip(
+        rows, data.sft_examples("mpc", 4, kwargs, seed=0, teacher="reference"), strict=True
+    ):
         command = data.env_options(row)["command"]
         answer = parsing.parse_params(example["completion"][0]["content"]).values
         assert answer == behaviors.reference_params(command.behavior, command.target_speed)
@@ -153,9 +159,37 @@ def test_bare_sft_examples_are_the_reasoned_ones_without_their_reasoning():
             answer, bare_answer = r["completion"][0]["content"], b["completion"][0]["content"]
             assert bare_answer == answer[answer.index("<answer>") :]
             assert parsing.check_format(bare_answer, "bare") is None
-            assert "<reasoning>" not in b["prompt"][0]["content"] and "<reasoning>" in r["prompt"][0]["content"]
-    with pytest.raises(ValueError, match="answer_style='none' is not allowed; choose one of reasoned, bare"):
+            assert (
+                "<reasoning>" not in b["prompt"][0]["content"] and "<reasoning>" in r["prompt"][0]["content"]
+            )
+    with pytest.raises(
+        ValueError, match="answer_style='none' is not allowed; choose one of reasoned, brief, bare"
+    ):
         resolve("cpu-quick", overrides={"answer_style": "none"})
+
+
+def test_brief_sft_examples_keep_one_line_of_working_before_the_same_answer():
+    kwargs = {**ENV, "prompt_style": "minimal"}
+    for module in ("mpc", "decision"):
+        bare = data.sft_examples(module, 4, {**kwargs, "answer_style": "bare"}, seed=0, teacher="reference")
+        brief = data.sft_examples(module, 4, {**kwargs, "answer_style": "brief"}, seed=0, teacher="reference")
+        for b, r in zip(bare, brief, strict=True):
+            answer = r["completion"][0]["content"]
+            assert parsing.check_format(answer, "brief") is None and answer.endswith(
+                b["completion"][0]["content"]
+            )
+            working = answer[len("<reasoning>\n") : answer.index("\n</reasoning>")]
+            assert "\n" not in working and len(working) < 80, working
+            assert "your working, in one line" in r["prompt"][0]["content"]
+    decision = prompts.rule_decision("refvel", 0.412, 3.5, "brief")
+    assert decision.startswith("<reasoning>\nrefvel: rms(v - 3.5) = 0.412 m/s > 0.3 m/s\n</reasoning>")
+    assert "centerline: rms(centre_offset) = 0.100 m <= 0.15 m" in prompts.rule_decision(
+        "centerline", 0.1, None, "brief"
+    )
+    assert (
+        data.reasoning(behaviors.Command("Go at 2 m/s", "refvel", 2.0), {"v_max": 2.0}, "brief")
+        == "refvel 2 m/s"
+    )
 
 
 def test_teachers_answer_composed_commands_by_merging_their_parts(monkeypatch):

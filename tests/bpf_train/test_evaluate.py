@@ -65,6 +65,13 @@ def test_evaluation_prompts_are_the_mpc_episodes_and_take_each_its_own_decision(
         assert "Decision module: The speed matches." in cascade and f"Command: {info['command']}" in cascade
         assert cascade.replace("Decision module: The speed matches.\n", "") == case.mpc
     env.close()
+    # A decision module trained on other prompts is asked in its own run's styles; the MPC module in its own.
+    decision_config = resolve("cpu-quick", overrides={"prompt_style": "cacheable", "answer_style": "brief"})
+    mixed = evaluation_prompts(config, decision_config)[17]
+    assert mixed.mpc == cases[17].mpc and mixed.with_decision("x") == cases[17].with_decision("x")
+    assert mixed.decision == prompts.decision_prompt(
+        info["command"], observation["history"], seconds, "cacheable", answer_style="brief"
+    )
 
 
 def test_decision_cases_are_the_decision_env_reset_with_the_evaluation_seeds():
@@ -91,13 +98,26 @@ def test_relative_evaluation_asks_the_held_out_relative_commands_and_a_rule_answ
 
     rows = evaluate_rule(config, rule)["episodes"]
     assert [c.target_speed for c in asked] == [row["target_speed"] for row in rows]  # resolved, as driven
-    assert all(row["target_speed"] is not None and row["improvement"] > 0 for row in rows if row["behavior"] == "refvel")
+    assert all(
+        row["target_speed"] is not None and row["improvement"] > 0
+        for row in rows
+        if row["behavior"] == "refvel"
+    )
 
 
 def test_an_evaluation_of_composed_behaviours_asks_each_ones_five_held_out_commands():
-    overrides = {"eval_episodes": 2, "target_speeds": "relative", "behaviors": ["centerline+refvel", "reverse"]}
+    overrides = {
+        "eval_episodes": 2,
+        "target_speeds": "relative",
+        "behaviors": ["centerline+refvel", "reverse"],
+    }
     episodes = _mpc_episodes(resolve("cpu-quick", overrides=overrides))
-    expected = [*behaviors.commands("eval", "centerline+refvel", speeds="relative"), *behaviors.commands("eval", "reverse")]
+    expected = [
+        *behaviors.commands("eval", "centerline+refvel", speeds="relative"),
+        *behaviors.commands("eval", "reverse"),
+    ]
     assert [command for _, command in episodes] == [command for command in expected for _ in range(2)]
     paper = _mpc_episodes(resolve("cpu-quick", overrides={"eval_episodes": 1}))
-    assert [command for _, command in paper] == list(behaviors.commands("eval"))  # the paper's four, as before
+    assert [command for _, command in paper] == list(
+        behaviors.commands("eval")
+    )  # the paper's four, as before

@@ -50,7 +50,9 @@ def run_pair(study: Study, decision: float, mpc: float, seed: int, args) -> Path
     started = time.perf_counter()
     models = {m: load_model(final_model(folder), configs[m]) for m, folder in runs.items()}
     tokenizer = AutoTokenizer.from_pretrained(final_model(runs["mpc"]))
-    evaluation = evaluate_mpc(models["mpc"], tokenizer, configs["mpc"], decision_model=models["decision"])
+    evaluation = evaluate_mpc(
+        models["mpc"], tokenizer, configs["mpc"], models["decision"], configs["decision"]
+    )
     seconds["eval"] = time.perf_counter() - started
 
     started = time.perf_counter()
@@ -106,7 +108,8 @@ def time_pairs(study: Study, seed: int, args) -> None:
     print(f"seed {seed}: timing {', '.join(labels)} side by side on llama.cpp", flush=True)
     _, _, first_runs = pairs[labels[0]]
     configs = {m: RunConfig.load(folder / "config.yaml") for m, folder in first_runs.items()}
-    prompts_ = evaluation_prompts(configs["mpc"])[:: configs["mpc"].eval_episodes][: args.latency_cases]
+    prompts_ = evaluation_prompts(configs["mpc"], configs["decision"])[:: configs["mpc"].eval_episodes]
+    prompts_ = prompts_[: args.latency_cases]
     cases = [CascadeCase(p.command, p.decision, p.with_decision) for p in prompts_]
     files = {label: [gguf(study, f, args.align_mlp, args.threads) for f in runs.values()]
              for label, (_, _, runs) in pairs.items()}  # fmt: skip

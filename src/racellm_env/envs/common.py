@@ -101,8 +101,9 @@ class SharedConfig:
         default="reasoned",
         metadata=_help(
             "Answer format the prompt asks for and the format term scores: 'reasoned' (RobotxR1's: a "
-            "<reasoning> block, then the <answer> block) or 'bare' (the <answer> block alone: fewer tokens "
-            "to decode, for deployment); see racellm_env.prompts.ANSWER_STYLES."
+            "<reasoning> block, then the <answer> block), 'brief' (the same with one line of working in the "
+            "reasoning block) or 'bare' (the <answer> block alone: fewer tokens to decode, for deployment); "
+            "see racellm_env.prompts.ANSWER_STYLES."
         ),
     )
 
