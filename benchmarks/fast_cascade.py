@@ -136,7 +136,8 @@ def fp32(pair: Pair) -> None:
 
 
 def scores(pair: Pair) -> None:
-    """The deployed cascade's AvgImprove and the deployed decision module's accuracy."""
+    """The deployed cascade's AvgImprove and the deployed decision module's accuracy, beside each module's own
+    fp32 evaluation (its run's) and its styles."""
     from bpf_train.evaluate import score_decision, score_mpc
 
     started = time.perf_counter()
@@ -144,11 +145,15 @@ def scores(pair: Pair) -> None:
         pair.configs["mpc"], pair.answerer("mpc"), pair.answerer("decision"), pair.configs["decision"]
     )
     decision = score_decision(pair.configs["decision"], pair.answerer("decision"))
-    fp32_decision = json.loads((pair.runs["decision"] / "results.json").read_text())["eval"]
+    alone = {}
+    for module, run in pair.runs.items():
+        trained = json.loads((run / "results.json").read_text())["eval"]
+        config = pair.configs[module]
+        alone[module] = {"answer_style": config.answer_style, "prompt_style": config.prompt_style,
+                         **{k: v for k, v in trained.items() if not isinstance(v, list)}}  # fmt: skip
     _write(pair.result("scores"), {
         "label": pair.label, "runs": pair.runs, "files": pair.files, "quant": pair.quant, "threads": pair.threads,
-        "cascade": cascade, "decision": decision, "fp32_decision": fp32_decision,
-        "seconds": time.perf_counter() - started,
+        "alone": alone, "cascade": cascade, "decision": decision, "seconds": time.perf_counter() - started,
     })  # fmt: skip
 
 
@@ -238,6 +243,20 @@ def report(pairs: list[Pair], args) -> str:
     scored = {label: parts["scores"] for label, parts in got.items() if parts["scores"]}
     if scored:
         lines += [
+            "Each module alone (fp32, transformers: its run's own evaluation):", "",
+            "| pair | decision answers, prompt | accuracy | tokens/answer | MPC answers, prompt | AvgImprove "
+            "| tokens/answer |",
+            "|---|---|---:|---:|---|---:|---:|",
+        ]  # fmt: skip
+        for label, s in scored.items():
+            d, m = s["alone"]["decision"], s["alone"]["mpc"]
+            lines.append(
+                f"| {label} | {d['answer_style']}, {d['prompt_style']} | {100 * d['accuracy']:.1f}% "
+                f"| {d['tokens_per_answer']:.1f} | {m['answer_style']}, {m['prompt_style']} "
+                f"| {m['avg_improve']:+.1f} ± {m['avg_improve_se']:.1f} | {m['tokens_per_answer']:.1f} |"
+            )
+        lines.append("")
+        lines += [
             "Scores (deployed: both stages' exports on llama.cpp; fp32: transformers; decision accuracy on the "
             "decision run's held-out cases; differences paired by episode or case):", "",
             "| pair | decision accuracy fp32 | deployed | vs baseline | cascade AvgImprove fp32 | deployed "
@@ -254,7 +273,7 @@ def report(pairs: list[Pair], args) -> str:
                 delta["mpc"] = (f"{s['cascade']['avg_improve'] - reference['cascade']['avg_improve']:+.1f} "
                                 f"± {paired_se('mpc', reference['cascade'], s['cascade']):.1f}")  # fmt: skip
             lines.append(
-                f"| {label} | {100 * s['fp32_decision']['accuracy']:.1f}% | {100 * s['decision']['accuracy']:.1f}% "
+                f"| {label} | {100 * s['alone']['decision']['accuracy']:.1f}% | {100 * s['decision']['accuracy']:.1f}% "
                 f"| {delta['decision']} | "
                 + (f"{fp32_cascade['cascade']['avg_improve']:+.1f}" if fp32_cascade else "n/a")
                 + f" | {s['cascade']['avg_improve']:+.1f} ± {s['cascade']['avg_improve_se']:.1f} | {delta['mpc']} "
