@@ -18,9 +18,9 @@ exported at ``--quant`` (the study's Q5_K_M by default) into ``--gguf``, once. T
   the prefix a prompt shares with its runner's previous call), side by side in one run
   (:func:`bpf_train.deploy.run_cascades`), each of the 2 x pairs variants with runners of its own.
 
-Every part writes its own file under ``benchmarks/results/deployment/fast-cascade/`` (so parts can run in
-separate processes) and is skipped when that file exists (``--redo`` recomputes); ``report`` (always last)
-writes the tables of whatever is there into docs/deployment.md. Targets (issue 43): the fastest variant at
+Every part writes its own file under ``benchmarks/results/deployment/fast-cascade/<quant>/`` (so parts can
+run in separate processes) and is skipped when that file exists (``--redo`` recomputes); the report (always
+last) writes the tables of whatever is there into docs/deployment.md, block ``fast-cascade:<quant>``. Targets (issue 43): the fastest variant at
 most half of the baseline's cold latency, with the deployed decision accuracy and AvgImprove each within 2
 points of the baseline's.
 """
@@ -62,7 +62,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--cases", type=int, default=20, help="commands timed per variant")
     parser.add_argument("--n-ctx", type=int, default=4096, help="llama.cpp context of each stage's runner")
     parser.add_argument("--gguf", type=Path, default=Path("runs/fast-cascade"), help="folder of the exports")
-    parser.add_argument("--results", type=Path, default=RESULTS, help="folder of the result files")
+    parser.add_argument(
+        "--results", type=Path, help=f"folder of the result files (default: {RESULTS}/<quant>)"
+    )
     parser.add_argument("--page", type=Path, default=PAGE, help="docs page the tables are written into")
     parser.add_argument("--redo", action="store_true", help="recompute parts whose result files exist")
     return parser
@@ -309,6 +311,7 @@ def verdict(variants: dict, scored: dict, baseline: str) -> str:
 
 def main() -> None:
     args = _parser().parse_args()
+    args.results = args.results or RESULTS / args.quant
     pairs = [Pair(*spec, args) for spec in args.pair]
     if len({p.label for p in pairs}) < len(pairs):
         raise SystemExit("--pair labels must differ")
@@ -325,7 +328,7 @@ def main() -> None:
                 (fp32 if part == "fp32" else scores)(pair)
     markdown = report(pairs, args)
     print(markdown)
-    write_block(args.page, BLOCK, markdown)
+    write_block(args.page, f"{BLOCK}:{args.quant}", markdown)
 
 
 if __name__ == "__main__":
