@@ -253,5 +253,6 @@ def test_a_bare_answer_is_the_answer_block_alone():
     assert "<reasoning> appears 0 times" in check_format(bare)  # a reasoned answer needs its reasoning
     assert check_format(format_verdict(False, None), "bare") is None
     assert parse_params(bare).values == {"qv": 1.0} and parse_verdict(format_verdict(False, None))[0] is False
-    with pytest.raises(ValueError, match="unknown answer style 'short'; choose one of reasoned, bare"):
+    assert check_format(reasoned, "brief") is None and "<reasoning> appears 0 times" in check_format(bare, "brief")
+    with pytest.raises(ValueError, match="unknown answer style 'short'; choose one of reasoned, brief, bare"):
         check_format(bare, "short")
