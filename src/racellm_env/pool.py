@@ -96,8 +96,16 @@ class EnvPool:
         start = (self.env_id, self.env_config)
         return ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker, initargs=start)
 
+    def _stop(self) -> None:
+        """Shut the executor down, its workers ended first: a worker killed while it held the call queue's
+        lock leaves the others blocked on that lock for ever, and ``shutdown`` would wait on them for ever
+        (seen with a worker killed between calls). Env workers keep no state, so ending them loses nothing."""
+        for process in list((self._executor._processes or {}).values()):
+            process.terminate()
+        self._executor.shutdown(wait=True, cancel_futures=True)
+
     def _restart(self) -> None:
-        self._executor.shutdown(wait=True, cancel_futures=True)  # a broken executor has ended its workers
+        self._stop()
         self._executor = self._start()
         self.restarts += 1
 
@@ -154,7 +162,7 @@ class EnvPool:
         return results
 
     def close(self) -> None:
-        self._executor.shutdown(cancel_futures=True)
+        self._stop()
 
 
 def completion_text(completion) -> str:
