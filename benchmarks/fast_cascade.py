@@ -35,8 +35,6 @@ import time
 from contextlib import ExitStack
 from pathlib import Path
 
-import numpy as np
-
 from bpf_train.config import RunConfig
 from bpf_train.pages import write_block
 
@@ -161,7 +159,7 @@ def scores(pair: Pair) -> None:
 
 def latency(pairs: list[Pair], args) -> None:
     """Every pair cold and with the prompt cache, side by side."""
-    from bpf_train.deploy import CascadeCase, CascadePair, LlamaCppRunner, run_cascades
+    from bpf_train.deploy import CascadeCase, CascadePair, LlamaCppRunner, cascade_rows, run_cascades
     from bpf_train.evaluate import evaluation_prompts
 
     def cases(pair: Pair) -> list[CascadeCase]:
@@ -190,20 +188,7 @@ def latency(pairs: list[Pair], args) -> None:
         )
     timed = {}
     for (pair, reuse), name in variants.items():
-        rows = []
-        for r in done[name]:
-            row = {"case": r.case, "seconds": r.seconds}
-            for stage in ("decision", "mpc"):
-                c = getattr(r, stage)
-                row |= {f"{stage}_prompt_tokens": c.prompt_tokens, f"{stage}_reused_tokens": c.reused_tokens,
-                        f"{stage}_tokens": c.generated_tokens, f"{stage}_seconds": c.seconds,
-                        f"{stage}_text": c.text}  # fmt: skip
-            rows.append(row)
-        means = {
-            key: float(np.mean([row[key] for row in rows]))
-            for key in rows[0]
-            if key != "case" and not key.endswith("_text")
-        }
+        means, rows = cascade_rows(done[name])
         timed[name] = {"pair": pair.label, "reuse_prefix": reuse, "files": pair.files, **means, "cases": rows}
     _write(args.results / "latency.json", {
         "quant": args.quant, "threads": args.threads, "n_ctx": args.n_ctx, "timed_with": list(timed),

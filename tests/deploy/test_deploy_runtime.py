@@ -17,6 +17,7 @@ from bpf_train.deploy import (
     ExportConfig,
     LlamaCppRunner,
     bench,
+    cascade_rows,
     export_model,
     export_once,
     format_bench_table,
@@ -205,3 +206,7 @@ def test_the_prompt_cache_keeps_the_shared_prefix_and_changes_no_token(smol_toke
     for r in cached[1:]:  # the instructions (after the chat template's opening) come from the previous call
         assert shared < r.decision.reused_tokens < r.decision.prompt_tokens
         assert shared < r.mpc.reused_tokens < r.mpc.prompt_tokens
+    means, rows = cascade_rows(cached)
+    assert [row["mpc_text"] for row in rows] == [r.mpc.text for r in cached]
+    assert means["decision_reused_tokens"] == sum(r.decision.reused_tokens for r in cached) / 3
+    assert means["seconds"] == pytest.approx(sum(r.seconds for r in cached) / 3) and "mpc_text" not in means

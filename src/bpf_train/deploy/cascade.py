@@ -94,6 +94,22 @@ def run_cascades(
     return results
 
 
+def cascade_rows(results: Sequence[CascadeResult]) -> tuple[dict[str, float], list[dict]]:
+    """The mean of every number over the cases, and per case a flat row: the case, the total seconds and, per
+    stage, the prompt, reused and generated tokens, the seconds and the text."""
+    rows = []
+    for result in results:
+        row = {"case": result.case, "seconds": result.seconds}
+        for stage in ("decision", "mpc"):
+            c = getattr(result, stage)
+            row |= {f"{stage}_prompt_tokens": c.prompt_tokens, f"{stage}_reused_tokens": c.reused_tokens,
+                    f"{stage}_tokens": c.generated_tokens, f"{stage}_seconds": c.seconds,
+                    f"{stage}_text": c.text}  # fmt: skip
+        rows.append(row)
+    numbers = [key for key in (rows[0] if rows else {}) if key != "case" and not key.endswith("_text")]
+    return {key: sum(row[key] for row in rows) / len(rows) for key in numbers}, rows
+
+
 def format_cascade_table(results: list[CascadeResult]) -> str:
     """A Markdown table: per case and stage, prompt tokens, generated tokens and seconds; the total."""
     lines = [

@@ -9,8 +9,6 @@ import time
 from contextlib import ExitStack
 from pathlib import Path
 
-import numpy as np
-
 from bpf_train.config import RunConfig
 from bpf_train.run import RESULTS, _versions
 from bpf_train.study.arms import holds_models, ready
@@ -89,7 +87,7 @@ def time_pairs(study: Study, seed: int, args) -> None:
     ``seed`` whose results are in and whose run folders hold their models, and writes each pair's latency
     with the pairs it was timed with (``timed_with``); skipped where those pairs were timed together already.
     Pairs whose models are gone keep their latency."""
-    from bpf_train.deploy import CascadeCase, CascadePair, LlamaCppRunner, run_cascades
+    from bpf_train.deploy import CascadeCase, CascadePair, LlamaCppRunner, cascade_rows, run_cascades
     from bpf_train.evaluate import evaluation_prompts
 
     pairs = {}
@@ -125,17 +123,9 @@ def time_pairs(study: Study, seed: int, args) -> None:
     run_seconds = time.perf_counter() - started
     load.append(os.getloadavg()[0])
     for label, (path, content, _) in pairs.items():
-        rows = []
-        for result in done[label]:
-            row = {"case": result.case, "seconds": result.seconds}
-            for stage in ("decision", "mpc"):
-                c = getattr(result, stage)
-                row |= {f"{stage}_prompt_tokens": c.prompt_tokens, f"{stage}_tokens": c.generated_tokens,
-                        f"{stage}_seconds": c.seconds, f"{stage}_text": c.text}  # fmt: skip
-            rows.append(row)
-        numbers = [key for key in rows[0] if key != "case" and not key.endswith("_text")]
+        means, rows = cascade_rows(done[label])
         content["latency"] = {
-            **{key: float(np.mean([row[key] for row in rows])) for key in numbers},
+            **means,
             "quant": QUANT, "align_mlp": args.align_mlp, "threads": args.threads, "timed_with": labels,
             "run_seconds": run_seconds, "load_average": load, "command": " ".join(sys.argv), "cases": rows,
         }  # fmt: skip
