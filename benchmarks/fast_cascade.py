@@ -18,8 +18,8 @@ exported at ``--quant`` (the study's Q5_K_M by default) into ``--gguf``, once. T
   the prefix a prompt shares with its runner's previous call), side by side in one run
   (:func:`bpf_train.deploy.run_cascades`), each of the 2 x pairs variants with runners of its own.
 
-Every part writes its own file under ``benchmarks/results/deployment/fast-cascade/<quant>/`` (so parts can
-run in separate processes) and is skipped when that file exists (``--redo`` recomputes); the report (always
+Every part writes its own file under ``benchmarks/results/deployment/fast-cascade/`` (the deployed parts in
+``<quant>/``; so parts can run in separate processes) and is skipped when that file exists (``--redo`` recomputes); the report (always
 last) writes the tables of whatever is there into docs/deployment.md, block ``fast-cascade:<quant>``. Targets (issue 43): the fastest variant at
 most half of the baseline's cold latency, with the deployed decision accuracy and AvgImprove each within 2
 points of the baseline's.
@@ -61,7 +61,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--n-ctx", type=int, default=4096, help="llama.cpp context of each stage's runner")
     parser.add_argument("--gguf", type=Path, default=Path("runs/fast-cascade"), help="folder of the exports")
     parser.add_argument(
-        "--results", type=Path, help=f"folder of the result files (default: {RESULTS}/<quant>)"
+        "--results",
+        type=Path,
+        default=RESULTS,
+        help="folder of the result files: fp32 ones there, the others in <quant>/",
     )
     parser.add_argument("--page", type=Path, default=PAGE, help="docs page the tables are written into")
     parser.add_argument("--redo", action="store_true", help="recompute parts whose result files exist")
@@ -109,7 +112,9 @@ class Pair:
         )
 
     def result(self, part: str) -> Path:
-        return self.args.results / f"{part}-{self.label}.json"
+        """A part's result file: the fp32 evaluation's in the results folder, a deployed part's in its quant's."""
+        folder = self.args.results if part == "fp32" else self.args.results / self.quant
+        return folder / f"{part}-{self.label}.json"
 
 
 def _write(path: Path, content: dict) -> None:
@@ -190,7 +195,7 @@ def latency(pairs: list[Pair], args) -> None:
     for (pair, reuse), name in variants.items():
         means, rows = cascade_rows(done[name])
         timed[name] = {"pair": pair.label, "reuse_prefix": reuse, "files": pair.files, **means, "cases": rows}
-    _write(args.results / "latency.json", {
+    _write(args.results / args.quant / "latency.json", {
         "quant": args.quant, "threads": args.threads, "n_ctx": args.n_ctx, "timed_with": list(timed),
         "run_seconds": time.perf_counter() - started, "load_average_start": load, "variants": timed,
     })  # fmt: skip
@@ -205,7 +210,7 @@ def report(pairs: list[Pair], args) -> str:
 
     base = pairs[0]
     got = {p.label: {part: load(p.result(part)) for part in ("fp32", "scores")} for p in pairs}
-    timing = load(args.results / "latency.json")
+    timing = load(args.results / args.quant / "latency.json")
     command = " ".join(["python benchmarks/fast_cascade.py", *(f"--pair {p.label} {p.runs['decision']} {p.runs['mpc']}" for p in pairs),
                         f"--quant {args.quant}", f"--threads {args.threads}", f"--cases {args.cases}"])  # fmt: skip
     lines = [f"`{command}`", ""]
@@ -296,7 +301,6 @@ def verdict(variants: dict, scored: dict, baseline: str) -> str:
 
 def main() -> None:
     args = _parser().parse_args()
-    args.results = args.results or RESULTS / args.quant
     pairs = [Pair(*spec, args) for spec in args.pair]
     if len({p.label for p in pairs}) < len(pairs):
         raise SystemExit("--pair labels must differ")
@@ -304,7 +308,7 @@ def main() -> None:
         pair.export()
     for part in args.parts:
         if part == "latency":
-            if args.redo or not (args.results / "latency.json").is_file():
+            if args.redo or not (args.results / args.quant / "latency.json").is_file():
                 latency(pairs, args)
             continue
         for pair in pairs:
