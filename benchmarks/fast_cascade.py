@@ -28,6 +28,7 @@ points of the baseline's.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -97,6 +98,7 @@ class Pair:
             )
             self.files[module] = export_once(config)
 
+    @functools.cached_property
     def tokenizer(self):
         from transformers import AutoTokenizer
 
@@ -108,7 +110,7 @@ class Pair:
         from bpf_train.deploy.fidelity import llama_answerer
 
         return llama_answerer(
-            self.files[module], self.tokenizer(), self.configs[module].completion_tokens, self.threads
+            self.files[module], self.tokenizer, self.configs[module].completion_tokens, self.threads
         )
 
     def result(self, part: str) -> Path:
@@ -134,7 +136,7 @@ def fp32(pair: Pair) -> None:
     started = time.perf_counter()
     models = {module: load_model(final_model(run), pair.configs[module]) for module, run in pair.runs.items()}
     result = evaluate_mpc(
-        models["mpc"], pair.tokenizer(), config, models["decision"], pair.configs["decision"]
+        models["mpc"], pair.tokenizer, config, models["decision"], pair.configs["decision"]
     )
     _write(pair.result("fp32"), {"label": pair.label, "runs": pair.runs, "cascade": result,
                                  "seconds": time.perf_counter() - started})  # fmt: skip
@@ -164,13 +166,10 @@ def scores(pair: Pair) -> None:
 
 def latency(pairs: list[Pair], args) -> None:
     """Every pair cold and with the prompt cache, side by side."""
-    from bpf_train.deploy import CascadeCase, CascadePair, LlamaCppRunner, cascade_rows, run_cascades
-    from bpf_train.evaluate import evaluation_prompts
+    from bpf_train.deploy import CascadePair, LlamaCppRunner, cascade_rows, evaluation_cases, run_cascades
 
-    def cases(pair: Pair) -> list[CascadeCase]:
-        config = pair.configs["mpc"]
-        prompts = evaluation_prompts(config, pair.configs["decision"])[:: config.eval_episodes][: args.cases]
-        return [CascadeCase(p.command, p.decision, p.with_decision) for p in prompts]
+    def cases(pair: Pair):
+        return evaluation_cases(pair.configs["mpc"], pair.configs["decision"], args.cases)
 
     variants = {
         (pair, reuse): pair.label + (" + prompt cache" if reuse else "")

@@ -145,9 +145,7 @@ def _task_imatrix(source: Path, is_run: bool, output: Path) -> Path:
     from bpf_train.deploy.imatrix import task_imatrix
 
     if not is_run:
-        raise ValueError(
-            f"--imatrix {TASK_IMATRIX} needs a run folder (with config.yaml); {source} is not one"
-        )
+        raise ValueError(f"--imatrix {TASK_IMATRIX} needs a run folder (with config.yaml); {source} is not one")
     return task_imatrix(source, output.with_name(output.name + ".imatrix.gguf"))
 
 
@@ -192,9 +190,7 @@ def main(argv: list[str] | None = None) -> int:
             source, evaluate = Path(args.pop("source")), args.pop("eval")
             is_run = (source / "config.yaml").is_file()
             if evaluate and not is_run:
-                raise ValueError(
-                    f"--eval needs a run folder (with config.yaml) to evaluate on; {source} is not one"
-                )
+                raise ValueError(f"--eval needs a run folder (with config.yaml) to evaluate on; {source} is not one")
             config = ExportConfig(model=str(final_model(source)) if is_run else str(source), **args)
             if config.imatrix == TASK_IMATRIX:
                 config.imatrix = str(_task_imatrix(source, is_run, Path(config.output)))
@@ -208,9 +204,7 @@ def main(argv: list[str] | None = None) -> int:
 
             run_dir = args.pop("run")
             results = bench(BenchConfig(**args))
-            print(
-                format_bench_table(results, _deployed_columns(run_dir, args["models"]) if run_dir else None)
-            )
+            print(format_bench_table(results, _deployed_columns(run_dir, args["models"]) if run_dir else None))
     except (ValueError, FileNotFoundError, TypeError, MissingExtraError) as error:
         print(f"bpf-train {command}: error: {error}", file=sys.stderr)
         return 2

@@ -91,9 +91,7 @@ def _mpc_episodes(config: RunConfig) -> list[tuple[int, behaviors.Command]]:
     ]
 
 
-def _drive(
-    config: RunConfig, episodes, answers: list[str] | Callable[[behaviors.Command], str]
-) -> list[dict]:
+def _drive(config: RunConfig, episodes, answers: list[str] | Callable[[behaviors.Command], str]) -> list[dict]:
     """Each episode reset and driven with its answer; ``answers`` may instead write each answer from the
     episode's command as reset, a relative command's target resolved from the car's speed."""
     if not callable(answers) and len(answers) != len(episodes):
@@ -200,11 +198,7 @@ def evaluation_prompts(config: RunConfig, decision_config: RunConfig | None = No
             )  # fmt: skip
 
         decision = prompts.decision_prompt(
-            info["command"],
-            history,
-            seconds,
-            decision_config.prompt_style,
-            answer_style=decision_config.answer_style,
+            info["command"], history, seconds, decision_config.prompt_style, answer_style=decision_config.answer_style
         )
         cases.append(EvalPrompts(info["command"], observation["prompt"], decision, with_decision))
     env.close()

@@ -149,6 +149,16 @@ def state_series(history: np.ndarray, seconds: float) -> str:
     return f"Last {seconds:g} s, oldest first: " + "; ".join(parts)
 
 
+def _situation(command: str, conditions: str | None, history: np.ndarray, seconds: float) -> list[str]:
+    """The lines of a ``minimal`` or ``cacheable`` prompt that change from call to call: the command, the
+    conditions (informed envs) and the judged state series."""
+    return [
+        f"Command: {command}",
+        *([f"Conditions: {conditions}"] if conditions is not None else []),
+        state_series(history, seconds),
+    ]
+
+
 def _checked(history: np.ndarray) -> np.ndarray:
     history = np.asarray(history, dtype=float)
     if history.ndim != 2 or history.shape[1] != len(COLUMNS):
@@ -181,12 +191,8 @@ def mpc_prompt(
     }[answer_style]
     if style in ("minimal", "cacheable"):
         changed = ", ".join(f"{k}={v:g}" for k, v in current.items() if v != param_table.DEFAULTS[k]) or "none"
-        situation = [
-            f"Command: {command}",
-            *([f"Conditions: {conditions}"] if conditions is not None else []),
-            state_series(history, seconds),
-            *([f"Decision module: {' '.join(decision.split())}"] if decision is not None else []),
-        ]
+        situation = _situation(command, conditions, history, seconds)
+        situation += [f"Decision module: {' '.join(decision.split())}"] if decision is not None else []
         instructions = ["Answer in this format, listing only the parameters you change:", answer_format]
         if style == "cacheable":
             names = f"Parameters: {', '.join(param_table.NAMES)}"
@@ -254,11 +260,7 @@ def decision_prompt(
         rules = "; ".join(
             f"{b.name}: {b.residual} <= {b.tolerance:g} {b.unit}" for b in behaviors.BEHAVIORS.values()
         )
-        situation = [
-            f"Command: {command}",
-            *([f"Conditions: {conditions}"] if conditions is not None else []),
-            state_series(history, seconds),
-        ]
+        situation = _situation(command, conditions, history, seconds)
         shared = [
             f"Rules (root mean square over the samples; V is the commanded speed): {rules}",
             "Answer in this format:",

@@ -9,9 +9,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from bpf_train.deploy.prompts import Prompt
 from bpf_train.deploy.runner import Completion, LlamaCppRunner
+
+if TYPE_CHECKING:
+    from bpf_train.config import RunConfig
 
 
 @dataclass(frozen=True)
@@ -21,6 +25,18 @@ class CascadeCase:
     name: str
     decision_prompt: Prompt
     build_mpc_prompt: Callable[[str], Prompt]
+
+
+def evaluation_cases(
+    mpc_config: RunConfig, decision_config: RunConfig | None = None, count: int | None = None
+) -> list[CascadeCase]:
+    """The cascade cases of an MPC run's held-out evaluation, as the study times them: the first episode of
+    each evaluation command (the first ``count`` of them), the decision prompt in the styles of
+    ``decision_config`` (see :func:`bpf_train.evaluate.evaluation_prompts`)."""
+    from bpf_train.evaluate import evaluation_prompts
+
+    episodes = evaluation_prompts(mpc_config, decision_config)[:: mpc_config.eval_episodes][:count]
+    return [CascadeCase(p.command, p.decision, p.with_decision) for p in episodes]
 
 
 @dataclass(frozen=True)

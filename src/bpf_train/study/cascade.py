@@ -87,8 +87,7 @@ def time_pairs(study: Study, seed: int, args) -> None:
     ``seed`` whose results are in and whose run folders hold their models, and writes each pair's latency
     with the pairs it was timed with (``timed_with``); skipped where those pairs were timed together already.
     Pairs whose models are gone keep their latency."""
-    from bpf_train.deploy import CascadeCase, CascadePair, LlamaCppRunner, cascade_rows, run_cascades
-    from bpf_train.evaluate import evaluation_prompts
+    from bpf_train.deploy import CascadePair, LlamaCppRunner, cascade_rows, evaluation_cases, run_cascades
 
     pairs = {}
     for path in sorted(study.results.glob(f"{study.tag}cascade-d*-m*-s{seed}.json")):
@@ -106,9 +105,7 @@ def time_pairs(study: Study, seed: int, args) -> None:
     print(f"seed {seed}: timing {', '.join(labels)} side by side on llama.cpp", flush=True)
     _, _, first_runs = pairs[labels[0]]
     configs = {m: RunConfig.load(folder / "config.yaml") for m, folder in first_runs.items()}
-    prompts_ = evaluation_prompts(configs["mpc"], configs["decision"])[:: configs["mpc"].eval_episodes]
-    prompts_ = prompts_[: args.latency_cases]
-    cases = [CascadeCase(p.command, p.decision, p.with_decision) for p in prompts_]
+    cases = evaluation_cases(configs["mpc"], configs["decision"], args.latency_cases)
     files = {label: [gguf(study, f, args.align_mlp, args.threads) for f in runs.values()]
              for label, (_, _, runs) in pairs.items()}  # fmt: skip
     load, started = [os.getloadavg()[0]], time.perf_counter()
