@@ -48,7 +48,8 @@ def kill_workers(pool: EnvPool, count: int, after: float = 0.0) -> tuple[threadi
 
 @pytest.mark.slow  # each fresh worker builds its closed loop again (seconds)
 def test_a_killed_worker_is_replaced_and_the_scores_are_those_of_an_undisturbed_call():
-    groups = groups_of(prompt_rows("mpc", 4, ENV, seed=0))
+    # 24 prompts x 3 answers: on a quiet machine a call of 4 prompts ended before the kill 0.2 s into it
+    groups = groups_of(prompt_rows("mpc", 24, ENV, seed=0))
     pool = EnvPool("RaceLLM-v0", 2, ENV)
     try:
         undisturbed = json.dumps(pool.score(groups))
