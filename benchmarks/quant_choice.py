@@ -15,7 +15,7 @@ files are byte-identical (Q8_0 ignores the importance matrix; an MLP already ali
 evaluated and timed once; F16 and F32 round nothing, so they are exported once, unaligned, as they are. Decode speed: llama-bench style, all files side by side (``bpf_train.deploy.bench_models``).
 The choice is the smallest file whose score stays within ``--tolerance`` points of fp32 (issue 43's target).
 
-Writes ``--results/quant_choice-<run>.json`` (with the command and versions) and the tables of every
+Writes ``--results/quant_choice-<study>-<run>.json`` (:func:`label`) (with the command and versions) and the tables of every
 ``quant_choice-*.json`` there into ``--page`` between its ``quant-choice`` markers.
 """
 
@@ -43,11 +43,17 @@ DEFAULT = "default"
 UNROUNDED = ("F16", "F32")
 
 
+def label(run: Path) -> str:
+    """A run's name with its study's folder (``runs/study-rl/mpc-dense-0-s0`` -> ``study-rl-mpc-dense-0-s0``), so
+    that the same arm of two studies keeps exports and a result file of its own."""
+    return f"{run.resolve().parent.name}-{run.name}"
+
+
 def export_all(run: Path, quants, aligns, imatrices, embeddings, gguf_dir: Path, prompts: int) -> list[dict]:
     """Every export of the grid (written once), with its file and the first export of an identical file;
     the importance matrix is computed on ``prompts`` training prompts."""
     model = str(final_model(run))
-    matrix = gguf_dir / f"{run.name}.imatrix.gguf"
+    matrix = gguf_dir / f"{label(run)}.imatrix.gguf"
     if "task" in imatrices and not matrix.is_file():
         task_imatrix(run, matrix, prompts)
     rows, by_digest = [], {}
@@ -56,7 +62,7 @@ def export_all(run: Path, quants, aligns, imatrices, embeddings, gguf_dir: Path,
         grid = itertools.product(aligns, imatrices, embeddings) if rounds else [(0, "none", DEFAULT)]
         for align, imatrix, embedding in grid:
             suffix = "" if embedding == DEFAULT else f"-emb{embedding}"
-            output = gguf_dir / f"{run.name}-{quant}-align{align}-{imatrix}{suffix}.gguf"
+            output = gguf_dir / f"{label(run)}-{quant}-align{align}-{imatrix}{suffix}.gguf"
             config = ExportConfig(model=model, output=str(output), quant=quant, align_mlp=align, threads=1,
                                   imatrix=str(matrix) if imatrix == "task" else "",
                                   embedding_type="" if embedding == DEFAULT else embedding)  # fmt: skip
@@ -168,7 +174,7 @@ def main(argv: list[str] | None = None) -> None:
     measure(args.run, rows, args.gguf, args.threads, args.repetitions)
     fp32 = json.loads(results_file.read_text())["eval"]
     result = {
-        "run": args.run.name,
+        "run": label(args.run),
         "module": config.module,
         "score_name": score_name,
         "fp32": fp32[score],
@@ -180,7 +186,7 @@ def main(argv: list[str] | None = None) -> None:
         "versions": _versions(),
     }
     args.results.mkdir(parents=True, exist_ok=True)
-    (args.results / f"quant_choice-{args.run.name}.json").write_text(json.dumps(result, indent=1) + "\n")
+    (args.results / f"quant_choice-{label(args.run)}.json").write_text(json.dumps(result, indent=1) + "\n")
     print(table(result))
     tables = [table(json.loads(p.read_text())) for p in sorted(args.results.glob("quant_choice-*.json"))]
     write_block(args.page, BLOCK, "\n\n".join(tables))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -151,6 +152,11 @@ def test_quant_choice_picks_the_smallest_file_within_the_tolerance_and_marks_it(
     assert table.endswith("Smallest file within 2.0 points of fp32: Q8_0-F16.gguf (160.0 MiB).")
     del rows[0]["embedding_type"], rows[0]["delta_se"]  # a result written before either was measured
     assert "| Q8_0 | 0 | none | default | 138.1 | 70.0 | +53.9 | -2.1 | 100.0% |" in quant_choice.table(result)
+
+
+def test_quant_choice_names_a_run_with_its_study_so_that_two_studies_arms_do_not_share_files():
+    assert quant_choice.label(Path("runs/study-rl/mpc-dense-0-s0")) == "study-rl-mpc-dense-0-s0"
+    assert quant_choice.label(Path("runs/study/mpc-dense-0-s0")) == "study-mpc-dense-0-s0"
 
 
 def test_prompt_tokens_renders_styles_by_history_and_what_the_decision_context_adds():
