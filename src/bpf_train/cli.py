@@ -5,7 +5,7 @@
     bpf-train eval runs/<name> [--decision-run runs/<decision>]         # AvgImprove (and the cascade)
     bpf-train eval runs/<name> --gguf model.gguf                        # the same, of an export on llama.cpp
     bpf-train plot runs/* --out pareto.png                              # Pareto figure + reward curves
-    bpf-train export runs/<name> --quant Q5_K_M                         # GGUF for llama.cpp
+    bpf-train export runs/<name> [--quant Q8_0]                         # GGUF for llama.cpp
     bpf-train bench a.gguf b.gguf [--run runs/<name>]                   # tok/s, memory (and the score)
 
 Every flag of run/sft/rl is a field of :class:`bpf_train.config.RunConfig` (and a YAML key of --config).

@@ -21,10 +21,12 @@ class ExportConfig:
     )
     output: str = field(default="model.gguf", metadata={"help": "Path of the GGUF file to write."})
     quant: str = field(
-        default="Q5_K_M",
+        default="Q8_0",
         metadata={
-            "help": "F16 or F32 (written directly), or a llama.cpp quant type (Q5_K_M, Q4_K_M, Q6_K, Q8_0, "
-            "...): then an F16 export is quantized by llama.cpp's own quantizer."
+            "help": "F16 or F32 (written directly), or a llama.cpp quant type (Q8_0, Q6_K, Q5_K_M, Q4_K_M, "
+            "...): then an F16 export is quantized by llama.cpp's own quantizer. Q8_0 by default: of the types "
+            "measured on six trained controllers the one nearest fp32 (docs/deployment.md, 'The choice'); "
+            "the study's tables keep the paper's Q5_K_M."
         },
     )
     align_mlp: int = field(
