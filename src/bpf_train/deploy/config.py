@@ -25,7 +25,7 @@ class ExportConfig:
         metadata={
             "help": "F16 or F32 (written directly), or a llama.cpp quant type (Q8_0, Q6_K, Q5_K_M, Q4_K_M, "
             "...): then an F16 export is quantized by llama.cpp's own quantizer. Q8_0 by default: of the types "
-            "measured on six trained controllers the one nearest fp32 (docs/deployment.md, 'The choice'); "
+            "measured on the project's trained controllers the one nearest fp32 (docs/deployment.md, 'The choice'); "
             "the study's tables keep the paper's Q5_K_M."
         },
     )
