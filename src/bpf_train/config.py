@@ -74,7 +74,7 @@ class RunConfig:
         > Parameters that control the prompts and the SFT data
 
         train_track, history_samples, prompt_style, answer_style, conditions, behaviors, target_speeds,
-        decision_context, sft_examples, teacher, teacher_budget
+        decision_context, decision_style, sft_examples, teacher, teacher_budget
 
         > Parameters that control the SFT stage
 
@@ -205,6 +205,15 @@ class RunConfig:
             "data",
             "MPC module: every training and evaluation prompt holds the adherence rule's decision answer, so "
             "the module learns with the text a cascade's decision module gives it (the paper's y_D).",
+        ),
+    )
+    decision_style: str | None = field(
+        default=None,
+        metadata=_help(
+            "data",
+            "MPC module with decision_context: the answer style of the decision answer in its prompts, that "
+            "of the decision module it is deployed beside (default: answer_style).",
+            ANSWER_STYLES,
         ),
     )
     sft_examples: int = field(
@@ -448,6 +457,7 @@ class RunConfig:
         }
         if (module or self.module) == "mpc":
             kwargs["decision_context"] = self.decision_context
+            kwargs["decision_style"] = self.decision_style
             if self.reward_duration and split == "train":
                 kwargs["duration"] = self.reward_duration
         return kwargs

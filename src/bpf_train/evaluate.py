@@ -194,12 +194,13 @@ def evaluation_prompts(config: RunConfig, decision_config: RunConfig | None = No
         def with_decision(text: str, info=info, history=history) -> str:
             return prompts.mpc_prompt(
                 info["command"], history, seconds, info["params"], text, config.prompt_style,
-                answer_style=config.answer_style,
+                answer_style=config.answer_style, target_speed=info["target_speed"],
             )  # fmt: skip
 
         decision = prompts.decision_prompt(
-            info["command"], history, seconds, decision_config.prompt_style, answer_style=decision_config.answer_style
-        )
+            info["command"], history, seconds, decision_config.prompt_style,
+            answer_style=decision_config.answer_style, target_speed=info["target_speed"],
+        )  # fmt: skip
         cases.append(EvalPrompts(info["command"], observation["prompt"], decision, with_decision))
     env.close()
     return cases

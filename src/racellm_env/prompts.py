@@ -18,14 +18,17 @@ that the verdict still follows from a written computation) and ``bare`` (the ans
 module decodes only what is acted on). Every prompt uses only
 :data:`CHARSET` (printable ASCII and newlines).
 
-Prompts come in four :data:`PROMPT_STYLES`: ``full`` (RobotxR1's content: the state history as a table
+Prompts come in five :data:`PROMPT_STYLES`: ``full`` (RobotxR1's content: the state history as a table
 with a legend, the parameter table with meanings, the MPC formulation), ``compact`` (the same without the
 formulation, the legend and the meanings), ``minimal`` (for small models on CPUs, where every prompt
 token is paid in every SFT and GRPO step: the command, the state columns every behaviour is judged on as
 one line, the parameters' names and those that differ from their defaults, and the answer format) and
 ``cacheable`` (``minimal``'s lines with those every prompt shares first, the role, the parameter names or
 rules and the answer format, and the command, state, changed parameters and decision last: a deployed
-module's prompt cache, llama.cpp's, then serves the shared part from the previous call).
+module's prompt cache, llama.cpp's, then serves the shared part from the previous call) and ``summary``
+(``cacheable``'s lines with the state series replaced by each adherence rule's value over the samples, as the
+verdict is computed: the module reads the command and compares a value with its tolerance instead of
+computing a root mean square, and the prompt is the shortest).
 ``python benchmarks/prompt_tokens.py`` prints their token counts.
 """
 
@@ -39,14 +42,14 @@ import numpy as np
 
 from racellm_env import behaviors
 from racellm_env import params as param_table
-from racellm_env.envs.history import COLUMNS, JUDGED, NAMES
+from racellm_env.envs.history import COLUMNS, JUDGED, NAMES, history_error
 from racellm_env.mpc import formulation
 
 REASONING = ("<reasoning>", "</reasoning>")
 ANSWER = ("<answer>", "</answer>")
 PARAMS_NAME = "new_mpc_params"
 VERDICT = "Adhering to Human"
-PROMPT_STYLES = ("full", "compact", "minimal", "cacheable")
+PROMPT_STYLES = ("full", "compact", "minimal", "cacheable", "summary")
 """Prompt variants, longest first (see the module docstring)."""
 ANSWER_STYLES = ("reasoned", "brief", "bare")
 """Answer variants: a reasoning block then the answer block, the same with one line of working, or the answer
@@ -149,14 +152,26 @@ def state_series(history: np.ndarray, seconds: float) -> str:
     return f"Last {seconds:g} s, oldest first: " + "; ".join(parts)
 
 
-def _situation(command: str, conditions: str | None, history: np.ndarray, seconds: float) -> list[str]:
-    """The lines of a ``minimal`` or ``cacheable`` prompt that change from call to call: the command, the
-    conditions (informed envs) and the judged state series."""
-    return [
-        f"Command: {command}",
-        *([f"Conditions: {conditions}"] if conditions is not None else []),
-        state_series(history, seconds),
-    ]
+def rule_values(history: np.ndarray, seconds: float, target_speed: float | None = None) -> str:
+    """Each adherence rule's value over the state history, the root mean square its verdict compares with the
+    tolerance, in one line for the ``summary`` prompts: ``Last 2 s, root mean squares: centerline 0.061 m;
+    ...``. A rule that needs the commanded speed V (``refvel``) is left out when ``target_speed`` is None."""
+    history = _checked(history)
+    parts = (
+        f"{b.name} {history_error(history, b.name, target_speed):.3f} {b.unit}"
+        for b in behaviors.BEHAVIORS.values()
+        if target_speed is not None or not behaviors.needs_speed(b.name)
+    )
+    return f"Last {seconds:g} s, root mean squares: " + "; ".join(parts)
+
+
+def _situation(
+    command: str, conditions: str | None, history: np.ndarray, seconds: float, style: str, target_speed: float | None
+) -> list[str]:
+    """The lines of a ``minimal``, ``cacheable`` or ``summary`` prompt that change from call to call: the
+    command, the conditions (informed envs) and the judged state series (``summary``: the rules' values)."""
+    state = rule_values(history, seconds, target_speed) if style == "summary" else state_series(history, seconds)
+    return [f"Command: {command}", *([f"Conditions: {conditions}"] if conditions is not None else []), state]
 
 
 def _checked(history: np.ndarray) -> np.ndarray:
@@ -175,12 +190,14 @@ def mpc_prompt(
     style: str = "full",
     conditions: str | None = None,
     answer_style: str = "reasoned",
+    target_speed: float | None = None,
 ) -> str:
     """The MPC module's prompt in ``style`` (:data:`PROMPT_STYLES`): command, state history, current
     parameters, parameter table, MPC formulation and answer format (of ``answer_style``,
     :data:`ANSWER_STYLES`), less of them in the shorter styles. ``decision`` is the decision module's answer,
     when there is one; ``conditions`` the episode's conditions in words, for an informed env
-    (:func:`racellm_env.conditions.describe`)."""
+    (:func:`racellm_env.conditions.describe`); ``target_speed`` the commanded speed, which a ``summary``
+    prompt's ``refvel`` value needs (:func:`rule_values`)."""
     check_style(style)
     current = param_table.validate(current or {})
     answer_format = _answer_format(f"{PARAMS_NAME} = {{'name': value, ...}}", answer_style)
@@ -189,12 +206,12 @@ def mpc_prompt(
         "brief": "Write the behaviour the command asks for in one line, then answer",
         "bare": "Answer",
     }[answer_style]
-    if style in ("minimal", "cacheable"):
+    if style in ("minimal", "cacheable", "summary"):
         changed = ", ".join(f"{k}={v:g}" for k, v in current.items() if v != param_table.DEFAULTS[k]) or "none"
-        situation = _situation(command, conditions, history, seconds)
+        situation = _situation(command, conditions, history, seconds, style, target_speed)
         situation += [f"Decision module: {' '.join(decision.split())}"] if decision is not None else []
         instructions = ["Answer in this format, listing only the parameters you change:", answer_format]
-        if style == "cacheable":
+        if style != "minimal":
             names = f"Parameters: {', '.join(param_table.NAMES)}"
             lines = [names, *instructions, *situation, f"Changed from their defaults: {changed}"]
         else:
@@ -243,12 +260,13 @@ def decision_prompt(
     style: str = "full",
     conditions: str | None = None,
     answer_style: str = "reasoned",
+    target_speed: float | None = None,
 ) -> str:
     """The decision module's prompt in ``style`` (:data:`PROMPT_STYLES`): command, state history, the
     adherence rules and the answer format (``compact`` leaves out the history's column legend,
-    ``minimal`` shows the history as the three judged series and the rules in one line, ``cacheable`` the
-    same with the rules and answer format first); ``conditions``
-    and ``answer_style`` as in :func:`mpc_prompt`."""
+    ``minimal`` shows the history as the judged series and the rules in one line, ``cacheable`` the
+    same with the rules and answer format first, ``summary`` as ``cacheable`` with the rules' values in place
+    of the series); ``conditions``, ``answer_style`` and ``target_speed`` as in :func:`mpc_prompt`."""
     check_style(style)
     answer_format = _answer_format(f"{VERDICT}: True or False", answer_style)
     think = {
@@ -256,17 +274,17 @@ def decision_prompt(
         "brief": "Write the behaviour's rule with the value over the samples in one line, then answer",
         "bare": "Answer",
     }[answer_style]
-    if style in ("minimal", "cacheable"):
+    if style in ("minimal", "cacheable", "summary"):
         rules = "; ".join(
             f"{b.name}: {b.residual} <= {b.tolerance:g} {b.unit}" for b in behaviors.BEHAVIORS.values()
         )
-        situation = _situation(command, conditions, history, seconds)
+        situation = _situation(command, conditions, history, seconds, style, target_speed)
         shared = [
             f"Rules (root mean square over the samples; V is the commanded speed): {rules}",
             "Answer in this format:",
             answer_format,
         ]
-        lines = [*shared, *situation] if style == "cacheable" else [*situation, *shared]
+        lines = [*situation, *shared] if style == "minimal" else [*shared, *situation]
         return "\n".join([_MINIMAL_DECISION_ROLE, *lines])
     return "\n\n".join(
         [

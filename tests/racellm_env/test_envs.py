@@ -153,6 +153,19 @@ def test_decision_context_puts_the_rules_verdict_on_the_history_shown_into_the_p
         assert obs["prompt"] == with_decision and plain_obs["prompt"] == without != with_decision
 
 
+def test_decision_style_writes_the_verdict_as_the_cascades_decision_module_does():
+    env = make(prompt_style="summary", answer_style="brief", decision_context=True, decision_style="bare")
+    obs, info = env.reset(seed=3, options=REVERSE)
+    error = history_error(obs["history"].astype(float), "reverse")
+    decision = rule_decision("reverse", error, answer_style="bare")
+    assert "<reasoning>" not in decision
+    assert obs["prompt"] == mpc_prompt(
+        info["command"], obs["history"], 2.0, info["params"], decision, "summary", answer_style="brief"
+    )
+    with pytest.raises(ValueError, match=r"unknown answer style 'terse'; choose one of reasoned, brief, bare"):
+        make(decision_context=True, decision_style="terse")
+
+
 def test_options_choose_command_track_and_start_parameters():
     env = make()
     command = behaviors.commands("eval", "refvel")[0]

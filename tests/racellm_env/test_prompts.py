@@ -19,8 +19,10 @@ from racellm_env.prompts import (
     history_table,
     mpc_prompt,
     rule_decision,
+    rule_values,
     state_series,
 )
+from racellm_env.envs.history import history_error
 
 HISTORY = np.arange(4 * len(COLUMNS), dtype=float).reshape(4, len(COLUMNS)) / 7 - 2
 
@@ -146,6 +148,25 @@ def test_cacheable_prompts_are_minimal_ones_with_the_shared_lines_first(answer_s
         assert shared >= 4 and lines[shared - 1] == "</answer>" and lines[shared].startswith("Command: ")
 
 
+def test_summary_prompts_are_cacheable_ones_with_each_rules_value_in_place_of_the_series():
+    verdict = format_verdict(True, None)
+    for speed in (None, 3.5):
+        for build in (
+            lambda style: mpc_prompt("Go", HISTORY, 2.0, {"qv": 2.0}, verdict, style, target_speed=speed),
+            lambda style: decision_prompt("Go", HISTORY, 2.0, style, target_speed=speed),
+        ):
+            summary, cacheable = build("summary"), build("cacheable")
+            values = rule_values(HISTORY, 2.0, speed)
+            assert summary == cacheable.replace(state_series(HISTORY, 2.0), values)
+            assert len(summary) < len(cacheable)
+    line = rule_values(HISTORY, 2.0, 3.5)
+    assert line.startswith("Last 2 s, root mean squares: centerline ")
+    for b in BEHAVIORS.values():
+        value = history_error(HISTORY, b.name, 3.5)
+        assert f"{b.name} {value:.3f} {b.unit}" in line, "the value the verdict compares with the tolerance"
+    assert "refvel" not in rule_values(HISTORY, 2.0), "no commanded speed, no refvel value"
+
+
 @pytest.mark.parametrize("style", ["full", "compact", "minimal"])
 def test_styles_are_ordered_by_length(style):
     lengths = [
@@ -157,7 +178,7 @@ def test_styles_are_ordered_by_length(style):
 
 def test_unknown_prompt_styles_are_refused():
     with pytest.raises(
-        ValueError, match=r"unknown prompt style 'tiny'; choose one of full, compact, minimal, cacheable$"
+        ValueError, match=r"unknown prompt style 'tiny'; choose one of full, compact, minimal, cacheable, summary$"
     ):
         mpc_prompt("Go", HISTORY, 2.0, style="tiny")
 

@@ -93,8 +93,10 @@ class SharedConfig:
         metadata=_help(
             "Prompt variant: 'full' (RobotxR1's content), 'compact' (no MPC formulation, column legend or "
             "parameter meanings), 'minimal' (command, judged state series, current parameters, answer "
-            "format: for small models on CPUs) or 'cacheable' (minimal's lines, those every prompt shares "
-            "first, so that a deployed model's prompt cache serves them); see racellm_env.prompts."
+            "format: for small models on CPUs), 'cacheable' (minimal's lines, those every prompt shares "
+            "first, so that a deployed model's prompt cache serves them) or 'summary' (cacheable's lines with "
+            "each adherence rule's value over the samples in place of the state series); see "
+            "racellm_env.prompts."
         ),
     )
     answer_style: str = field(

@@ -201,6 +201,7 @@ class RaceLLMDecisionEnv(gym.Env):
             self.config.prompt_style,
             common.conditions_text(self.config, self._conditions, self._info["track"]),
             self.config.answer_style,
+            self._command.target_speed,
         )
         return {"prompt": prompt, "history": self._history.astype(np.float32)}
 

@@ -51,6 +51,13 @@ class RaceLLMConfig(common.SharedConfig):
             "shown (racellm_env.prompts.rule_decision), the text a cascade's decision module writes."
         ),
     )
+    decision_style: str | None = field(
+        default=None,
+        metadata=_help(
+            "Answer style of that decision answer (racellm_env.prompts.ANSWER_STYLES), the one the cascade's "
+            "decision module writes; None: the env's answer_style."
+        ),
+    )
 
     def __post_init__(self):
         super().__post_init__()
@@ -60,6 +67,8 @@ class RaceLLMConfig(common.SharedConfig):
             raise ValueError(f"config.max_turns must be an integer in [1, 1000], got {self.max_turns!r}")
         for name in ("driving_weight", "format_weight", "extraction_weight", "validity_weight"):
             common.check_weight(name, getattr(self, name))
+        if self.decision_style is not None:
+            prompts.check_answer_style(self.decision_style)
 
 
 class RaceLLMEnv(gym.Env):
@@ -275,7 +284,8 @@ class RaceLLMEnv(gym.Env):
         decision = None
         if config.decision_context:
             error = history_error(history, command.behavior, command.target_speed)
-            decision = prompts.rule_decision(command.behavior, error, command.target_speed, config.answer_style)
+            style = config.decision_style or config.answer_style
+            decision = prompts.rule_decision(command.behavior, error, command.target_speed, style)
         prompt = prompts.mpc_prompt(
             command.text,
             history,
@@ -285,6 +295,7 @@ class RaceLLMEnv(gym.Env):
             config.prompt_style,
             common.conditions_text(config, self._conditions, self._task.track),
             config.answer_style,
+            command.target_speed,
         )
         return {"prompt": prompt, "history": history.astype(np.float32)}
 
