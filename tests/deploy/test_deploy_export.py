@@ -130,3 +130,17 @@ def test_kquant_fallback_report_matches_llama_cpp(smol_tokenizer, tmp_path):
         assert quantized.fallbacks == fallbacks
     assert "every matrix takes k-quants" in report.summary()
     assert set(quantized.type_counts()) <= {"F32", "Q5_K", "Q6_K"}
+
+
+def test_the_default_alignment_pads_a_pruned_mlp_to_its_quant_types_block_width(smol_tokenizer, tmp_path):
+    """Q8_0 needs widths of 32 (not the k-quants' 256): the default pads 200 to 224, and no matrix falls back."""
+    from bpf_train.deploy import export_model
+    from bpf_train.deploy.config import ExportConfig
+
+    quants = ("Q5_K_M", "Q6_K", "IQ4_XS", "Q8_0", "q4_0", "F16", "F32")
+    assert [ExportConfig(quant=q).mlp_alignment for q in quants] == [256, 256, 256, 32, 32, 0, 0]
+    assert ExportConfig(quant="Q5_K_M", align_mlp=0).mlp_alignment == 0
+    model = tiny_model("llama", hidden_size=256, head_dim=64, intermediate_size=200, num_hidden_layers=2)
+    result = export_model(ExportConfig(output=str(tmp_path / "q8.gguf")), model, smol_tokenizer)
+    assert result.export.padded == {0: (200, 224), 1: (200, 224)}
+    assert result.quantized.fallbacks == {} and set(result.quantized.type_counts()) <= {"F32", "Q8_0"}

@@ -5,7 +5,7 @@ import pytest
 
 from racellm_env import params as param_table
 from racellm_env.behaviors import BEHAVIORS
-from racellm_env.envs.history import COLUMNS, JUDGED
+from racellm_env.envs.history import COLUMNS, JUDGED, history_error
 from racellm_env.parsing import check_format, parse_params, parse_verdict
 from racellm_env.prompts import (
     CHARSET,
@@ -22,7 +22,6 @@ from racellm_env.prompts import (
     rule_values,
     state_series,
 )
-from racellm_env.envs.history import history_error
 
 HISTORY = np.arange(4 * len(COLUMNS), dtype=float).reshape(4, len(COLUMNS)) / 7 - 2
 
@@ -152,8 +151,8 @@ def test_summary_prompts_are_cacheable_ones_with_each_rules_value_in_place_of_th
     verdict = format_verdict(True, None)
     for speed in (None, 3.5):
         for build in (
-            lambda style: mpc_prompt("Go", HISTORY, 2.0, {"qv": 2.0}, verdict, style, target_speed=speed),
-            lambda style: decision_prompt("Go", HISTORY, 2.0, style, target_speed=speed),
+            lambda style, speed=speed: mpc_prompt("Go", HISTORY, 2.0, {"qv": 2.0}, verdict, style, target_speed=speed),
+            lambda style, speed=speed: decision_prompt("Go", HISTORY, 2.0, style, target_speed=speed),
         ):
             summary, cacheable = build("summary"), build("cacheable")
             values = rule_values(HISTORY, 2.0, speed)

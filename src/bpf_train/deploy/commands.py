@@ -50,7 +50,7 @@ def export_model(config: ExportConfig, model=None, tokenizer=None) -> ExportResu
         if config.imatrix or config.embedding_type:
             option = "--imatrix weighs" if config.imatrix else "--embedding-type sets"
             raise ValueError(f"{option} a quantizer's rounding; a {config.quant} export rounds nothing")
-        report = export_gguf(model, tokenizer, output, dtype=dtype, align_mlp=config.align_mlp)
+        report = export_gguf(model, tokenizer, output, dtype=dtype, align_mlp=config.mlp_alignment)
         return ExportResult(path=output, export=report, quantized=None)
     file_type(config.quant)  # an unknown quant or tensor type fails before the export, not after it
     if config.embedding_type:
@@ -58,7 +58,7 @@ def export_model(config: ExportConfig, model=None, tokenizer=None) -> ExportResu
     importance = read_imatrix(config.imatrix) if config.imatrix else None
     with tempfile.TemporaryDirectory(dir=output.parent, prefix=".export-") as scratch:
         report = export_gguf(
-            model, tokenizer, Path(scratch) / "f16.gguf", dtype="f16", align_mlp=config.align_mlp
+            model, tokenizer, Path(scratch) / "f16.gguf", dtype="f16", align_mlp=config.mlp_alignment
         )
         if importance is not None:
             rows = {name: shape[0] for name, shape in tensor_shapes(report.path).items()}

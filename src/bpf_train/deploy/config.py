@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from bpf_prune.export import KQUANT_BLOCK
+from bpf_prune.export import DTYPES, KQUANT_BLOCK
 from bpf_train.models import EMBEDDED
 
+BLOCK32_TYPES = ("Q8_0", "Q5_1", "Q5_0", "Q4_1", "Q4_0")
+"""Quant types whose blocks are 32 wide; the others (k-quants, i-quants) store 256-wide blocks."""
 TASK_IMATRIX = "task"
 """``ExportConfig.imatrix`` value that computes the importance matrix on the run's task (``bpf-train export``)."""
 
@@ -29,11 +31,12 @@ class ExportConfig:
             "the study's tables keep the paper's Q5_K_M."
         },
     )
-    align_mlp: int = field(
-        default=KQUANT_BLOCK,
+    align_mlp: int | None = field(
+        default=None,
         metadata={
             "help": "Zero-pad every MLP width to a multiple of this (exact; 256 lets k-quants apply to "
-            "ffn_down). 0 turns the pass off; aligned layers are left alone."
+            "ffn_down). 0 turns the pass off; aligned layers are left alone. Default: the quant type's block "
+            "width (256 for k- and i-quants, 32 for Q8_0, Q5_1, Q5_0, Q4_1 and Q4_0, 0 for F16 and F32)."
         },
     )
     imatrix: str = field(
@@ -53,6 +56,16 @@ class ExportConfig:
         },
     )
     threads: int = field(default=2, metadata={"help": "CPU threads for llama.cpp's quantizer."})
+
+    @property
+    def mlp_alignment(self) -> int:
+        """``align_mlp``, or when it is None the block width of ``quant``: a pruned MLP is padded only as far as
+        its quant type needs (Q8_0's 32, not the k-quants' 256)."""
+        if self.align_mlp is not None:
+            return self.align_mlp
+        if self.quant.lower() in DTYPES:
+            return 0
+        return 32 if self.quant.upper() in BLOCK32_TYPES else KQUANT_BLOCK
 
 
 @dataclass
