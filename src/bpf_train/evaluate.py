@@ -182,7 +182,8 @@ class EvalPrompts(NamedTuple):
 def evaluation_prompts(config: RunConfig, decision_config: RunConfig | None = None) -> list[EvalPrompts]:
     """The prompts of every evaluation episode of :func:`evaluate_mpc`, in its order; the decision prompts
     (for a cascade) in the prompt and answer style of ``decision_config``, the decision module's run (default:
-    the MPC run's)."""
+    the MPC run's). ``with_decision`` puts a decision answer into the MPC prompt, its answer block alone when
+    the MPC run's ``decision_style`` is ``bare``."""
     decision_config = decision_config or config
     env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
     seconds = env.unwrapped.config.history_seconds
@@ -192,6 +193,7 @@ def evaluation_prompts(config: RunConfig, decision_config: RunConfig | None = No
         history = observation["history"]
 
         def with_decision(text: str, info=info, history=history) -> str:
+            text = prompts.answer_block(text) if config.decision_style == "bare" else text
             return prompts.mpc_prompt(
                 info["command"], history, seconds, info["params"], text, config.prompt_style,
                 answer_style=config.answer_style, target_speed=info["target_speed"],

@@ -96,6 +96,14 @@ def format_verdict(adhering: bool, reasoning: str | None) -> str:
     return _blocks(reasoning, f"{VERDICT}: {bool(adhering)}")
 
 
+def answer_block(text: str) -> str:
+    """The first answer block of ``text`` with its tags (the verdict of a decision answer without the working
+    before it), or ``text`` itself when it has none."""
+    start = text.find(ANSWER[0])
+    end = text.find(ANSWER[1], start)
+    return text if start < 0 or end < 0 else text[start : end + len(ANSWER[1])]
+
+
 def _blocks(reasoning: str | None, answer: str) -> str:
     block = f"{ANSWER[0]}\n{answer}\n{ANSWER[1]}"
     return block if reasoning is None else f"{REASONING[0]}\n{reasoning.strip()}\n{REASONING[1]}\n{block}"

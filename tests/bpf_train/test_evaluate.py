@@ -72,6 +72,13 @@ def test_evaluation_prompts_are_the_mpc_episodes_and_take_each_its_own_decision(
     assert mixed.decision == prompts.decision_prompt(
         info["command"], observation["history"], seconds, "cacheable", answer_style="brief"
     )
+    # An MPC module trained on the bare verdict gets the decision's answer block alone.
+    bare = resolve("cpu-quick", overrides={"decision_context": True, "decision_style": "bare"})
+    verdict = prompts.format_verdict(False, None)
+    with_working = prompts.format_verdict(False, "centerline: rms(centre_offset) = 0.284 m > 0.15 m")
+    case = evaluation_prompts(bare, decision_config)[17]
+    assert case.with_decision(with_working) == case.with_decision(verdict) == case.mpc
+    assert prompts.answer_block("no blocks") == "no blocks"
 
 
 def test_decision_cases_are_the_decision_env_reset_with_the_evaluation_seeds():
