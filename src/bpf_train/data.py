@@ -366,7 +366,8 @@ def sft_examples(
             examples.append(_pair(observation["prompt"], answer))
     elif module == "decision":
         for _, observation, info in _rows("RaceLLMDecision-v0", count, seed, env_kwargs, progress):
-            verdict = prompts.rule_decision(info["behavior"], info["history_error"], info["target_speed"], style)
+            verdict = prompts.rule_decision(info["behavior"], info["history_error"], info["target_speed"], style,
+                                            env_kwargs.get("prompt_style", "full"))  # fmt: skip
             examples.append(_pair(observation["prompt"], verdict))
     else:
         raise ValueError(f"unknown module {module!r}; choose 'mpc' or 'decision'")

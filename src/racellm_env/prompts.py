@@ -307,23 +307,37 @@ def decision_prompt(
 
 
 def rule_decision(
-    behavior: str, error: float, target_speed: float | None = None, answer_style: str = "reasoned"
+    behavior: str,
+    error: float,
+    target_speed: float | None = None,
+    answer_style: str = "reasoned",
+    prompt_style: str = "full",
 ) -> str:
     """The decision answer of the adherence rule (the decision module's supervised target): the verdict
     :meth:`~racellm_env.behaviors.Behavior.adheres`, after :func:`explain_decision`'s reasoning (``reasoned``),
-    :func:`brief_decision`'s working (``brief``) or none (``bare``)."""
+    :func:`brief_decision`'s working for a prompt of ``prompt_style`` (``brief``) or none (``bare``)."""
     adhering = behaviors.check_behavior(behavior).adheres(error)
-    explain = {"reasoned": explain_decision, "brief": brief_decision, "bare": None}[check_answer_style(answer_style)]
-    return format_verdict(adhering, None if explain is None else explain(behavior, error, target_speed))
+    style = check_answer_style(answer_style)
+    if style == "bare":
+        return format_verdict(adhering, None)
+    if style == "brief":
+        return format_verdict(adhering, brief_decision(behavior, error, target_speed, prompt_style))
+    return format_verdict(adhering, explain_decision(behavior, error, target_speed))
 
 
-def brief_decision(behavior: str, error: float, target_speed: float | None = None) -> str:
+def brief_decision(
+    behavior: str, error: float, target_speed: float | None = None, prompt_style: str = "full"
+) -> str:
     """A decision verdict's working in one line (the ``brief`` answer style):
-    ``refvel: rms(v - 3.5) = 0.412 m/s > 0.3 m/s``."""
+    ``refvel: rms(v - 3.5) = 0.412 m/s > 0.3 m/s``; under a ``summary`` prompt, which shows each rule's value
+    by name (:func:`rule_values`), the value and the comparison alone: ``refvel: 0.412 m/s > 0.3 m/s``."""
     b = behaviors.check_behavior(behavior)
-    residual = b.residual.replace("V", f"{target_speed:g}") if behaviors.needs_speed(behavior) else b.residual
     relation = "<=" if b.adheres(error) else ">"
-    return f"{b.name}: rms({residual}) = {error:.3f} {b.unit} {relation} {b.tolerance:g} {b.unit}"
+    comparison = f"{error:.3f} {b.unit} {relation} {b.tolerance:g} {b.unit}"
+    if check_style(prompt_style) == "summary":
+        return f"{b.name}: {comparison}"
+    residual = b.residual.replace("V", f"{target_speed:g}") if behaviors.needs_speed(behavior) else b.residual
+    return f"{b.name}: rms({residual}) = {comparison}"
 
 
 def explain_decision(behavior: str, error: float, target_speed: float | None = None) -> str:

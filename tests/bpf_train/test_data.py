@@ -186,6 +186,8 @@ def test_brief_sft_examples_keep_one_line_of_working_before_the_same_answer():
     assert "centerline: rms(centre_offset) = 0.100 m <= 0.15 m" in prompts.rule_decision(
         "centerline", 0.1, None, "brief"
     )
+    summary = prompts.rule_decision("refvel", 0.412, 3.5, "brief", "summary")  # the prompt shows the value
+    assert summary.startswith("<reasoning>\nrefvel: 0.412 m/s > 0.3 m/s\n</reasoning>")
     assert (
         data.reasoning(behaviors.Command("Go at 2 m/s", "refvel", 2.0), {"v_max": 2.0}, "brief")
         == "refvel 2 m/s"

@@ -285,7 +285,7 @@ class RaceLLMEnv(gym.Env):
         if config.decision_context:
             error = history_error(history, command.behavior, command.target_speed)
             style = config.decision_style or config.answer_style
-            decision = prompts.rule_decision(command.behavior, error, command.target_speed, style)
+            decision = prompts.rule_decision(command.behavior, error, command.target_speed, style, config.prompt_style)
         prompt = prompts.mpc_prompt(
             command.text,
             history,
