@@ -46,7 +46,7 @@ PARTS = ("fp32", "scores", "latency")
 LATENCY_TARGET = 0.5
 """The fastest variant's latency at most this share of the baseline's cold latency."""
 SCORE_TOLERANCE = 2.0
-"""... with its deployed decision accuracy and AvgImprove within this many points of the baseline's."""
+"""... with its deployed decision accuracy and AvgImprove no more than this many points below the baseline's."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -277,23 +277,24 @@ def report(pairs: list[Pair], args) -> str:
 
 
 def verdict(variants: dict, scored: dict, baseline: str) -> str:
-    """The fastest variant whose pair keeps both deployed scores within the tolerance, against the target."""
+    """The fastest variant whose pair keeps both deployed scores no more than the tolerance below the baseline's,
+    against the target."""
     ref, cold = scored[baseline], variants[baseline]["seconds"]
 
     def keeps(label: str) -> bool:
         s = scored.get(label)
         return s is not None and all((
-            abs(100 * (s["decision"]["accuracy"] - ref["decision"]["accuracy"])) <= SCORE_TOLERANCE,
-            abs(s["cascade"]["avg_improve"] - ref["cascade"]["avg_improve"]) <= SCORE_TOLERANCE,
+            100 * (s["decision"]["accuracy"] - ref["decision"]["accuracy"]) >= -SCORE_TOLERANCE,
+            s["cascade"]["avg_improve"] - ref["cascade"]["avg_improve"] >= -SCORE_TOLERANCE,
         ))  # fmt: skip
 
     kept = {name: v for name, v in variants.items() if keeps(v["pair"])}
     if not kept:
-        return f"No variant keeps both deployed scores within {SCORE_TOLERANCE:g} points of {baseline}'s."
+        return f"No variant keeps both deployed scores at most {SCORE_TOLERANCE:g} points below {baseline}'s."
     name, v = min(kept.items(), key=lambda item: item[1]["seconds"])
     share = v["seconds"] / cold
     met = "met" if share <= LATENCY_TARGET else "not met"
-    return (f"Fastest variant within {SCORE_TOLERANCE:g} points of the baseline on both scores: **{name}**, "
+    return (f"Fastest variant at most {SCORE_TOLERANCE:g} points below the baseline on both scores: **{name}**, "
             f"{v['seconds']:.2f} s per command against {cold:.2f} s, {share:.2f} of the baseline "
             f"(target <= {LATENCY_TARGET}: {met}).")  # fmt: skip
 
