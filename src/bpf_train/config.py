@@ -545,7 +545,7 @@ def add_dataclass_arguments(
         kwargs: dict[str, Any] = {
             "dest": name,
             "default": argparse.SUPPRESS,
-            "help": f.metadata.get("help", ""),
+            "help": f.metadata.get("help", "").replace("%", "%%"),  # argparse formats help with %
         }
         if kind is bool:
             target.add_argument(

@@ -88,6 +88,14 @@ def test_cli_reports_errors_without_a_traceback(capsys, tmp_path):
         main(["run", "--recipe", "magic"])
 
 
+@pytest.mark.parametrize("command", ["run", "sft", "rl", "eval", "plot", "export", "bench"])
+def test_every_subcommand_prints_its_help(command, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "--help"])
+    assert exit_.value.code == 0
+    assert "usage: " in capsys.readouterr().out
+
+
 def test_every_field_is_documented_and_listed_under_its_section():
     sections = {
         title: [f.name for f in dataclasses.fields(RunConfig) if f.metadata["section"] == section]
