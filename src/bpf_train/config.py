@@ -212,7 +212,7 @@ class RunConfig:
         metadata=_help(
             "data",
             "MPC module with decision_context: the answer style of the decision answer in its prompts, that "
-            "of the decision module it is deployed beside (default: answer_style); with 'bare' a cascade "
+            "of the decision module it is deployed beside (default: answer_style); when it is 'bare' a cascade "
             "hands it the decision's answer block alone, whatever the decision module writes before it.",
             ANSWER_STYLES,
         ),

@@ -183,17 +183,18 @@ def evaluation_prompts(config: RunConfig, decision_config: RunConfig | None = No
     """The prompts of every evaluation episode of :func:`evaluate_mpc`, in its order; the decision prompts
     (for a cascade) in the prompt and answer style of ``decision_config``, the decision module's run (default:
     the MPC run's). ``with_decision`` puts a decision answer into the MPC prompt, its answer block alone when
-    the MPC run's ``decision_style`` is ``bare``."""
+    the MPC module was trained with a bare decision answer (``RaceLLMConfig.decision_answer_style``)."""
     decision_config = decision_config or config
     env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
     seconds = env.unwrapped.config.history_seconds
+    bare_decision = env.unwrapped.config.decision_answer_style == "bare"
     cases = []
     for seed, command in _mpc_episodes(config):
         observation, info = env.reset(seed=seed, options={"command": command})
         history = observation["history"]
 
         def with_decision(text: str, info=info, history=history) -> str:
-            text = prompts.answer_block(text) if config.decision_style == "bare" else text
+            text = prompts.answer_block(text) if bare_decision else text
             return prompts.mpc_prompt(
                 info["command"], history, seconds, info["params"], text, config.prompt_style,
                 answer_style=config.answer_style, target_speed=info["target_speed"],

@@ -78,6 +78,10 @@ def test_evaluation_prompts_are_the_mpc_episodes_and_take_each_its_own_decision(
     with_working = prompts.format_verdict(False, "centerline: rms(centre_offset) = 0.284 m > 0.15 m")
     case = evaluation_prompts(bare, decision_config)[17]
     assert case.with_decision(with_working) == case.with_decision(verdict) == case.mpc
+    # So does a bare MPC module whose decision text took its own answer style, as it was trained.
+    bare_module = resolve("cpu-quick", overrides={"decision_context": True, "answer_style": "bare"})
+    case = evaluation_prompts(bare_module, decision_config)[17]
+    assert case.with_decision(with_working) == case.with_decision(verdict) == case.mpc
     assert prompts.answer_block("no blocks") == "no blocks"
 
 

@@ -70,6 +70,11 @@ class RaceLLMConfig(common.SharedConfig):
         if self.decision_style is not None:
             prompts.check_answer_style(self.decision_style)
 
+    @property
+    def decision_answer_style(self) -> str:
+        """The answer style of the decision text in the prompts: ``decision_style``, else ``answer_style``."""
+        return self.decision_style or self.answer_style
+
 
 class RaceLLMEnv(gym.Env):
     """The MPC-tuning task of RobotxR1: read a command and the car's state, answer with MPC parameters.
@@ -284,8 +289,9 @@ class RaceLLMEnv(gym.Env):
         decision = None
         if config.decision_context:
             error = history_error(history, command.behavior, command.target_speed)
-            style = config.decision_style or config.answer_style
-            decision = prompts.rule_decision(command.behavior, error, command.target_speed, style, config.prompt_style)
+            decision = prompts.rule_decision(
+                command.behavior, error, command.target_speed, config.decision_answer_style, config.prompt_style
+            )
         prompt = prompts.mpc_prompt(
             command.text,
             history,
