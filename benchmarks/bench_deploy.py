@@ -81,7 +81,9 @@ def build_models(ratios: list[float], cases: list[CascadeCase], out: Path, threa
     def export(name, model, tokenizer, align):
         start = time.perf_counter()
         result = export_model(
-            ExportConfig(output=str(out / f"{name}.gguf"), align_mlp=align, threads=threads), model, tokenizer
+            ExportConfig(output=str(out / f"{name}.gguf"), quant="Q5_K_M", align_mlp=align, threads=threads),
+            model,
+            tokenizer,
         )
         widths = sorted({layer.n_ff for layer in result.export.layers})
         print(

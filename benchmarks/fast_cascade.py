@@ -22,7 +22,7 @@ Every part writes its own file under ``benchmarks/results/deployment/fast-cascad
 ``<quant>/``; so parts can run in separate processes) and is skipped when that file exists (``--redo`` recomputes); the report (always
 last) writes the tables of whatever is there into docs/deployment.md, block ``fast-cascade:<quant>``. Targets (issue 43): the fastest variant at
 most half of the baseline's cold latency, with the deployed decision accuracy and AvgImprove each within 2
-points of the baseline's.
+points of the baseline's (a score above the baseline's counts as kept).
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ from bpf_train.data import TEACHERS
 from bpf_train.models import EMBEDDED
 from bpf_train.presets import PRESETS
 from racellm_env.behaviors import BEHAVIORS, TARGET_SPEEDS, check_behavior
-from racellm_env.prompts import ANSWER_STYLES, PROMPT_STYLES
+from racellm_env.prompts import ANSWER_STYLES, PROMPT_STYLES, check_summary_commands
 
 MODULES = ("mpc", "decision")
 RECIPES = ("dense", "ptp", "ptp+r", "sft-stage", "bpf-rl", "bpf-sft-rl")
@@ -403,6 +403,7 @@ class RunConfig:
             raise ValueError(f"behaviors={self.behaviors!r} must name at least one behaviour, each once")
         for name in self.behaviors:
             check_behavior(name)
+        check_summary_commands(self.prompt_style, self.behaviors, self.target_speeds)
         if self.target_speeds == "relative" and self.module != "mpc":
             raise ValueError(
                 "target_speeds='relative' is for the mpc module: the decision env draws a case's parameters "

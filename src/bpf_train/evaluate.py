@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 from collections import defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from typing import NamedTuple
@@ -32,6 +33,7 @@ from bpf_train.progress import track
 from bpf_train.speedups.decoding import fast_decoding
 from racellm_env import behaviors, prompts
 from racellm_env.envs.decision import judge
+from racellm_env.parsing import parse_verdict
 
 EVAL_SEED = 10_000
 """First env seed of the evaluation episodes (training prompts use other seeds)."""
@@ -179,6 +181,22 @@ class EvalPrompts(NamedTuple):
     with_decision: Callable[[str], str]
 
 
+def _decision_form(answer_style: str, config: RunConfig) -> tuple[str, bool]:
+    """What the text of a decision answer depends on: its style and (``brief``) whether its prompt was a
+    ``summary`` one (:func:`racellm_env.prompts.brief_decision`)."""
+    return answer_style, answer_style == "brief" and config.prompt_style == "summary"
+
+
+def verdict_alone(text: str) -> str:
+    """A decision answer as an MPC module trained on bare decision answers saw them: its answer block; cut off
+    before the block closes, its last verdict in a block of its own; the text itself when it has neither."""
+    block = prompts.answer_block(text)
+    if block is not None:
+        return block
+    verdict, _ = parse_verdict(text)
+    return text if verdict is None else prompts.format_verdict(verdict, None)
+
+
 def evaluation_prompts(config: RunConfig, decision_config: RunConfig | None = None) -> list[EvalPrompts]:
     """The prompts of every evaluation episode of :func:`evaluate_mpc`, in its order; the decision prompts
     (for a cascade) in the prompt and answer style of ``decision_config``, the decision module's run (default:
@@ -187,14 +205,24 @@ def evaluation_prompts(config: RunConfig, decision_config: RunConfig | None = No
     decision_config = decision_config or config
     env = gymnasium.make("RaceLLM-v0", **config.env_kwargs("eval", config.eval_track, "mpc"))
     seconds = env.unwrapped.config.history_seconds
-    bare_decision = env.unwrapped.config.decision_answer_style == "bare"
+    trained_style = env.unwrapped.config.decision_answer_style
+    bare_decision = trained_style == "bare"
+    if config.decision_context and not bare_decision and _decision_form(trained_style, config) != _decision_form(
+        decision_config.answer_style, decision_config
+    ):
+        warnings.warn(
+            f"the MPC module was trained on {trained_style!r} decision answers under {config.prompt_style!r} "
+            f"prompts, but the decision module writes {decision_config.answer_style!r} ones under "
+            f"{decision_config.prompt_style!r}: the cascade hands it text unlike its training's",
+            stacklevel=2,
+        )
     cases = []
     for seed, command in _mpc_episodes(config):
         observation, info = env.reset(seed=seed, options={"command": command})
         history = observation["history"]
 
         def with_decision(text: str, info=info, history=history) -> str:
-            text = prompts.answer_block(text) if bare_decision else text
+            text = verdict_alone(text) if bare_decision else text
             return prompts.mpc_prompt(
                 info["command"], history, seconds, info["params"], text, config.prompt_style,
                 answer_style=config.answer_style, target_speed=info["target_speed"],

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import re
 import string
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 
@@ -96,12 +96,12 @@ def format_verdict(adhering: bool, reasoning: str | None) -> str:
     return _blocks(reasoning, f"{VERDICT}: {bool(adhering)}")
 
 
-def answer_block(text: str) -> str:
+def answer_block(text: str) -> str | None:
     """The first answer block of ``text`` with its tags (the verdict of a decision answer without the working
-    before it), or ``text`` itself when it has none."""
+    before it), or None when it has no complete one."""
     start = text.find(ANSWER[0])
     end = text.find(ANSWER[1], start)
-    return text if start < 0 or end < 0 else text[start : end + len(ANSWER[1])]
+    return None if start < 0 or end < 0 else text[start : end + len(ANSWER[1])]
 
 
 def _blocks(reasoning: str | None, answer: str) -> str:
@@ -133,6 +133,24 @@ def check_style(style: str) -> str:
     return style
 
 
+def check_summary_commands(style: str, behavior_names: Iterable[str], target_speeds: str) -> None:
+    """A ``ValueError`` when a ``summary`` prompt (:func:`rule_values`) could not tell the answer: it shows the
+    four base rules' values, not a composed behaviour's, nor the current speed a relative command changes."""
+    if style != "summary":
+        return
+    composed = [name for name in behavior_names if name in behaviors.COMPOSED]
+    if composed:
+        raise ValueError(
+            f"prompt_style='summary' shows the four base rules' values, not those of composed behaviours "
+            f"({', '.join(composed)}): use 'minimal' or 'cacheable' for them"
+        )
+    if target_speeds == "relative":
+        raise ValueError(
+            "prompt_style='summary' does not show the current speed a relative command changes "
+            "(target_speeds='relative'): use 'minimal' or 'cacheable'"
+        )
+
+
 def history_table(history: np.ndarray, seconds: float, legend: bool = True) -> str:
     """The state history as a Markdown table with (unless ``legend`` is False) a legend of its columns
     (see :mod:`racellm_env.envs.history`)."""
@@ -160,13 +178,20 @@ def state_series(history: np.ndarray, seconds: float) -> str:
     return f"Last {seconds:g} s, oldest first: " + "; ".join(parts)
 
 
+def rule_value(error: float, tolerance: float) -> str:
+    """A rule's value as the prompts and decision answers print it: three decimals, or six where three would
+    print the tolerance itself (a verdict that then reads ``0.300 > 0.3`` could not be told from the text)."""
+    text = f"{error:.3f}"
+    return f"{error:.6f}" if float(text) == tolerance and error != tolerance else text
+
+
 def rule_values(history: np.ndarray, seconds: float, target_speed: float | None = None) -> str:
     """Each adherence rule's value over the state history, the root mean square its verdict compares with the
     tolerance, in one line for the ``summary`` prompts: ``Last 2 s, root mean squares: centerline 0.061 m;
     ...``. A rule that needs the commanded speed V (``refvel``) is left out when ``target_speed`` is None."""
     history = _checked(history)
     parts = (
-        f"{b.name} {history_error(history, b.name, target_speed):.3f} {b.unit}"
+        f"{b.name} {rule_value(history_error(history, b.name, target_speed), b.tolerance)} {b.unit}"
         for b in behaviors.BEHAVIORS.values()
         if target_speed is not None or not behaviors.needs_speed(b.name)
     )
@@ -333,7 +358,7 @@ def brief_decision(
     by name (:func:`rule_values`), the value and the comparison alone: ``refvel: 0.412 m/s > 0.3 m/s``."""
     b = behaviors.check_behavior(behavior)
     relation = "<=" if b.adheres(error) else ">"
-    comparison = f"{error:.3f} {b.unit} {relation} {b.tolerance:g} {b.unit}"
+    comparison = f"{rule_value(error, b.tolerance)} {b.unit} {relation} {b.tolerance:g} {b.unit}"
     if check_style(prompt_style) == "summary":
         return f"{b.name}: {comparison}"
     residual = b.residual.replace("V", f"{target_speed:g}") if behaviors.needs_speed(behavior) else b.residual
@@ -349,7 +374,7 @@ def explain_decision(behavior: str, error: float, target_speed: float | None = N
     return (
         f"The command asks the car to {b.description}"
         + (f" ({target_speed:g} m/s)" if speed else "")
-        + f". The root mean square of {residual} over the samples is {error:.3f} {b.unit}, "
+        + f". The root mean square of {residual} over the samples is {rule_value(error, b.tolerance)} {b.unit}, "
         + ("within" if adhering else "above")
         + f" the tolerance of {b.tolerance:g} {b.unit}, so the car "
         + ("adheres to the command." if adhering else "does not adhere to the command.")

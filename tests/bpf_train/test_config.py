@@ -48,6 +48,7 @@ def test_yaml_round_trip_and_flag_names(tmp_path):
         ({"behaviors": ["fly"]}, "unknown behaviour 'fly'; choose one of centerline, refvel"),
         ({"behaviors": ["smooth", "smooth"]}, "must name at least one behaviour, each once"),
         ({"behaviors": []}, "must name at least one behaviour, each once"),
+        ({"prompt_style": "summary", "target_speeds": "relative"}, "summary' does not show the current speed"),
     ],
 )
 def test_bad_values_name_the_key(values, message):

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from bpf_train.config import resolve
-from bpf_train.evaluate import _mpc_episodes, _summary, decision_cases, evaluate_rule, evaluation_prompts
+from bpf_train.evaluate import (
+    _mpc_episodes,
+    _summary,
+    decision_cases,
+    evaluate_rule,
+    evaluation_prompts,
+    verdict_alone,
+)
 from bpf_train.rewards import _spread
 from racellm_env import behaviors, prompts
 
@@ -82,7 +89,15 @@ def test_evaluation_prompts_are_the_mpc_episodes_and_take_each_its_own_decision(
     bare_module = resolve("cpu-quick", overrides={"decision_context": True, "answer_style": "bare"})
     case = evaluation_prompts(bare_module, decision_config)[17]
     assert case.with_decision(with_working) == case.with_decision(verdict) == case.mpc
-    assert prompts.answer_block("no blocks") == "no blocks"
+    assert prompts.answer_block("no blocks") is None and verdict_alone("no blocks") == "no blocks"
+    # A decision answer cut off before its answer block closes still hands on its verdict alone.
+    assert case.with_decision(with_working.removesuffix("\n</answer>")) == case.mpc
+    # A module trained on one form of decision text, paired with a decision module that writes another: a warning.
+    brief = {"decision_context": True, "answer_style": "brief", "prompt_style": "cacheable"}
+    with pytest.warns(UserWarning, match="trained on 'brief' decision answers under 'cacheable' prompts"):
+        evaluation_prompts(resolve("cpu-quick", overrides=brief), resolve(
+            "cpu-quick", overrides={"answer_style": "brief", "prompt_style": "summary"}
+        ))  # fmt: skip
 
 
 def test_decision_cases_are_the_decision_env_reset_with_the_evaluation_seeds():

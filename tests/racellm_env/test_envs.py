@@ -212,6 +212,7 @@ def test_bad_options_raise_a_clear_error(options, message):
         ({"duration": -1.0}, r"duration must be a number of seconds in \(0, 600\]"),
         ({"format_weight": float("nan")}, "format_weight must be a finite number"),
         ({"solver": "osqp"}, "unknown solver 'osqp'"),
+        ({"prompt_style": "summary", "behaviors": ("smooth+refvel",)}, "not those of composed behaviours"),
     ],
 )
 def test_bad_configuration_is_named(overrides, message):

@@ -10,6 +10,7 @@ from racellm_env.parsing import check_format, parse_params, parse_verdict
 from racellm_env.prompts import (
     CHARSET,
     PROMPT_STYLES,
+    check_summary_commands,
     decision_prompt,
     explain_decision,
     format_answer,
@@ -19,6 +20,7 @@ from racellm_env.prompts import (
     history_table,
     mpc_prompt,
     rule_decision,
+    rule_value,
     rule_values,
     state_series,
 )
@@ -90,6 +92,31 @@ def test_explanations_and_rule_decisions_agree_with_the_tolerance(error, adheres
     assert decision == format_verdict(adheres, text) and check_format(decision) is None
     assert parse_verdict(decision) == (adheres, None)
     assert BEHAVIORS["refvel"].adheres(error) is adheres
+
+
+@pytest.mark.parametrize(
+    "error, printed", [(0.412, "0.412"), (0.3, "0.300"), (0.3004, "0.300400"), (0.2996, "0.299600")]
+)
+def test_a_value_that_would_print_as_its_tolerance_gets_more_digits(error, printed):
+    assert rule_value(error, 0.3) == printed
+    relation = "<=" if error <= 0.3 else ">"
+    for prompt_style in ("cacheable", "summary"):
+        working = rule_decision("refvel", error, 3.5, "brief", prompt_style)
+        assert f"{printed} m/s {relation} 0.3 m/s" in working, "the verdict can be read from the text"
+    assert f"is {printed} m/s" in explain_decision("refvel", error, 3.5)
+
+
+@pytest.mark.parametrize(
+    "behaviors, target_speeds, message",
+    [
+        (("centerline", "centerline+refvel"), "grid", r"not those of composed behaviours \(centerline\+refvel\)"),
+        (("refvel",), "relative", "does not show the current speed a relative command changes"),
+    ],
+)
+def test_summary_prompts_refuse_commands_they_cannot_show(behaviors, target_speeds, message):
+    with pytest.raises(ValueError, match=message):
+        check_summary_commands("summary", behaviors, target_speeds)
+    check_summary_commands("cacheable", behaviors, target_speeds)
 
 
 def test_history_of_the_wrong_shape_is_refused():

@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 from bpf_prune.export import DTYPES, KQUANT_BLOCK
 from bpf_train.models import EMBEDDED
 
-BLOCK32_TYPES = ("Q8_0", "Q5_1", "Q5_0", "Q4_1", "Q4_0")
-"""Quant types whose blocks are 32 wide; the others (k-quants, i-quants) store 256-wide blocks."""
+BLOCK32_TYPES = ("Q8_0", "Q5_1", "Q5_0", "Q4_1", "Q4_0", "IQ4_NL")
+"""Quant types whose blocks are 32 wide; the others (k-quants, the other i-quants) store 256-wide blocks."""
 TASK_IMATRIX = "task"
 """``ExportConfig.imatrix`` value that computes the importance matrix on the run's task (``bpf-train export``)."""
 

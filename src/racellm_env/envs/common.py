@@ -18,7 +18,7 @@ from racellm_env import params as param_table
 from racellm_env.envs.history import COLUMNS
 from racellm_env.envs.text_space import PromptText
 from racellm_env.mpc import SOLVERS
-from racellm_env.prompts import CHARSET, check_answer_style, check_style
+from racellm_env.prompts import CHARSET, check_answer_style, check_style, check_summary_commands
 from racellm_env.tracks import BUILTIN_TRACKS, generator
 
 MAX_COMMAND_CHARS = 1000
@@ -119,6 +119,7 @@ class SharedConfig:
         check_style(self.prompt_style)
         check_answer_style(self.answer_style)
         behaviors.check_target_speeds(self.target_speeds, "config.target_speeds")
+        check_summary_commands(self.prompt_style, self.behaviors, self.target_speeds)
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
         if not (isinstance(self.history_samples, int) and 1 <= self.history_samples <= 200):
