@@ -181,10 +181,10 @@ class EvalPrompts(NamedTuple):
     with_decision: Callable[[str], str]
 
 
-def _decision_form(answer_style: str, config: RunConfig) -> tuple[str, bool]:
+def _decision_form(answer_style: str, prompt_style: str) -> tuple[str, bool]:
     """What the text of a decision answer depends on: its style and (``brief``) whether its prompt was a
     ``summary`` one (:func:`racellm_env.prompts.brief_decision`)."""
-    return answer_style, answer_style == "brief" and config.prompt_style == "summary"
+    return answer_style, answer_style == "brief" and prompt_style == "summary"
 
 
 def verdict_alone(text: str) -> str:
@@ -207,21 +207,24 @@ def evaluation_prompts(config: RunConfig, decision_config: RunConfig | None = No
     seconds = env.unwrapped.config.history_seconds
     trained_style = env.unwrapped.config.decision_answer_style
     bare_decision = trained_style == "bare"
-    if config.decision_context and not bare_decision and _decision_form(trained_style, config) != _decision_form(
-        decision_config.answer_style, decision_config
-    ):
-        warnings.warn(
-            f"the MPC module was trained on {trained_style!r} decision answers under {config.prompt_style!r} "
-            f"prompts, but the decision module writes {decision_config.answer_style!r} ones under "
-            f"{decision_config.prompt_style!r}: the cascade hands it text unlike its training's",
-            stacklevel=2,
-        )
+    unlike = (
+        f"the MPC module was trained on {trained_style!r} decision answers under {config.prompt_style!r} "
+        f"prompts, but the decision module writes {decision_config.answer_style!r} ones under "
+        f"{decision_config.prompt_style!r}: the cascade hands it text unlike its training's"
+        if config.decision_context
+        and not bare_decision
+        and _decision_form(trained_style, config.prompt_style)
+        != _decision_form(decision_config.answer_style, decision_config.prompt_style)
+        else None
+    )
     cases = []
     for seed, command in _mpc_episodes(config):
         observation, info = env.reset(seed=seed, options={"command": command})
         history = observation["history"]
 
         def with_decision(text: str, info=info, history=history) -> str:
+            if unlike:  # only a cascade hands on a decision module's text
+                warnings.warn(unlike, stacklevel=2)
             text = verdict_alone(text) if bare_decision else text
             return prompts.mpc_prompt(
                 info["command"], history, seconds, info["params"], text, config.prompt_style,

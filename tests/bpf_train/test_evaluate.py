@@ -2,6 +2,7 @@
 evaluation episodes' prompts, with and without a decision module's answer (the cascade)."""
 
 import math
+import warnings
 
 import gymnasium
 import numpy as np
@@ -92,12 +93,17 @@ def test_evaluation_prompts_are_the_mpc_episodes_and_take_each_its_own_decision(
     assert prompts.answer_block("no blocks") is None and verdict_alone("no blocks") == "no blocks"
     # A decision answer cut off before its answer block closes still hands on its verdict alone.
     assert case.with_decision(with_working.removesuffix("\n</answer>")) == case.mpc
-    # A module trained on one form of decision text, paired with a decision module that writes another: a warning.
-    brief = {"decision_context": True, "answer_style": "brief", "prompt_style": "cacheable"}
+    # A module trained on one form of decision text, paired with a decision module that writes another: a warning
+    # when the cascade hands the text on (its own evaluation, without the decision module, is not warned of).
+    trained = {"decision_context": True, "answer_style": "brief", "prompt_style": "cacheable"}
+    brief = resolve("cpu-quick", overrides=trained)
+    summary = resolve("cpu-quick", overrides={"answer_style": "brief", "prompt_style": "summary"})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        case = evaluation_prompts(brief, summary)[17]
+        assert case.mpc and case.decision
     with pytest.warns(UserWarning, match="trained on 'brief' decision answers under 'cacheable' prompts"):
-        evaluation_prompts(resolve("cpu-quick", overrides=brief), resolve(
-            "cpu-quick", overrides={"answer_style": "brief", "prompt_style": "summary"}
-        ))  # fmt: skip
+        case.with_decision(with_working)
 
 
 def test_decision_cases_are_the_decision_env_reset_with_the_evaluation_seeds():
