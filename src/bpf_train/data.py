@@ -35,6 +35,8 @@ import racellm_env  # noqa: F401  (registers the envs)
 from bpf_train.models import cache_dir
 from racellm_env import behaviors, episodes, prompts, sim
 from racellm_env import params as param_table
+from racellm_env.envs.history import COLUMNS as HISTORY_COLUMNS
+from racellm_env.envs.history import NAMES as HISTORY_NAMES
 from racellm_env.episodes import Progress, env_options  # noqa: F401  (data.env_options(row): a row's reset options)
 
 TEACHER_SEEDS = (0, 1, 2)
@@ -304,21 +306,57 @@ def _write_atomically(path: Path, text: str) -> None:
 
 
 def reasoning(
-    command: behaviors.Command, params: dict[str, float], answer_style: str = "reasoned"
+    command: behaviors.Command,
+    params: dict[str, float],
+    answer_style: str = "reasoned",
+    speed_now: float | None = None,
 ) -> str | None:
     """The teacher's reasoning in ``answer_style``: which behaviour the command asks for (and its target
     speed), the step the answer's parameters follow from, in one sentence (``reasoned``: every token of an
     answer costs the robot decode time) or as the behaviour's name (``brief``: ``refvel 3.5 m/s``); None for
-    ``bare``."""
+    ``bare``. A relative command (``command.change``) given at ``speed_now`` (the state history's last speed)
+    is worked out from the speed the prompt shows (:func:`speed_working`): ``The car drives at 5.02 m/s now:
+    0.75 x 5.02 = 3.77 m/s.`` before the goal (``brief``: ``refvel 0.75 x 5.02 = 3.77 m/s``)."""
     style = prompts.check_answer_style(answer_style)
     if style == "bare":
         return None
-    speed = f" {command.target_speed:g} m/s" if behaviors.needs_speed(command.behavior) else ""
+    working, target = None, command.target_speed
+    if command.change is not None and speed_now is not None:
+        working, target = speed_working(command.change, speed_now)
+    speed = f" {target:g} m/s" if behaviors.needs_speed(command.behavior) else ""
     if style == "brief":
-        return command.behavior + speed
+        return f"{command.behavior} {working}" if working else command.behavior + speed
     goal = f"The driver wants the car to {behaviors.ALL_BEHAVIORS[command.behavior].description}"
     goal += f" of{speed}" if speed else ""
+    if working:
+        goal = f"The car drives at {shown_speed(speed_now)} m/s now: {working}. {goal}"
     return f"{goal}." if params else f"{goal}. The defaults already do it."
+
+
+def shown_speed(speed: float) -> str:
+    """A speed as the prompts' state history prints it (the ``v`` column's digits)."""
+    return f"{speed:.{HISTORY_COLUMNS[HISTORY_NAMES.index('v')].digits}f}"
+
+
+def speed_working(change: behaviors.SpeedChange, speed_now: float) -> tuple[str, float]:
+    """The working of a relative command's target from the speed the prompt shows, and that target:
+    ``("0.75 x 5.02 = 3.77 m/s", 3.77)``, ``("5.02 - 0.75 = 4.27 m/s", 4.27)``, ``("5.02 m/s kept", 5.02)``;
+    a target outside the commandable speeds says so (``1.5 x 5.02 = 7.53, capped at 6 m/s``). It can differ
+    by 0.01 m/s from the env's target, which applies the change to the unrounded speed."""
+    shown = shown_speed(speed_now)
+    target = change.target(float(shown))
+    if change.factor == 1.0 and change.delta == 0.0:
+        return f"{shown} m/s kept", target
+    if change.delta == 0.0:
+        term = f"{change.factor:g} x {shown}"
+    else:
+        term = f"{shown} {'+' if change.delta > 0 else '-'} {abs(change.delta):g}"
+        term = term if change.factor == 1.0 else f"{change.factor:g} x {term}"
+    unclipped = round(change.factor * float(shown) + change.delta, 2)
+    if abs(unclipped - target) > 1e-9:
+        bound = "capped at" if unclipped > target else "raised to"
+        return f"{term} = {unclipped:.2f}, {bound} {target:g} m/s", target
+    return f"{term} = {target:.2f} m/s", target
 
 
 def _check_training_split(env_kwargs: dict) -> None:
@@ -360,9 +398,11 @@ def sft_examples(
     if module == "mpc":
         rule = teacher_rule(teacher, env_kwargs["track"], teacher_budget, progress)
         for env_seed, observation, info in _rows("RaceLLM-v0", count, seed, env_kwargs, progress):
-            command = behaviors.Command(info["command"], info["behavior"], info["target_speed"])
+            change = info["speed_change"] and behaviors.SpeedChange(**info["speed_change"])
+            command = behaviors.Command(info["command"], info["behavior"], info["target_speed"], change)
             params = rule(command, env_seed)
-            answer = prompts.format_answer(params, reasoning(command, params, style))
+            speed_now = float(observation["history"][-1, HISTORY_NAMES.index("v")])
+            answer = prompts.format_answer(params, reasoning(command, params, style, speed_now))
             examples.append(_pair(observation["prompt"], answer))
     elif module == "decision":
         for _, observation, info in _rows("RaceLLMDecision-v0", count, seed, env_kwargs, progress):

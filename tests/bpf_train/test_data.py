@@ -194,6 +194,38 @@ def test_brief_sft_examples_keep_one_line_of_working_before_the_same_answer():
     )
 
 
+def test_a_relative_commands_reasoning_works_its_target_out_from_the_speed_the_prompt_shows():
+    kwargs = {**ENV, "prompt_style": "minimal", "target_speeds": "relative", "behaviors": ("refvel",)}
+    for style in ("reasoned", "brief"):
+        for example in data.sft_examples(
+            "mpc", 3, {**kwargs, "answer_style": style}, seed=0, teacher="reference"
+        ):
+            prompt, answer = example["prompt"][0]["content"], example["completion"][0]["content"]
+            shown = re.search(r"; v ([-\d., ]+) m/s", prompt).group(1).split(", ")[-1]
+            command = re.search(r"\nCommand: (.*)", prompt).group(1)
+            change = dict(behaviors.RELATIVE_PHRASINGS["train"])[command]
+            working, target = data.speed_working(change, float(shown))
+            assert working.startswith(shown) or working.startswith(f"{change.factor:g} x {shown}")
+            expected = (
+                f"The car drives at {shown} m/s now: {working}."
+                if style == "reasoned"
+                else f"refvel {working}"
+            )
+            assert expected in answer
+            written = parsing.parse_params(answer).values["v_max"]  # the env's target: the unrounded speed's
+            assert abs(written - target) <= 0.011
+    change = behaviors.SpeedChange
+    assert data.speed_working(change(0.75), 5.0225) == ("0.75 x 5.02 = 3.76 m/s", 3.76)
+    assert data.speed_working(change(1.0, -0.75), 5.0225) == ("5.02 - 0.75 = 4.27 m/s", 4.27)
+    assert data.speed_working(change(), 5.0225) == ("5.02 m/s kept", 5.02)
+    assert data.speed_working(change(1.5), 5.0225) == ("1.5 x 5.02 = 7.53, capped at 6 m/s", 6.0)
+    assert data.speed_working(change(1.0, -2.0), 1.2) == ("1.20 - 2 = -0.80, raised to 0.5 m/s", 0.5)
+    command = behaviors.Command("Slow down by 25%", "refvel", 3.77, change(0.75))
+    assert data.reasoning(command, {"v_max": 3.77}) == (  # no speed given: the target as the row keeps it
+        "The driver wants the car to drive at a commanded reference speed of 3.77 m/s."
+    )
+
+
 def test_teachers_answer_composed_commands_by_merging_their_parts(monkeypatch):
     searched = {
         "centerline": data.Teacher("centerline", {"track_safety_margin": 0.5, "qn": 2.0}, 0.3),
