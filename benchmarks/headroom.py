@@ -60,7 +60,7 @@ import numpy as np
 
 import racellm_env  # noqa: F401  (registers RaceLLM-v0)
 from bpf_train.pages import write_block
-from racellm_env import behaviors, conditions
+from racellm_env import behaviors, conditions, parsing
 from racellm_env import params as param_table
 from racellm_env.prompts import format_answer
 
@@ -160,11 +160,14 @@ def row(name: str, kind: str, gains: dict[str, np.ndarray], done: dict[str, np.n
     }
 
 
-def llm_gains(run: Path, names, seeds, common: dict) -> dict[str, np.ndarray]:
+def llm_gains(run: Path, names, seeds, common: dict) -> tuple[dict[str, np.ndarray], dict[str, list]]:
     """A trained run's improvement on every held-out episode (per behaviour): its final model answers the
-    episode's prompt as the run's own evaluation does (greedy, its prompt and answer styles, its history rows)."""
+    episode's prompt as the run's own evaluation does (greedy, its prompt and answer styles, its history rows).
+    Also, for every episode with a target speed, the ``v_max`` the model wrote and the one its SFT teacher
+    writes for the true target (``None`` where an answer sets none): how well it reads the speed."""
     from bpf_train.cli import final_model
     from bpf_train.config import RunConfig
+    from bpf_train.data import teacher_rule
     from bpf_train.evaluate import generate
     from bpf_train.models import load_tokenizer
     from bpf_train.stages import load_model
@@ -177,23 +180,49 @@ def llm_gains(run: Path, names, seeds, common: dict) -> dict[str, np.ndarray]:
     texts = [env.reset(seed=seed, options={"behavior": b})[0]["prompt"] for b, seed in episodes]
     model_dir = final_model(run)
     answers = generate(load_model(model_dir, config), load_tokenizer(str(model_dir)), texts, config.completion_tokens)
+    teacher = teacher_rule(config.teacher, config.train_track, config.teacher_budget)
     gains: dict[str, list[float]] = {b: [] for b in names}
+    speeds: dict[str, list] = {"target": [], "written": [], "teacher": []}
     for (b, seed), (answer, _) in zip(episodes, answers, strict=True):
-        env.reset(seed=seed, options={"behavior": b})
+        _, start = env.reset(seed=seed, options={"behavior": b})
         info = env.step(answer)[4]
         gains[b].append(info["improvement"] if info["driven"] else -4.0)  # no dict: the evaluation's floor
+        if start["target_speed"] is not None:
+            command = behaviors.Command(start["command"], b, start["target_speed"])
+            speeds["target"].append(start["target_speed"])
+            speeds["written"].append(parsing.parse_params(answer).values.get("v_max"))
+            speeds["teacher"].append(teacher(command, seed).get("v_max"))
     env.close()
-    return {b: np.array(v) for b, v in gains.items()}
+    return {b: np.array(v) for b, v in gains.items()}, speeds
 
 
-def llm_row(runs: list[Path], names, seeds, common: dict) -> tuple[dict, str]:
-    """The ``llm`` row over ``runs`` (their episodes pooled) and a sentence with each run's AvgImprove."""
-    per_run = [llm_gains(run, names, seeds, common) for run in runs]
+def speed_reading(speeds: dict[str, list], key: str) -> str:
+    """How the ``key`` answers' ``v_max`` follows the target: correlation and mean absolute error."""
+    pairs = np.array([(t, w) for t, w in zip(speeds["target"], speeds[key], strict=True) if w is not None])
+    if len(pairs) < 3 or np.std(pairs[:, 1]) == 0:
+        return f"{len(pairs)} of {len(speeds['target'])} set v_max" + (f", all {pairs[0, 1]:g}" if len(pairs) else "")
+    r = np.corrcoef(pairs.T)[0, 1]
+    error = np.abs(pairs[:, 1] - pairs[:, 0]).mean()
+    return f"r = {r:.2f}, mean |v_max - target| {error:.2f} m/s ({len(pairs)} of {len(speeds['target'])} set v_max)"
+
+
+def llm_row(runs: list[Path], names, seeds, common: dict) -> tuple[dict, str, dict]:
+    """The ``llm`` row over ``runs`` (their episodes pooled), a sentence with each run's AvgImprove and how its
+    answers' ``v_max`` follows the target speed (beside its teacher's for the true target), and those speeds."""
+    measured = [llm_gains(run, names, seeds, common) for run in runs]
+    per_run = [gains for gains, _ in measured]
     pooled = {b: np.concatenate([g[b] for g in per_run]) for b in names}
     scores = [behaviors.avg_improve({b: g[b].mean() for b in g}) for g in per_run]
     spread = f" ({np.mean(scores):+.1f} ± {np.std(scores, ddof=1):.1f} over runs)" if len(runs) > 1 else ""
+    reading = "; ".join(
+        f"`{run}` {speed_reading(speeds, 'written')} (its teacher given the target: {speed_reading(speeds, 'teacher')})"
+        for run, (_, speeds) in zip(runs, measured, strict=True)
+        if speeds["target"]
+    )
     names = ", ".join(f"`{run}` {score:+.1f}" for run, score in zip(runs, scores, strict=True))
-    return row(f"LLM: {', '.join(run.name for run in runs)}", "llm", pooled), f"LLM row: {names}{spread}."
+    sentence = f"LLM row: {names}{spread}." + (f" Speeds written on the commands with a target: {reading}." if reading else "")
+    speeds = {str(run): s for run, (_, s) in zip(runs, measured, strict=True)}
+    return row(f"LLM: {', '.join(run.name for run in runs)}", "llm", pooled), sentence, speeds
 
 
 def markdown(rows: list[dict], note: str) -> str:
@@ -251,8 +280,9 @@ def main() -> None:
         rows = [r for r in json.loads(out.read_text()) if r["kind"] != "llm"]
         details = json.loads(details_path.read_text())
         seeds = sorted({episode["seed"] for episode in details["held_out_episodes"]})  # the saved table's
-        llm, sentence = llm_row(args.llm, names, seeds, common)
-        publish(args, out, details_path, suffix, [*rows, llm], {**details, "llm_note": sentence})
+        llm, sentence, speeds = llm_row(args.llm, names, seeds, common)
+        details = {**details, "llm_note": sentence, "llm_speeds": speeds}
+        publish(args, out, details_path, suffix, [*rows, llm], details)
         return
     held_out = gym.make("RaceLLM-v0", conditions="held_out", split="eval", **common)
     train = gym.make("RaceLLM-v0", conditions="train", split="train", **common)
@@ -303,7 +333,7 @@ def main() -> None:
 
     details = {"candidates": pool, "base_speeds": bases, "single_answers": chosen, "held_out_episodes": record}
     if args.llm:
-        llm, details["llm_note"] = llm_row(args.llm, names, held_seeds, common)
+        llm, details["llm_note"], details["llm_speeds"] = llm_row(args.llm, names, held_seeds, common)
         rows.append(llm)
     completion = float(np.mean([done["default"][b].mean() for b in names]))
     gap = rows[3]["avg_improve"] - rows[2]["avg_improve"]
