@@ -17,6 +17,7 @@ import bench_results
 import bench_sim
 import prompt_tokens
 import quant_choice
+import speed_reading
 
 # ------------------------------------------------------------------------------------------ fixtures
 SIM = {
@@ -283,3 +284,17 @@ def test_bench_prune_from_results_is_for_quality_only(tmp_path, capsys):
     with pytest.raises(SystemExit):
         bench_prune.main(["memory", "--from-results", "--results", str(tmp_path)])
     assert "--from-results writes quality's tables" in capsys.readouterr().err
+
+
+def test_speed_reading_counts_the_speeds_named_against_the_speed_now_and_the_unclipped_target():
+    speeds = {
+        "now": [5.0, 4.0, 7.0, 3.0], "target": [3.75, 4.0, 6.0, 2.0], "named": [5.0, 4.0, 7.0, None],
+        "worked": [False, True, False, False],
+    }  # fmt: skip
+    summary = speed_reading.summary(speeds)
+    assert summary["name_a_speed"] == 3 and summary["worked"] == 1 and summary["unclipped"] == 2
+    assert summary["named_now"] == 1.0 and summary["named_target"] == 0.5  # 6.0 is the clip's, not counted
+    row = speed_reading.markdown([{"run": "runs/r", "split": "eval", "summary": summary}], "cmd").splitlines()[2]
+    assert row.startswith("| runs/r | eval | 3/4 | 1/4 | 100% | 50% of 2 | 1.00 |")
+    with pytest.raises(SystemExit, match="1 of 2 answers name a speed: nothing to compare"):
+        speed_reading.summary({"now": [1.0, 2.0], "target": [1.0, 2.0], "named": [1.0, None], "worked": [0, 0]})
