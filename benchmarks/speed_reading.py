@@ -29,6 +29,7 @@ import numpy as np
 import racellm_env  # noqa: F401  (registers RaceLLM-v0)
 from bpf_train.cli import final_model
 from bpf_train.config import RunConfig
+from bpf_train.data import shown_speed
 from bpf_train.evaluate import generate
 from bpf_train.models import load_tokenizer
 from bpf_train.pages import write_block
@@ -54,7 +55,7 @@ def probe(run: Path, split: str, episodes: int) -> dict:
     for seed in range(SEED, SEED + episodes):
         observation, info = env.reset(seed=seed)
         prompts.append(observation["prompt"])
-        now.append(round(float(observation["history"][-1, NAMES.index("v")]), 2))
+        now.append(float(shown_speed(observation["history"][-1, NAMES.index("v")])))
         target.append(info["target_speed"])
     env.close()
     model = final_model(run)
