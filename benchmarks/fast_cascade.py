@@ -88,8 +88,8 @@ class Pair:
 
     def export(self) -> None:
         """Both runs' final models at the pair's quant (written once)."""
-        from bpf_train.cli import final_model
         from bpf_train.deploy import ExportConfig, export_once
+        from bpf_train.run import final_model
 
         for module, run in self.runs.items():
             output = self.args.gguf / f"{run.parent.name}-{run.name}-{self.quant}.gguf"
@@ -102,7 +102,7 @@ class Pair:
     def tokenizer(self):
         from transformers import AutoTokenizer
 
-        from bpf_train.cli import final_model
+        from bpf_train.run import final_model
 
         return AutoTokenizer.from_pretrained(final_model(self.runs["mpc"]))
 
@@ -128,8 +128,8 @@ def _write(path: Path, content: dict) -> None:
 
 def fp32(pair: Pair) -> None:
     """The cascade's end-to-end AvgImprove in transformers."""
-    from bpf_train.cli import final_model
     from bpf_train.evaluate import evaluate_mpc
+    from bpf_train.run import final_model
     from bpf_train.stages import load_model
 
     config = pair.configs["mpc"]

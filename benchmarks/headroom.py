@@ -165,21 +165,17 @@ def llm_gains(run: Path, names, seeds, common: dict) -> tuple[dict[str, np.ndarr
     episode's prompt as the run's own evaluation does (greedy, its prompt and answer styles, its history rows).
     Also, for every episode with a target speed, the ``v_max`` the model wrote and the one its SFT teacher
     writes for the true target (``None`` where an answer sets none): how well it reads the speed."""
-    from bpf_train.cli import final_model
-    from bpf_train.config import RunConfig
     from bpf_train.data import teacher_rule
     from bpf_train.evaluate import generate
-    from bpf_train.models import load_tokenizer
-    from bpf_train.stages import load_model
+    from bpf_train.run import load_final
 
-    config = RunConfig.load(run / "config.yaml")
+    config, model, tokenizer = load_final(run)
     styles = {"prompt_style": config.prompt_style, "answer_style": config.answer_style,
               "history_samples": config.history_samples}  # fmt: skip
     env = gym.make("RaceLLM-v0", conditions="held_out", split="eval", **common, **styles)
     episodes = [(b, seed) for b in names for seed in seeds]
     texts = [env.reset(seed=seed, options={"behavior": b})[0]["prompt"] for b, seed in episodes]
-    model_dir = final_model(run)
-    answers = generate(load_model(model_dir, config), load_tokenizer(str(model_dir)), texts, config.completion_tokens)
+    answers = generate(model, tokenizer, texts, config.completion_tokens)
     teacher = teacher_rule(config.teacher, config.train_track, config.teacher_budget)
     gains: dict[str, list[float]] = {b: [] for b in names}
     speeds: dict[str, list] = {"target": [], "written": [], "teacher": []}

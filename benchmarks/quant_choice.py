@@ -28,14 +28,13 @@ import json
 import sys
 from pathlib import Path
 
-from bpf_train.cli import final_model
 from bpf_train.cli import main as cli_main
 from bpf_train.config import RunConfig
 from bpf_train.deploy import ExportConfig, bench_models, export_once
 from bpf_train.deploy.fidelity import SCORES, deployed, deployed_results, evaluate_gguf, format_delta, record
 from bpf_train.deploy.imatrix import task_imatrix
 from bpf_train.pages import write_block
-from bpf_train.run import _versions
+from bpf_train.run import _versions, final_model
 
 ROOT = Path(__file__).resolve().parent.parent
 BLOCK = "quant-choice"

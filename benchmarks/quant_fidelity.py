@@ -24,12 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bpf_train.cli import final_model
 from bpf_train.config import RunConfig
 from bpf_train.deploy import ExportConfig, LlamaCppRunner, export_once
 from bpf_train.evaluate import decision_cases, evaluation_prompts, generate
-from bpf_train.run import _versions
-from bpf_train.stages import load_model
+from bpf_train.run import _versions, final_model, load_final
 from racellm_env.parsing import check_format, parse_params
 
 KEPT = {
@@ -48,14 +46,11 @@ def prompts_of(config: RunConfig, n: int) -> list[str]:
 
 def fidelity(run: Path, quants: list[str], aligns: list[int], n: int, gguf_dir: Path) -> dict:
     """Answers of ``run``'s final model in transformers and on every export, with their summary rows."""
-    from transformers import AutoTokenizer
-
-    config = RunConfig.load(run / "config.yaml")
+    config, model, tokenizer = load_final(run)
     prompts = prompts_of(config, n)
-    model_dir = final_model(run)
-    model = load_model(model_dir, config)
-    reference = generate(model, AutoTokenizer.from_pretrained(model_dir), prompts, config.completion_tokens)
+    reference = generate(model, tokenizer, prompts, config.completion_tokens)
     del model
+    model_dir = final_model(run)
     answers = {"transformers fp32": reference}
     for quant in quants:
         for align in aligns:

@@ -27,13 +27,10 @@ import gymnasium as gym
 import numpy as np
 
 import racellm_env  # noqa: F401  (registers RaceLLM-v0)
-from bpf_train.cli import final_model
-from bpf_train.config import RunConfig
 from bpf_train.data import shown_speed
 from bpf_train.evaluate import generate
-from bpf_train.models import load_tokenizer
 from bpf_train.pages import write_block
-from bpf_train.stages import load_model
+from bpf_train.run import load_final
 from racellm_env.behaviors import CONTINUOUS_SPEEDS
 from racellm_env.envs.history import NAMES
 
@@ -46,7 +43,7 @@ WORKED = "The car drives at"
 
 def probe(run: Path, split: str, episodes: int) -> dict:
     """The speeds ``run``'s final model names on ``episodes`` relative commands of ``split``'s phrasings."""
-    config = RunConfig.load(run / "config.yaml")
+    config, model, tokenizer = load_final(run)
     env = gym.make(
         "RaceLLM-v0", conditions="held_out", split=split, target_speeds="relative", behaviors=("refvel",),
         prompt_style=config.prompt_style, answer_style=config.answer_style, history_samples=config.history_samples,
@@ -58,8 +55,7 @@ def probe(run: Path, split: str, episodes: int) -> dict:
         now.append(float(shown_speed(observation["history"][-1, NAMES.index("v")])))
         target.append(info["target_speed"])
     env.close()
-    model = final_model(run)
-    answers = generate(load_model(model, config), load_tokenizer(str(model)), prompts, config.completion_tokens)
+    answers = generate(model, tokenizer, prompts, config.completion_tokens)
     reasonings = [answer.split("</reasoning>")[0] for answer, _ in answers]
     named = [NAMED_SPEED.findall(text) for text in reasonings]
     return {

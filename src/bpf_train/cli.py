@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from bpf_train.config import RunConfig, add_arguments, add_dataclass_arguments, resolve
+from bpf_train.config import add_arguments, add_dataclass_arguments, resolve
 from bpf_train.deploy.llama import MissingExtraError
 
 
@@ -79,34 +79,17 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def final_model(run_dir: Path) -> Path:
-    """The model a run ended with (the last finished stage's ``final/``)."""
-    from bpf_train.stages import FINAL
-
-    for stage in ("recovery", "rl", "sft"):
-        if (run_dir / stage / FINAL).is_dir():
-            return run_dir / stage / FINAL
-    raise FileNotFoundError(
-        f"{run_dir} has no finished stage (no */{FINAL}/ folder): train it with bpf-train run"
-    )
-
-
 def _evaluate(run_dir: Path, decision_run: Path | None) -> None:
-    from transformers import AutoTokenizer
-
     from bpf_train.evaluate import evaluate_decision, evaluate_mpc
     from bpf_train.progress import console
-    from bpf_train.stages import load_model
+    from bpf_train.run import load_final
 
-    config = RunConfig.load(run_dir / "config.yaml")
-    path = final_model(run_dir)
-    model, tokenizer = load_model(path, config), AutoTokenizer.from_pretrained(path)
+    config, model, tokenizer = load_final(run_dir)
     if config.module == "decision":
         result = evaluate_decision(model, tokenizer, config)
         key = "eval"
     else:
-        decision_config = RunConfig.load(decision_run / "config.yaml") if decision_run else None
-        decision = load_model(final_model(decision_run), decision_config) if decision_run else None
+        decision_config, decision, _ = load_final(decision_run) if decision_run else (None, None, None)
         result = evaluate_mpc(
             model, tokenizer, config, decision_model=decision, decision_config=decision_config
         )
@@ -186,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         elif command == "export":
             from bpf_train.deploy.commands import export_model
             from bpf_train.deploy.config import TASK_IMATRIX, ExportConfig
+            from bpf_train.run import final_model
 
             source, evaluate = Path(args.pop("source")), args.pop("eval")
             is_run = (source / "config.yaml").is_file()

@@ -32,7 +32,7 @@ from bpf_train import data, recipes
 from bpf_train.config import CONFIG_VERSION, RunConfig
 from bpf_train.evaluate import evaluate_decision, evaluate_mpc
 from bpf_train.lock import LOCK, run_lock
-from bpf_train.models import load_model_and_tokenizer
+from bpf_train.models import load_model_and_tokenizer, load_tokenizer
 from bpf_train.progress import RichProgress, console, summary_table, track
 from bpf_train.rewards import ZERO_STD
 from bpf_train.stages import FINAL, load_model, run_rl, run_sft, stage_seconds
@@ -75,6 +75,23 @@ def prepare_folder(config: RunConfig) -> Path:
             _empty(folder)
         config.save(saved)
     return folder
+
+
+def final_model(run_dir: Path) -> Path:
+    """The model a run ended with (the last finished stage's ``final/``)."""
+    for stage in ("recovery", "rl", "sft"):
+        if (run_dir / stage / FINAL).is_dir():
+            return run_dir / stage / FINAL
+    raise FileNotFoundError(
+        f"{run_dir} has no finished stage (no */{FINAL}/ folder): train it with bpf-train run"
+    )
+
+
+def load_final(run_dir: Path):
+    """A run's configuration, the model it ended with (:func:`final_model`) and that model's tokenizer."""
+    config = RunConfig.load(run_dir / "config.yaml")
+    path = final_model(run_dir)
+    return config, load_model(path, config), load_tokenizer(str(path))
 
 
 def _empty(folder: Path) -> None:

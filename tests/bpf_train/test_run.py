@@ -102,6 +102,22 @@ def test_decision_module_runs_and_reports_accuracy(tmp_path, tiny_model_dir):
     assert evaluation["answers_adhering"] == sum(v is True for v in verdicts) / 4
 
 
+def test_bpf_train_eval_scores_the_final_model_again_and_through_a_decision_run(tmp_path, tiny_model_dir):
+    from bpf_train.cli import main
+
+    trained = run(config_for(tmp_path, tiny_model_dir, "ptp"))
+    decision = config_for(tmp_path, tiny_model_dir, "dense", module="decision", run_dir=str(tmp_path / "judge"))
+    run(decision, until="sft")
+    folder = tmp_path / "ptp"
+    assert main(["eval", str(folder)]) == 0  # the pruned rl/final, greedy: the same episodes again
+    assert json.loads((folder / "results.json").read_text())["eval"]["episodes"] == trained["eval"]["episodes"]
+    assert main(["eval", str(folder), "--decision-run", str(decision.folder)]) == 0  # the judge's sft/final
+    results = json.loads((folder / "results.json").read_text())
+    assert results["eval"]["episodes"] == trained["eval"]["episodes"]
+    assert len(results["eval_cascade"]["episodes"]) == 20
+    assert main(["eval", str(tmp_path / "none")]) == 2
+
+
 def test_an_interrupted_run_resumes_with_its_pruned_architecture(tmp_path, tiny_model_dir):
     whole = config_for(tmp_path, tiny_model_dir, "bpf-sft-rl", rl_steps=4, save_steps=1)
     run(whole)

@@ -64,7 +64,7 @@ def evaluate_gguf(run_dir: str | Path, gguf: str | Path, *, threads: int = 1, ex
     The keys are those of ``results.json["eval"]``, plus ``file``, ``file_mib``, ``threads`` and ``exact_kv``."""
     from transformers import AutoTokenizer
 
-    from bpf_train.cli import final_model
+    from bpf_train.run import final_model
 
     run_dir, gguf = Path(run_dir), Path(gguf)
     if not gguf.is_file():

@@ -131,18 +131,12 @@ def pad_to(
 def task_imatrix(run_dir: str | Path, output: str | Path, prompts: int = 32) -> Path:
     """The importance matrix of the run's final model on ``prompts`` of its training prompts (its module's env,
     training split, the run's seed) and the model's greedy answers to them, written to ``output``."""
-    from transformers import AutoTokenizer
-
     from bpf_train import data
-    from bpf_train.cli import final_model
-    from bpf_train.config import RunConfig
     from bpf_train.evaluate import generate
-    from bpf_train.stages import load_model
+    from bpf_train.run import load_final
 
     run_dir = Path(run_dir)
-    config = RunConfig.load(run_dir / "config.yaml")
-    path = final_model(run_dir)
-    model, tokenizer = load_model(path, config), AutoTokenizer.from_pretrained(path)
+    config, model, tokenizer = load_final(run_dir)
     rows = data.rl_prompts(config.module, prompts, config.env_kwargs("train"), seed=config.seed)
     questions = [row["prompt"][0]["content"] for row in rows]
     answers = generate(model, tokenizer, questions, config.completion_tokens)

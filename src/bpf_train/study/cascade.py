@@ -30,8 +30,8 @@ def run_pair(study: Study, decision: float, mpc: float, seed: int, args) -> Path
     left to :func:`time_pairs`. None if a run it needs is not finished."""
     from transformers import AutoTokenizer
 
-    from bpf_train.cli import final_model
     from bpf_train.evaluate import evaluate_mpc
+    from bpf_train.run import final_model
     from bpf_train.stages import load_model
 
     out = cascade_result(study, decision, mpc, seed)

@@ -17,8 +17,8 @@ from bpf_train.study.settings import QUANT, Study, cascade_recipe
 
 def gguf(study: Study, run_dir: Path, align_mlp: int, threads: int) -> Path:
     """The run's final model exported to Q5_K_M (kept in ``<work>/gguf``; written once)."""
-    from bpf_train.cli import final_model
     from bpf_train.deploy import ExportConfig, export_once
+    from bpf_train.run import final_model
 
     output = study.work / "gguf" / f"{run_dir.name}-{QUANT}-align{align_mlp}.gguf"
     model = str(final_model(run_dir))
