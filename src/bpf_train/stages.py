@@ -230,6 +230,25 @@ def completion_loss(tokenizer, examples: list[dict], max_length: int):
     return loss_fn
 
 
+def warn_long_answers(tokenizer, examples: list[dict], limit: int) -> int:
+    """Warn if SFT answers (with the end-of-sequence token) are longer than ``limit``, the completion tokens
+    that generation (GRPO and the evaluation) allows: the model would learn answers that generation cuts off
+    before their parameter dict closes. Returns how many are."""
+    lengths = [
+        len(tokenizer(example["completion"][0]["content"], add_special_tokens=False)["input_ids"]) + 1
+        for example in examples
+    ]
+    longer = sum(length > limit for length in lengths)
+    if longer:
+        warnings.warn(
+            f"{longer} of {len(examples)} SFT answers are longer than max_completion_length={limit} tokens "
+            f"(the longest: {max(lengths)}); generation cuts such answers off unparsed: raise "
+            "--max-completion-length",
+            stacklevel=2,
+        )
+    return longer
+
+
 def run_sft(
     model,
     tokenizer,
@@ -242,6 +261,7 @@ def run_sft(
     """SFT for ``config.sft_steps`` steps; returns the trained (and maybe pruned) model and the log."""
     from trl import SFTConfig, SFTTrainer
 
+    warn_long_answers(tokenizer, examples, config.completion_tokens)
     resume, model = _resume(folder, config, model)
     calibration = completion_loss(tokenizer, examples[: config.calibration_samples], config.max_length)
     micro = min(config.micro_batch_size, config.sft_batch_size)

@@ -245,3 +245,17 @@ def test_teachers_answer_composed_commands_by_merging_their_parts(monkeypatch):
         with_speed = behaviors.ALL_BEHAVIORS["smooth+refvel"].description in reasoning
         assert with_speed or behaviors.ALL_BEHAVIORS["centerline+smooth"].description in reasoning
         assert with_speed == (" m/s." in reasoning)  # a resolved relative target, in the reasoning
+
+
+def test_sft_answers_longer_than_generation_allows_are_warned_of(mpc_examples, embedded_model_dir):
+    import warnings
+
+    from bpf_train.models import load_tokenizer
+    from bpf_train.stages import warn_long_answers
+
+    tokenizer = load_tokenizer(str(embedded_model_dir))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert warn_long_answers(tokenizer, mpc_examples, 750) == 0
+    with pytest.warns(UserWarning, match=r"^12 of 12 SFT answers are longer than max_completion_length=8 tokens"):
+        assert warn_long_answers(tokenizer, mpc_examples, 8) == 12
