@@ -41,9 +41,10 @@ NAMED_SPEED = re.compile(r"speed of (-?\d+(?:\.\d+)?) m/s")
 WORKED = "The car drives at"
 
 
-def probe(run: Path, split: str, episodes: int) -> dict:
-    """The speeds ``run``'s final model names on ``episodes`` relative commands of ``split``'s phrasings."""
-    config, model, tokenizer = load_final(run)
+def probe(final: tuple, split: str, episodes: int) -> dict:
+    """The speeds a run's final model (``final``: :func:`bpf_train.run.load_final`'s) names on ``episodes``
+    relative commands of ``split``'s phrasings."""
+    config, model, tokenizer = final
     env = gym.make(
         "RaceLLM-v0", conditions="held_out", split=split, target_speeds="relative", behaviors=("refvel",),
         prompt_style=config.prompt_style, answer_style=config.answer_style, history_samples=config.history_samples,
@@ -103,8 +104,9 @@ def main() -> None:
     command = " ".join(["python benchmarks/speed_reading.py", *sys.argv[1:]])
     results = []
     for run in args.runs:
+        final = load_final(run)
         for split in ("train", "eval"):
-            speeds = probe(run, split, args.episodes)
+            speeds = probe(final, split, args.episodes)
             results.append({"run": str(run), "split": split, "summary": summary(speeds), "speeds": speeds})
             print(run, split, results[-1]["summary"], flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -209,15 +209,22 @@ def _prune_callbacks(config: RunConfig, schedule: Schedule | None, stage: str, l
     return [BPFCallback(schedule, stage=stage, loss_fn=loss_fn, **options)]
 
 
+def _answer_ids(tokenizer, example: dict) -> list[int]:
+    """An SFT example's answer as the model learns it: its tokens and the end-of-sequence token."""
+    return tokenizer(example["completion"][0]["content"], add_special_tokens=False)["input_ids"] + [
+        tokenizer.eos_token_id
+    ]
+
+
 def completion_loss(tokenizer, examples: list[dict], max_length: int):
     """SFT-stage importance loss: the next-token loss on the answers of a few SFT examples."""
     batch = []
     for example in examples:
         context = tokenizer.apply_chat_template(example["prompt"], tokenize=False, add_generation_prompt=True)
         prompt_ids = tokenizer(context, add_special_tokens=False)["input_ids"]
-        answer_ids = tokenizer(example["completion"][0]["content"], add_special_tokens=False)["input_ids"]
-        ids = (prompt_ids + answer_ids + [tokenizer.eos_token_id])[-max_length:]
-        labels = ([-100] * len(prompt_ids) + answer_ids + [tokenizer.eos_token_id])[-max_length:]
+        answer_ids = _answer_ids(tokenizer, example)
+        ids = (prompt_ids + answer_ids)[-max_length:]
+        labels = ([-100] * len(prompt_ids) + answer_ids)[-max_length:]
         batch.append((torch.tensor([ids]), torch.tensor([labels])))
 
     def loss_fn(model: torch.nn.Module) -> torch.Tensor:
@@ -234,10 +241,7 @@ def warn_long_answers(tokenizer, examples: list[dict], limit: int) -> int:
     """Warn if SFT answers (with the end-of-sequence token) are longer than ``limit``, the completion tokens
     that generation (GRPO and the evaluation) allows: the model would learn answers that generation cuts off
     before their parameter dict closes. Returns how many are."""
-    lengths = [
-        len(tokenizer(example["completion"][0]["content"], add_special_tokens=False)["input_ids"]) + 1
-        for example in examples
-    ]
+    lengths = [len(_answer_ids(tokenizer, example)) for example in examples]
     longer = sum(length > limit for length in lengths)
     if longer:
         warnings.warn(
