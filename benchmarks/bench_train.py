@@ -9,7 +9,7 @@ simulations in the reward worker processes), pruning (events only) and the rest:
 backward passes and the optimizer step. Figures are medians over the run's GRPO steps. The rates are per
 second of the RL stage (every step's whole time, pruning events included): generated tokens (the completions'
 tokens) and trained tokens (prompt and completion tokens of the batches the policy trained on, TRL's
-``num_tokens``; one pass per batch, GRPO's ``num_iterations`` 1). Several presets or run folders are
+``num_tokens``, times GRPO's ``num_iterations``: the passes over each generated batch). Several presets or run folders are
 reported side by side; run them in one invocation, alone on the machine, so that the rates compare. Saves
 benchmarks/results/performance/bench_train.json and writes the table into docs/performance.md (block
 ``bench_train``; ``--from-results`` renders it again).
@@ -31,7 +31,10 @@ from bpf_train.run import run
 
 
 def split(log: list[dict]) -> dict[str, float]:
+    """Median seconds of a step and of its parts; generation and rewards over the steps that generated
+    (every ``num_iterations``-th)."""
     steps = [entry for entry in log if "step_time" in entry]
+    generating = [entry for entry in steps if "completions/mean_length" in entry]
     prunes = [entry["prune/seconds"] for entry in log if "prune/seconds" in entry]
     total = np.array([entry["step_time"] for entry in steps])
     generation = np.array([entry.get("time/generation", np.nan) for entry in steps])
@@ -39,21 +42,23 @@ def split(log: list[dict]) -> dict[str, float]:
     return {
         "steps": len(steps),
         "step": float(np.median(total)),
-        "generation": float(np.median(generation)),
-        "rewards": float(np.median(rewards)),
+        "generation": float(np.median([entry.get("time/generation", np.nan) for entry in generating])),
+        "rewards": float(np.median([entry.get("time/rewards", np.nan) for entry in generating])),
         "forward/backward/optimizer": float(np.median(total - generation - rewards)),
         "pruning event": float(np.median(prunes)) if prunes else float("nan"),
-        "tokens per completion": float(np.median([e["completions/mean_length"] for e in steps])),
+        "tokens per completion": float(np.median([e["completions/mean_length"] for e in generating])),
     }
 
 
-def rates(log: list[dict], completions_per_step: int) -> dict[str, float]:
+def rates(log: list[dict], completions_per_step: int, num_iterations: int = 1) -> dict[str, float]:
     """Generated and trained tokens per second of the RL stage (see the module docstring); TRL's ``num_tokens``
-    is the stage's running total, restored on a resume as its log is."""
+    is the stage's running total of generated batches' tokens, restored on a resume as its log is, and each
+    batch trains ``num_iterations`` times."""
     steps = [entry for entry in log if "step_time" in entry]
     seconds = sum(entry["step_time"] for entry in steps)
-    generated = sum(entry["completions/mean_length"] * completions_per_step for entry in steps)
-    return {"generated tokens/s": generated / seconds, "trained tokens/s": steps[-1]["num_tokens"] / seconds}
+    generated = sum(e["completions/mean_length"] * completions_per_step for e in steps if "completions/mean_length" in e)
+    trained = steps[-1]["num_tokens"] * num_iterations
+    return {"generated tokens/s": generated / seconds, "trained tokens/s": trained / seconds}
 
 
 def describe(folder: Path) -> dict[str, float]:
@@ -86,7 +91,10 @@ def describe(folder: Path) -> dict[str, float]:
         )
     completions = config.rl_prompts_per_step * config.group_size
     shape = f"{config.rl_prompts_per_step} x {config.group_size}, <= {config.completion_tokens} tokens"
-    return {"run": str(config.preset or folder), "shape": shape, **figures, **rates(log, completions)}
+    if config.num_iterations > 1:
+        shape += f", each generation trained {config.num_iterations} times"
+    rows = rates(log, completions, config.num_iterations)
+    return {"run": str(config.preset or folder), "shape": shape, **figures, **rows}
 
 
 def measure(args: argparse.Namespace) -> dict:

@@ -19,6 +19,8 @@ delay, start speed and track drawn per episode) and the evaluation commands (``s
 - ``llm`` (``--llm RUN [RUN ...]``, one run folder per seed): the runs' final models answer every held-out
   episode's prompt (greedy, in each run's prompt and answer style); the row pools the seeds' episodes, the note
   gives each seed's AvgImprove. ``--llm-only`` adds it to the saved table without driving the other rows again.
+  A run's answers are kept in its folder (``headroom-answers.json``) and driven again, not generated again,
+  while the prompts and the final model's weights are unchanged.
 
 The candidates are the reference rule, the defaults, and ``--candidates - 2`` seeded random edits of
 the reference rule (1 to 4 parameters each scaled by a log-uniform factor in [1/3, 3]; for refvel the
@@ -160,22 +162,59 @@ def row(name: str, kind: str, gains: dict[str, np.ndarray], done: dict[str, np.n
     }
 
 
+ANSWERS = "headroom-answers.json"
+"""The run-folder file that keeps a run's held-out answers, so that pooling seeds drives them again without
+generating them again."""
+
+
+def answers_key(run: Path, prompts: list[str], completion_tokens: int) -> dict:
+    """What the saved answers depend on: the prompts, the generation limit and the final model's weights."""
+    from bpf_train.run import final_model
+
+    weights = sorted(final_model(run).glob("*.safetensors"))
+    return {
+        "prompts": prompts,
+        "completion_tokens": completion_tokens,
+        "weights": [[w.name, w.stat().st_size, w.stat().st_mtime_ns] for w in weights],
+    }
+
+
+def saved_answers(run: Path, prompts: list[str], completion_tokens: int) -> list | None:
+    """The answers :func:`save_answers` kept for exactly these prompts and this model, else ``None``."""
+    path = run / ANSWERS
+    if not path.is_file():
+        return None
+    saved = json.loads(path.read_text())
+    if saved["key"] != answers_key(run, prompts, completion_tokens):
+        return None
+    return [tuple(a) for a in saved["answers"]]
+
+
+def save_answers(run: Path, prompts: list[str], completion_tokens: int, answers: list) -> None:
+    (run / ANSWERS).write_text(json.dumps({"key": answers_key(run, prompts, completion_tokens), "answers": answers}))
+
+
 def llm_gains(run: Path, names, seeds, common: dict) -> tuple[dict[str, np.ndarray], dict[str, list]]:
     """A trained run's improvement on every held-out episode (per behaviour): its final model answers the
     episode's prompt as the run's own evaluation does (greedy, its prompt and answer styles, its history rows).
     Also, for every episode with a target speed, the ``v_max`` the model wrote and the one its SFT teacher
     writes for the true target (``None`` where an answer sets none): how well it reads the speed."""
+    from bpf_train.config import RunConfig
     from bpf_train.data import teacher_rule
     from bpf_train.evaluate import generate
     from bpf_train.run import load_final
 
-    config, model, tokenizer = load_final(run)
+    config = RunConfig.load(run / "config.yaml")
     styles = {"prompt_style": config.prompt_style, "answer_style": config.answer_style,
               "history_samples": config.history_samples}  # fmt: skip
     env = gym.make("RaceLLM-v0", conditions="held_out", split="eval", **common, **styles)
     episodes = [(b, seed) for b in names for seed in seeds]
     texts = [env.reset(seed=seed, options={"behavior": b})[0]["prompt"] for b, seed in episodes]
-    answers = generate(model, tokenizer, texts, config.completion_tokens)
+    answers = saved_answers(run, texts, config.completion_tokens)
+    if answers is None:
+        _, model, tokenizer = load_final(run)
+        answers = generate(model, tokenizer, texts, config.completion_tokens)
+        save_answers(run, texts, config.completion_tokens, answers)
     teacher = teacher_rule(config.teacher, config.train_track, config.teacher_budget)
     gains: dict[str, list[float]] = {b: [] for b in names}
     speeds: dict[str, list] = {"target": [], "written": [], "teacher": []}

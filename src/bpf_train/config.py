@@ -83,7 +83,7 @@ class RunConfig:
         > Parameters that control the GRPO stages (RL and ptp+r's recovery)
 
         rl_steps, rl_prompts_per_step, num_generations, max_completion_length, temperature, rl_learning_rate,
-        beta, scale_rewards, recovery_steps
+        num_iterations, beta, scale_rewards, recovery_steps
 
         > Parameters that control the rewards' closed-loop simulations
 
@@ -265,6 +265,15 @@ class RunConfig:
     rl_learning_rate: float = field(
         default=5e-6, metadata=_help("GRPO", "GRPO peak learning rate (cosine schedule).")
     )
+    num_iterations: int = field(
+        default=1,
+        metadata=_help(
+            "GRPO",
+            "Optimizer steps trained on each generation (TRL's num_iterations, GRPO's mu): above 1, rollouts are "
+            "generated every that many steps and reused against their clipped importance ratio; pruning events "
+            "wait for the next generation.",
+        ),
+    )
     beta: float = field(
         default=0.0, metadata=_help("GRPO", "KL coefficient of GRPO (0: no reference model).")
     )
@@ -382,7 +391,7 @@ class RunConfig:
             raise ValueError(f"recipe {self.recipe!r} prunes: give a target in (0, 1), or use recipe 'dense'")
         positive = ("sft_steps", "sft_batch_size", "sft_examples", "rl_steps", "rl_prompts_per_step", "reward_workers",
                     "calibration_samples", "rl_prune_events", "eval_episodes", "save_steps", "max_length",
-                    "micro_batch_size", "history_samples")  # fmt: skip
+                    "micro_batch_size", "history_samples", "num_iterations")  # fmt: skip
         for name in positive:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:

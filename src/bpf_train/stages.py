@@ -328,6 +328,7 @@ def run_rl(
         num_generations=group,
         max_completion_length=config.completion_tokens,
         temperature=config.temperature,
+        num_iterations=config.num_iterations,
         beta=config.beta,
         scale_rewards=config.scale_rewards,
         **_common(config, folder, steps, config.rl_learning_rate),

@@ -335,7 +335,12 @@ def test_training_under_accelerate_launch_prunes_the_same_groups_on_both_ranks(t
     ]
     environment = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
     done = subprocess.run(command, env=environment, capture_output=True, text=True, timeout=240)
-    assert done.returncode == 0, done.stderr[-4000:]
+    written = sorted(path.name for path in record.glob("*.json")) if record.is_dir() else []
+    # an abort after both records are written is a teardown failure, before it a training one
+    assert done.returncode == 0, (
+        f"exit {done.returncode}; records written: {written}\n"
+        f"stdout (end):\n{done.stdout[-3000:]}\nstderr (end):\n{done.stderr[-8000:]}"
+    )
     ranks = [json.loads((record / f"rank{rank}.json").read_text()) for rank in range(WORLD)]
     assert [r["distributed_type"] for r in ranks] == ["DistributedType.MULTI_CPU"] * WORLD
     assert [r["world_size"] for r in ranks] == [WORLD] * WORLD

@@ -84,6 +84,22 @@ def test_every_recipe_runs_prunes_on_schedule_and_evaluates(tmp_path, tiny_model
         run(config)
 
 
+def test_grpo_trains_each_generation_num_iterations_times_and_prunes_between_generations(tmp_path, tiny_model_dir):
+    config = config_for(tmp_path, tiny_model_dir, "bpf-rl", rl_steps=4, num_iterations=2)
+    results = run(config)
+    log = json.loads((config.folder / "rl" / "log.json").read_text())
+    steps = [e for e in log if "step_time" in e]
+    # one generation (and one scoring of its groups) every 2 optimizer steps: steps 1 and 3
+    assert [e["step"] for e in steps] == [1, 2, 3, 4]
+    assert [e["time/generation"] > 0 for e in steps] == [True, False, True, False]
+    assert [e["step"] for e in steps if ZERO_STD in e] == [1, 3]
+    assert results["frac_reward_zero_std"]["rl"] == [steps[0][ZERO_STD], steps[2][ZERO_STD]]
+    events = [e["step"] for e in log if "prune/ratio" in e]
+    assert events and all(step % 2 == 0 for step in events)  # never between a generation and its reuse
+    assert results["pruning"][-1]["prune/ratio"] == pytest.approx(0.3, abs=0.02)
+    assert math.isfinite(results["eval"]["avg_improve"])
+
+
 def test_a_run_on_composed_relative_commands_trains_and_evaluates_them(tmp_path, tiny_model_dir):
     suite = {"target_speeds": "relative", "behaviors": ["smooth+refvel", "reverse"]}  # conditions: tested in the env
     results = run(config_for(tmp_path, tiny_model_dir, "dense", **suite))
