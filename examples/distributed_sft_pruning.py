@@ -20,6 +20,7 @@ process only through ``mpirun``.
 from __future__ import annotations
 
 import argparse
+import gc
 import hashlib
 import json
 from pathlib import Path
@@ -191,7 +192,11 @@ def main(options: argparse.Namespace) -> None:
         print(bpf.reports[-1].summary())
     if options.record is not None:
         record.write(Path(options.record), state)
-    # before the interpreter exits: gloo's worker threads outliving it abort the process (SIGABRT)
+    # Free the process group while the interpreter is whole: the DDP wrapper holds it, and the trainer sits in a
+    # reference cycle (the callback reaches it), so it would otherwise be freed at exit, and gloo's worker threads
+    # freed then abort the process (SIGABRT, "terminate called without an active exception").
+    del trainer, bpf, record
+    gc.collect()
     state.destroy_process_group()
 
 
