@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import os
+import threading
+import time
 from collections import defaultdict
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -30,10 +33,27 @@ Job = tuple[int, dict, str]
 """One answer to score: the env's reset seed and options (those of the answer's prompt) and the answer."""
 
 
-def _start_worker(env_id: str, env_config: dict) -> None:
+OWNER_POLL_SECONDS = 2.0
+"""How often a worker checks that the process which started its pool is alive."""
+
+
+def _exit_with(owner: int) -> None:
+    """End this worker once ``owner`` has died. The workers fork from a forkserver, not from the owner, so
+    nothing else ends them when the owner is killed (SIGKILL, the OOM killer): they would stay, each holding
+    its env and compiled closed loop, for ever."""
+    while True:
+        time.sleep(OWNER_POLL_SECONDS)
+        try:
+            os.kill(owner, 0)
+        except ProcessLookupError:
+            os._exit(0)
+
+
+def _start_worker(env_id: str, env_config: dict, owner: int) -> None:
     global _worker_env
     import racellm_env  # noqa: F401  (registers the envs in the worker)
 
+    threading.Thread(target=_exit_with, args=(owner,), daemon=True, name="owner-watch").start()
     _worker_env = gymnasium.make(env_id, **env_config)
 
 
@@ -73,7 +93,8 @@ class EnvPool:
     again. The simulations are deterministic, so the results are those of an undisturbed call. Lost groups are
     scored again side by side ``attempts - 1`` times, then one answer at a time; an answer lost ``attempts``
     times in a row, the last one alone, raises :class:`SimulationCrash` naming its prompt, seed and text.
-    Depends on gymnasium and the env package only.
+    Workers end on their own within :data:`OWNER_POLL_SECONDS` of the process that made the pool dying, however
+    it died. Depends on gymnasium and the env package only.
     """
 
     def __init__(self, env_id: str, workers: int = 2, env_config: dict | None = None, attempts: int = 3):
@@ -93,7 +114,7 @@ class EnvPool:
         context = multiprocessing.get_context("forkserver" if forkserver else "spawn")
         if forkserver:
             context.set_forkserver_preload([__name__, "racellm_env"])  # before the server starts; then no-op
-        start = (self.env_id, self.env_config)
+        start = (self.env_id, self.env_config, os.getpid())
         return ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker, initargs=start)
 
     def _stop(self) -> None:

@@ -100,3 +100,40 @@ def test_workers_that_cannot_start_are_named_as_such_not_blamed_on_an_answer():
             pool.score(groups_of(prompt_rows("mpc", 1, ENV, seed=0), ANSWERS[:1]))
     finally:
         pool.close()
+
+
+OWNER = """
+import sys, time
+from racellm_env.pool import EnvPool
+pool = EnvPool("RaceLLM-v0", 2, {"split": "train", "track": "training_ring", "duration": 1.0})
+pool.score([[(0, {"behavior": "centerline"}, "no answer")], [(1, {"behavior": "smooth"}, "no answer")]])
+print(*pool.pids(), flush=True)
+time.sleep(600)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.slow  # the workers build their closed loop (seconds)
+def test_workers_end_when_the_process_that_made_the_pool_is_killed():
+    import subprocess
+    import sys
+
+    owner = subprocess.Popen([sys.executable, "-c", OWNER], stdout=subprocess.PIPE, text=True)
+    try:
+        workers = [int(pid) for pid in owner.stdout.readline().split()]
+        assert len(workers) == 2 and all(map(_alive, workers))
+        owner.kill()  # SIGKILL, as the OOM killer: no cleanup runs in the owner
+        owner.wait()
+        deadline = time.monotonic() + 10
+        while any(map(_alive, workers)) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(map(_alive, workers))
+    finally:
+        owner.kill()
