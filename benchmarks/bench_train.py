@@ -34,7 +34,7 @@ def split(log: list[dict]) -> dict[str, float]:
     """Median seconds of a step and of its parts; generation and rewards over the steps that generated
     (every ``num_iterations``-th)."""
     steps = [entry for entry in log if "step_time" in entry]
-    generating = [entry for entry in steps if "completions/mean_length" in entry]
+    generated = np.array(["completions/mean_length" in entry for entry in steps])
     prunes = [entry["prune/seconds"] for entry in log if "prune/seconds" in entry]
     total = np.array([entry["step_time"] for entry in steps])
     generation = np.array([entry.get("time/generation", np.nan) for entry in steps])
@@ -42,11 +42,11 @@ def split(log: list[dict]) -> dict[str, float]:
     return {
         "steps": len(steps),
         "step": float(np.median(total)),
-        "generation": float(np.median([entry.get("time/generation", np.nan) for entry in generating])),
-        "rewards": float(np.median([entry.get("time/rewards", np.nan) for entry in generating])),
+        "generation": float(np.median(generation[generated])),
+        "rewards": float(np.median(rewards[generated])),
         "forward/backward/optimizer": float(np.median(total - generation - rewards)),
         "pruning event": float(np.median(prunes)) if prunes else float("nan"),
-        "tokens per completion": float(np.median([e["completions/mean_length"] for e in generating])),
+        "tokens per completion": float(np.median([e["completions/mean_length"] for e in steps if "completions/mean_length" in e])),
     }
 
 

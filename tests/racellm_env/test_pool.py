@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -103,7 +105,7 @@ def test_workers_that_cannot_start_are_named_as_such_not_blamed_on_an_answer():
 
 
 OWNER = """
-import sys, time
+import time
 from racellm_env.pool import EnvPool
 pool = EnvPool("RaceLLM-v0", 2, {"split": "train", "track": "training_ring", "duration": 1.0})
 pool.score([[(0, {"behavior": "centerline"}, "no answer")], [(1, {"behavior": "smooth"}, "no answer")]])
@@ -122,9 +124,6 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.slow  # the workers build their closed loop (seconds)
 def test_workers_end_when_the_process_that_made_the_pool_is_killed():
-    import subprocess
-    import sys
-
     owner = subprocess.Popen([sys.executable, "-c", OWNER], stdout=subprocess.PIPE, text=True)
     try:
         workers = [int(pid) for pid in owner.stdout.readline().split()]
