@@ -9,24 +9,32 @@ First ``x @ W.T`` (``nn.Linear``) against ``(W @ x.T).T`` (and the same with ``x
 output of a previous such product is) for the model's MLP up-projection shape at several row counts (60
 copies of the weight, so that it is read from memory as in a forward pass); then one GRPO group's generation,
 ``--rows`` copies of a training prompt sampled for ``--tokens`` tokens: plain ``generate``, with the shared
-prompt prefill (``bpf_train.speedups.generation``), and with fast decoding on top.
+prompt prefill (``bpf_train.speedups.generation``), and with fast decoding on top. ``--llama-cpp FILE ...``
+adds the same group sampled by llama.cpp from GGUF exports of the same model (``bpf-train export MODEL --quant
+F32``; the ``deploy`` extra), the prompt prefilled once and its KV cache copied to every row, all rows decoded
+in one batch per step, at the same thread count: the generator an RL stage could use in place of
+``generate`` (its samples come from another implementation, so "same tokens" does not apply).
 Each variant runs ``--repeats`` times from the same seed (the tokens must be the same); figures are the lower
 quartile of the repeats' times (the best of 3), and that per decoded token, prefill included. Saves
-benchmarks/results/performance/bench_decode.json and writes its tables into docs/performance.md.
+benchmarks/results/performance/bench_decode.json (``--results``) and writes its tables into docs/performance.md,
+in the block named as the results file (``bench_decode``).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import gymnasium
+import numpy as np
 import torch
 from torch.nn import functional as F
 
 import racellm_env  # noqa: F401  (registers the envs)
 from bench_results import DOCS, RESULTS, add_arguments, add_model_arguments, measured, publish
 from bpf_prune import load_pruned
+from bpf_train.deploy.llama import require_llama_cpp
 from bpf_train.models import EMBEDDED, load_model_and_tokenizer, load_tokenizer
 from bpf_train.speedups.decoding import fast_decoding
 from bpf_train.speedups.generation import share_prompt_prefill
@@ -66,7 +74,8 @@ VARIANT_NAMES = {
     "+ shared prefill": "+ shared prompt prefill",
     "+ fast decoding": "+ fast decoding",
 }
-"""How the page names each generation variant."""
+"""How the page names each generation variant (a llama.cpp row is named by its file)."""
+SAME = {True: "yes", False: "**no**", None: "another sampler"}
 
 
 def gemm_times(out_features: int, in_features: int) -> list[dict]:
@@ -90,8 +99,58 @@ def gemm_times(out_features: int, in_features: int) -> list[dict]:
     return rows
 
 
-def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int) -> dict:
-    """The GEMM timings at the model's MLP up-projection shape and one GRPO group's generation per variant."""
+def llama_cpp_group(
+    gguf: str, prompt: list[int], rows: int, tokens: int, temperature: float, threads: int, seed: int = 0
+) -> list[list[int]]:
+    """``rows`` samples of ``tokens`` tokens after ``prompt`` from a GGUF file in llama.cpp: one prefill, the
+    prompt's KV cache copied to every row's sequence, then one batched decode per step (F32 KV cache, so
+    that only the weights' format differs from transformers)."""
+    llama_cpp = require_llama_cpp()
+    from llama_cpp import _internals
+
+    model_params = llama_cpp.llama_model_default_params()
+    model_params.use_extra_bufts = False  # see LlamaCppRunner: the AMX layouts crash on this machine
+    model = _internals.LlamaModel(path_model=gguf, params=model_params, verbose=False)
+    context_params = llama_cpp.llama_context_default_params()
+    context_params.n_ctx = rows * (len(prompt) + tokens + 1)
+    context_params.n_batch = context_params.n_ubatch = max(len(prompt), rows)
+    context_params.n_seq_max = rows
+    context_params.n_threads = context_params.n_threads_batch = threads
+    context_params.type_k = context_params.type_v = llama_cpp.GGML_TYPE_F32
+    context = _internals.LlamaContext(model=model, params=context_params, verbose=False)
+    batch = _internals.LlamaBatch(n_tokens=max(len(prompt), rows), embd=0, n_seq_max=rows, verbose=False)
+    rng, vocabulary = np.random.default_rng(seed), model.n_vocab()
+    try:
+        batch.reset()
+        batch.add_sequence(prompt, 0, False)
+        context.decode(batch)
+        for row in range(1, rows):
+            llama_cpp.llama_memory_seq_cp(context.memory, 0, row, -1, -1)
+        logits = np.ctypeslib.as_array(context.get_logits_ith(len(prompt) - 1), shape=(1, vocabulary))
+        logits = np.repeat(logits, rows, axis=0)
+        samples = []
+        for step in range(tokens):
+            gumbel = rng.gumbel(size=logits.shape)  # argmax of logits / T + Gumbel noise: a softmax sample
+            drawn = (logits / temperature + gumbel).argmax(axis=1).tolist()
+            samples.append(drawn)
+            batch.batch.n_tokens = rows
+            for row, token in enumerate(drawn):
+                batch.batch.token[row], batch.batch.pos[row] = token, len(prompt) + step
+                batch.batch.seq_id[row][0], batch.batch.n_seq_id[row], batch.batch.logits[row] = row, 1, True
+            context.decode(batch)
+            logits = np.ctypeslib.as_array(llama_cpp.llama_get_logits(context.ctx), shape=(rows, vocabulary))
+        return np.array(samples).T.tolist()
+    finally:
+        batch.close()
+        context.close()
+        model.close()
+
+
+def measure(
+    model_spec: str, rows: int, tokens: int, repeats: int, threads: int, ggufs: list[str] = ()
+) -> dict:
+    """The GEMM timings at the model's MLP up-projection shape and one GRPO group's generation per variant
+    (and per GGUF file in llama.cpp)."""
     torch.set_num_threads(threads)
     model, tokenizer = load_model(model_spec)
     model.eval()
@@ -129,6 +188,12 @@ def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int)
             seconds = _seconds(once, repeats)
             same = torch.equal(generated[name], generated["generate"])
             results["generation"].append({"variant": name, "seconds": seconds, "same_tokens": same})
+    prompt_ids, temperature = ids[0].tolist(), options["temperature"]
+    for gguf in ggufs:
+        seconds = _seconds(
+            lambda gguf=gguf: llama_cpp_group(gguf, prompt_ids, rows, tokens, temperature, threads), repeats
+        )
+        results["generation"].append({"variant": f"llama.cpp {Path(gguf).name}", "seconds": seconds})
     return results
 
 
@@ -157,8 +222,8 @@ def page_tables(results: dict) -> str:
     ]
     for row in results["generation"]:
         lines.append(
-            f"| {VARIANT_NAMES[row['variant']]} | {row['seconds']:.2f} | "
-            f"{row['seconds'] / results['tokens'] * 1e3:.0f} | {'yes' if row['same_tokens'] else '**no**'} |"
+            f"| {VARIANT_NAMES.get(row['variant'], row['variant'])} | {row['seconds']:.2f} | "
+            f"{row['seconds'] / results['tokens'] * 1e3:.0f} | {SAME.get(row.get('same_tokens'))} |"
         )
     return "\n".join(lines)
 
@@ -171,9 +236,16 @@ def main(argv: list[str] | None = None) -> None:
         parser, rows_help="completions per prompt (GRPO's group)", tokens_help="tokens decoded per completion"
     )
     add_arguments(parser, RESULTS / "performance" / "bench_decode.json", DOCS / "performance.md")
+    parser.add_argument(
+        "--llama-cpp", nargs="+", default=[], metavar="GGUF",
+        help="GGUF exports of --model to sample the same group with in llama.cpp (the deploy extra)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    results = measured(args, lambda: measure(args.model, args.rows, args.tokens, args.repeats, args.threads))
-    publish(args, {"bench_decode": page_tables(results)})
+    results = measured(
+        args,
+        lambda: measure(args.model, args.rows, args.tokens, args.repeats, args.threads, args.llama_cpp),
+    )
+    publish(args, {args.results.stem: page_tables(results)})  # each saved measurement has its own block
 
 
 if __name__ == "__main__":
