@@ -91,7 +91,7 @@ class RunConfig:
 
         > Parameters that both training stages share
 
-        micro_batch_size, max_grad_norm
+        micro_batch_size, max_grad_norm, mixed_precision
 
         > Parameters that control pruning (the --prune-* flags are bpf_prune.PruneConfig's fields)
 
@@ -315,6 +315,17 @@ class RunConfig:
     )
     max_grad_norm: float = field(
         default=0.1, metadata=_help("training", "Gradient clipping of both stages.")
+    )
+    mixed_precision: str = field(
+        default="no",
+        metadata=_help(
+            "training",
+            "Matrix products of the training passes: 'no' (the weights' dtype) or 'bf16' (bfloat16 under "
+            "torch.autocast: SFT's loss and GRPO's log-probabilities; weights, gradients, optimizer state, "
+            "generation, evaluation and pruning's importance stay in the weights' dtype). Not exact; several times faster on CPUs "
+            "with bfloat16 instructions (benchmarks/bench_mixed_precision.py).",
+            ("no", "bf16"),
+        ),
     )
 
     # Parameters that control pruning

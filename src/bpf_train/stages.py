@@ -20,6 +20,7 @@ import tempfile
 import time
 import warnings
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -194,7 +195,7 @@ def _common(config: RunConfig, folder: Path, steps: int, learning_rate: float) -
         "report_to": config.report_to,
         "seed": config.seed,
         "use_cpu": not cuda,
-        "bf16": cuda and config.dtype == "bfloat16",
+        "bf16": cuda and (config.dtype == "bfloat16" or config.mixed_precision == "bf16"),
         "fp16": cuda and config.dtype == "float16",
         "activation_checkpointing": False,
         "disable_tqdm": True,
@@ -285,7 +286,7 @@ def run_sft(
         callbacks=[*prune, StageClock(), *extra_callbacks],
         peft_config=_lora(config) if resume is None else None,
     )
-    return _fit(trainer, prune, resume, tokenizer, folder)
+    return _fit(trainer, prune, resume, tokenizer, folder, config.mixed_precision)
 
 
 def run_rl(
@@ -351,7 +352,7 @@ def run_rl(
         peft_config=_lora(config) if resume is None else None,
     )
     try:
-        return _fit(trainer, prune, resume, tokenizer, folder)
+        return _fit(trainer, prune, resume, tokenizer, folder, config.mixed_precision)
     finally:
         rewards.close()
         vars(model).pop("generate", None)  # the timing wrapper
@@ -399,7 +400,48 @@ def _lora(config: RunConfig):
     )
 
 
-def _fit(trainer, prune: list[BPFCallback], resume: Path | None, tokenizer, folder: Path):
+TRAINING_PASSES = ("compute_loss", "_get_per_token_logps_and_entropies")
+"""The trainer methods whose products ``mixed_precision='bf16'`` runs in bfloat16: the loss of either trainer,
+and GRPO's log-probabilities of the policy, the old policy and the KL reference. Generation is not among them:
+decoding a few rows is bound by reading the weights, and bfloat16 copies made per product only slow it down."""
+
+
+@contextmanager
+def _cpu_autocast(trainer, mixed_precision: str) -> Iterator[None]:
+    """While the trainer trains on a CPU with ``mixed_precision='bf16'``, its :data:`TRAINING_PASSES` run
+    under ``torch.autocast('cpu', torch.bfloat16)`` (the backward pass follows the forward's casts) and hand
+    back their tensors in float32. On CUDA the trainer's own ``bf16`` does it."""
+    if mixed_precision != "bf16" or trainer.accelerator.device.type != "cpu":
+        yield
+        return
+    wrapped = [name for name in TRAINING_PASSES if hasattr(trainer, name)]
+    for name in wrapped:
+        setattr(trainer, name, _in_bfloat16(getattr(trainer, name)))
+    try:
+        yield
+    finally:
+        for name in wrapped:
+            vars(trainer).pop(name)
+
+
+def _in_bfloat16(method):
+    """``method`` run under CPU bfloat16 autocast, the floating-point tensors it returns in float32."""
+
+    def as_float(value):
+        return value.float() if isinstance(value, torch.Tensor) and value.is_floating_point() else value
+
+    @functools.wraps(method)
+    def wrapper(*args, **kwargs):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = method(*args, **kwargs)
+        return tuple(map(as_float, out)) if isinstance(out, tuple) else as_float(out)
+
+    return wrapper
+
+
+def _fit(
+    trainer, prune: list[BPFCallback], resume: Path | None, tokenizer, folder: Path, mixed_precision: str = "no"
+):
     """Train (resuming from ``resume``), then save the final model from the main process only (a save cut
     off, e.g. by a full disk, leaves no ``final`` folder, so the stage resumes from its last checkpoint).
 
@@ -408,7 +450,7 @@ def _fit(trainer, prune: list[BPFCallback], resume: Path | None, tokenizer, fold
     """
     for callback in prune:
         callback.attach(trainer)
-    with labelled_positions_only():
+    with labelled_positions_only(), _cpu_autocast(trainer, mixed_precision):
         trainer.train(resume_from_checkpoint=str(resume) if resume else None)
     model = trainer.model
     if hasattr(model, "merge_and_unload"):

@@ -100,6 +100,28 @@ def test_grpo_trains_each_generation_num_iterations_times_and_prunes_between_gen
     assert math.isfinite(results["eval"]["avg_improve"])
 
 
+def test_bf16_mixed_precision_trains_in_bfloat16_and_generates_and_keeps_weights_in_float32(tmp_path, tiny_model_dir):
+    """(A pruning recipe's Taylor importance is computed in float32: its loss is not a training pass.)"""
+    calls = set()  # (gradients on, CPU autocast on, output dtype) of every nn.Linear call in this process
+
+    def record(module, _inputs, output):
+        if isinstance(module, torch.nn.Linear):
+            calls.add((torch.is_grad_enabled(), torch.is_autocast_enabled("cpu"), output.dtype))
+
+    hook = torch.nn.modules.module.register_module_forward_hook(record)
+    try:
+        config = config_for(tmp_path, tiny_model_dir, "dense", mixed_precision="bf16", num_iterations=2)
+        results = run(config)
+    finally:
+        hook.remove()
+    assert {call for call in calls if call[0]} == {(True, True, torch.bfloat16)}  # every pass that trains
+    assert (False, True, torch.bfloat16) in calls  # GRPO's old-policy log-probabilities, as the loss's
+    assert (False, False, torch.float32) in calls  # generation and evaluation
+    final = load_pruned(config.folder / "rl" / "final")
+    assert {p.dtype for p in final.parameters()} == {torch.float32}
+    assert math.isfinite(results["eval"]["avg_improve"])
+
+
 def test_a_run_on_composed_relative_commands_trains_and_evaluates_them(tmp_path, tiny_model_dir):
     suite = {"target_speeds": "relative", "behaviors": ["smooth+refvel", "reverse"]}  # conditions: tested in the env
     results = run(config_for(tmp_path, tiny_model_dir, "dense", **suite))
