@@ -53,21 +53,29 @@ def _pass(model, batch) -> torch.Tensor:
     return out.log_probs.detach()
 
 
-def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int) -> dict:
-    """Both batches' training-pass times with the head over every position and over the labelled ones."""
+def training_batches(model_spec: str, rows: int, tokens: int, repeats: int, threads: int, temperature: float):
+    """The model in training mode with TRL's fused LM head, the two batches as ``(name, batch, prompt read
+    once)``, the record's header, and the function that stops reading the prompt once (call it before the
+    SFT micro-batch, the second batch)."""
     torch.set_num_threads(threads)
     model, tokenizer = load_model(model_spec)
     model.train()
-    add_fused_lm_head(model, temperature=0.7, outputs=("log_probs", "entropy"))
+    add_fused_lm_head(model, temperature=temperature, outputs=("log_probs", "entropy"))
     pad = tokenizer.pad_token_id
     group = _batch([training_prompt_ids(tokenizer, 0)] * rows, tokens, pad)
     micro_batch = _batch([training_prompt_ids(tokenizer, seed) for seed in range(rows)], tokens, pad)
-    results = {
+    header = {
         "model": model_spec, "params": sum(p.numel() for p in model.parameters()), "threads": threads,
         "rows": rows, "tokens": tokens, "repeats": repeats, "batches": [],
     }  # fmt: skip
     unshare = share_prompt_forward(model.base_model)
-    for name, batch, shared in (("GRPO group", group, True), ("SFT micro-batch", micro_batch, False)):
+    return model, [("GRPO group", group, True), ("SFT micro-batch", micro_batch, False)], header, unshare
+
+
+def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int) -> dict:
+    """Both batches' training-pass times with the head over every position and over the labelled ones."""
+    model, batches, results, unshare = training_batches(model_spec, rows, tokens, repeats, threads, 0.7)
+    for name, batch, shared in batches:
         if not shared:
             unshare()
         times = {False: [], True: []}
@@ -87,23 +95,35 @@ def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int)
     return results
 
 
+def describe(results: dict) -> str:
+    """The page's line on the model, threads and batches."""
+    return (
+        f"`{results['model']}`, {results['params'] / 1e6:.1f} M parameters, {results['threads']} threads; "
+        f"forward and backward through TRL's fused LM head, {results['rows']} rows with {results['tokens']} "
+        f"labelled answer tokens each; lower quartile of {results['repeats']} runs."
+    )
+
+
+def batch_label(results: dict, batch: dict) -> str:
+    """A batch's name and shape, e.g. ``GRPO group (4 x 349 tokens, the prompt read once)``."""
+    shape = f"{results['rows']} x {batch['width']} tokens" + (
+        ", the prompt read once" if batch["prompt_read_once"] else ""
+    )
+    return f"{batch['batch']} ({shape})"
+
+
 def page_table(results: dict) -> str:
     """Each batch's training pass with the head over every position and over the labelled ones."""
     lines = [
-        f"`{results['model']}`, {results['params'] / 1e6:.1f} M parameters, {results['threads']} threads; "
-        f"forward and backward through TRL's fused LM head, {results['rows']} rows with {results['tokens']} "
-        f"labelled answer tokens each; lower quartile of {results['repeats']} runs.",
+        describe(results),
         "",
         "| batch | every position | labelled only | ratio | largest log-probability difference |",
         "|---|---:|---:|---:|---:|",
     ]
     for batch in results["batches"]:
-        shape = f"{results['rows']} x {batch['width']} tokens" + (
-            ", the prompt read once" if batch["prompt_read_once"] else ""
-        )
         every, labelled = batch["every_position_s"], batch["labelled_only_s"]
         lines.append(
-            f"| {batch['batch']} ({shape}) | {every:.2f} s | {labelled:.2f} s | {every / labelled:.2f} "
+            f"| {batch_label(results, batch)} | {every:.2f} s | {labelled:.2f} s | {every / labelled:.2f} "
             f"| {batch['max_abs_log_prob_difference']:.1e} |"
         )
     return "\n".join(lines)

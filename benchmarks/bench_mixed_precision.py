@@ -22,12 +22,9 @@ import argparse
 import time
 
 import torch
-from trl.trainer.utils import add_fused_lm_head
 
-from bench_decode import load_model, training_prompt_ids
-from bench_lm_head import _batch, _pass
+from bench_lm_head import _pass, batch_label, describe, training_batches
 from bench_results import DOCS, RESULTS, add_arguments, add_model_arguments, measured, publish
-from bpf_train.speedups.generation import share_prompt_forward
 from bpf_train.speedups.lm_head import labelled_positions_only
 
 
@@ -37,20 +34,9 @@ def _gradient(model) -> torch.Tensor:
 
 def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int) -> dict:
     """Both batches' training-pass times, log-probabilities and gradients in float32 and in bfloat16."""
-    torch.set_num_threads(threads)
-    model, tokenizer = load_model(model_spec)
-    model.train()
-    add_fused_lm_head(model, temperature=1.0, outputs=("log_probs", "entropy"))
-    pad = tokenizer.pad_token_id
-    group = _batch([training_prompt_ids(tokenizer, 0)] * rows, tokens, pad)
-    micro_batch = _batch([training_prompt_ids(tokenizer, seed) for seed in range(rows)], tokens, pad)
-    results = {
-        "model": model_spec, "params": sum(p.numel() for p in model.parameters()), "threads": threads,
-        "rows": rows, "tokens": tokens, "repeats": repeats, "batches": [],
-    }  # fmt: skip
-    unshare = share_prompt_forward(model.base_model)
+    model, batches, results, unshare = training_batches(model_spec, rows, tokens, repeats, threads, 1.0)
     with labelled_positions_only():
-        for name, batch, shared in (("GRPO group", group, True), ("SFT micro-batch", micro_batch, False)):
+        for name, batch, shared in batches:
             if not shared:
                 unshare()
             times, log_probs, gradients = {False: [], True: []}, {}, {}
@@ -62,11 +48,12 @@ def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int)
                         times[bf16].append(time.perf_counter() - start)
                     gradients[bf16] = _gradient(model)
             fp32, bf16 = (sorted(times[b])[len(times[b]) // 4] for b in (False, True))
+            difference = (log_probs[True] - log_probs[False]).abs()
             results["batches"].append({
                 "batch": name, "width": batch["input_ids"].shape[1], "prompt_read_once": shared,
                 "float32_s": fp32, "bfloat16_s": bf16,
-                "max_abs_log_prob_difference": (log_probs[True] - log_probs[False]).abs().max().item(),
-                "mean_abs_log_prob_difference": (log_probs[True] - log_probs[False]).abs().mean().item(),
+                "max_abs_log_prob_difference": difference.max().item(),
+                "mean_abs_log_prob_difference": difference.mean().item(),
                 "gradient_cosine": torch.nn.functional.cosine_similarity(
                     gradients[True], gradients[False], dim=0
                 ).item(),
@@ -77,21 +64,16 @@ def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int)
 def page_table(results: dict) -> str:
     """Each batch's training pass in float32 and under bfloat16 autocast."""
     lines = [
-        f"`{results['model']}`, {results['params'] / 1e6:.1f} M parameters, {results['threads']} threads; "
-        f"forward and backward through TRL's fused LM head, {results['rows']} rows with {results['tokens']} "
-        f"labelled answer tokens each; lower quartile of {results['repeats']} runs.",
+        describe(results),
         "",
         "| batch | float32 | bfloat16 autocast | ratio | log-probability difference, mean / largest "
         "| gradient cosine |",
         "|---|---:|---:|---:|---:|---:|",
     ]
     for batch in results["batches"]:
-        shape = f"{results['rows']} x {batch['width']} tokens" + (
-            ", the prompt read once" if batch["prompt_read_once"] else ""
-        )
         fp32, bf16 = batch["float32_s"], batch["bfloat16_s"]
         lines.append(
-            f"| {batch['batch']} ({shape}) | {fp32:.2f} s | {bf16:.2f} s | {fp32 / bf16:.2f} "
+            f"| {batch_label(results, batch)} | {fp32:.2f} s | {bf16:.2f} s | {fp32 / bf16:.2f} "
             f"| {batch['mean_abs_log_prob_difference']:.3f} / {batch['max_abs_log_prob_difference']:.2f} "
             f"| {batch['gradient_cosine']:.4f} |"
         )
