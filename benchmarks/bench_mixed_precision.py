@@ -28,8 +28,15 @@ from bench_results import DOCS, RESULTS, add_arguments, add_model_arguments, mea
 from bpf_train.speedups.lm_head import labelled_positions_only
 
 
-def _gradient(model) -> torch.Tensor:
-    return torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None]).double()
+def _gradient(model) -> list[torch.Tensor]:
+    return [p.grad.clone() for p in model.parameters() if p.grad is not None]
+
+
+def _cosine(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
+    """Cosine between two gradients, each a list of tensors taken as one vector (sums in float64)."""
+    dot = sum((x.double() * y.double()).sum() for x, y in zip(a, b, strict=True))
+    norms = [sum((x.double() ** 2).sum() for x in g).sqrt() for g in (a, b)]
+    return (dot / (norms[0] * norms[1])).item()
 
 
 def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int) -> dict:
@@ -54,9 +61,7 @@ def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int)
                 "float32_s": fp32, "bfloat16_s": bf16,
                 "max_abs_log_prob_difference": difference.max().item(),
                 "mean_abs_log_prob_difference": difference.mean().item(),
-                "gradient_cosine": torch.nn.functional.cosine_similarity(
-                    gradients[True], gradients[False], dim=0
-                ).item(),
+                "gradient_cosine": _cosine(gradients[True], gradients[False]),
             })  # fmt: skip
     return results
 
