@@ -3,6 +3,7 @@
     python benchmarks/bench_train.py                                  # a fresh cpu-quick bpf-sft-rl run (~20 min)
     python benchmarks/bench_train.py --preset cpu-quick cpu-rl --recipe dense   # both shapes, side by side
     python benchmarks/bench_train.py --run-dir runs/x runs/y          # the figures of finished runs
+    python benchmarks/bench_train.py --compare mixed_precision=bf16   # cpu-quick as is, then with bf16
 
 An RL step is split into generation (transformers ``generate`` inside TRL), rewards (closed-loop
 simulations in the reward worker processes), pruning (events only) and the rest: the policy's forward and
@@ -11,8 +12,8 @@ second of the RL stage (every step's whole time, pruning events included): gener
 tokens) and trained tokens (prompt and completion tokens of the batches the policy trained on, TRL's
 ``num_tokens``, times GRPO's ``num_iterations``: the passes over each generated batch). Several presets or run folders are
 reported side by side; run them in one invocation, alone on the machine, so that the rates compare. Saves
-benchmarks/results/performance/bench_train.json and writes the table into docs/performance.md (block
-``bench_train``; ``--from-results`` renders it again).
+benchmarks/results/performance/bench_train.json (``--results``) and writes the table into docs/performance.md (the block
+named as the results file, ``bench_train``; ``--from-results`` renders it again).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_learning import _setting
 from bench_results import DOCS, RESULTS, add_arguments, measured, publish
 from bpf_train.config import RunConfig, resolve
 from bpf_train.presets import PRESETS
@@ -61,8 +63,9 @@ def rates(log: list[dict], completions_per_step: int, num_iterations: int = 1) -
     return {"generated tokens/s": generated / seconds, "trained tokens/s": trained / seconds}
 
 
-def describe(folder: Path) -> dict[str, float]:
-    """Print a finished run's figures; return its RL stage's shape and rates."""
+def describe(folder: Path, name: str | None = None) -> dict[str, float]:
+    """Print a finished run's figures; return its RL stage's shape and rates (the row named ``name``, or the
+    run's preset)."""
     results = json.loads((folder / "results.json").read_text())
     config = RunConfig.from_dict(results["config"])
     log = json.loads((folder / "rl" / "log.json").read_text())
@@ -94,19 +97,28 @@ def describe(folder: Path) -> dict[str, float]:
     if config.num_iterations > 1:
         shape += f", each generation trained {config.num_iterations} times"
     rows = rates(log, completions, config.num_iterations)
-    return {"run": str(config.preset or folder), "shape": shape, **figures, **rows}
+    return {"run": name or str(config.preset or folder), "shape": shape, **figures, **rows}
 
 
 def measure(args: argparse.Namespace) -> dict:
-    """Train the presets' runs (unless ``--run-dir``) and describe each."""
-    folders = args.run_dir
-    if folders is None:
+    """Train the presets' runs (unless ``--run-dir``), each as is and with each ``--compare`` setting, and
+    describe each."""
+    if args.run_dir is not None:
+        runs = [(folder, None) for folder in args.run_dir]
+    else:
         scratch = Path(tempfile.mkdtemp(prefix="bench-train-"))
-        folders = []
+        runs = []
         for preset in args.preset:
-            folders.append(scratch / preset)
-            run(resolve(preset, overrides={"recipe": args.recipe, "run_dir": str(folders[-1])}))
-    return {"rows": [{**describe(folder), "folder": str(folder)} for folder in folders]}
+            for setting in [None, *args.compare]:
+                overrides = {"recipe": args.recipe}
+                name = preset
+                if setting is not None:
+                    overrides[setting[0]] = setting[1]
+                    name = f"{preset}, {setting[0]}={setting[1]}"
+                folder = scratch / name.replace(", ", "-").replace("=", "-")
+                run(resolve(preset, overrides={**overrides, "run_dir": str(folder)}))
+                runs.append((folder, name))
+    return {"rows": [{**describe(folder, name), "folder": str(folder)} for folder, name in runs]}
 
 
 def page_table(record: dict) -> str:
@@ -133,10 +145,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--preset", nargs="+", default=["cpu-quick"], choices=tuple(PRESETS),
                         help="train a fresh run of each, one after the other")  # fmt: skip
     parser.add_argument("--recipe", default="bpf-sft-rl")
+    parser.add_argument("--compare", type=_setting, action="append", default=[], metavar="KEY=VALUE",
+                        help="train each preset once more with this RunConfig setting (repeatable)")  # fmt: skip
     add_arguments(parser, RESULTS / "performance" / "bench_train.json", DOCS / "performance.md")
     args = parser.parse_args(argv)
     record = measured(args, lambda: measure(args))
-    publish(args, {"bench_train": page_table(record)})
+    publish(args, {args.results.stem: page_table(record)})  # each saved measurement has its own block
 
 
 if __name__ == "__main__":
