@@ -129,15 +129,20 @@ def page_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+def add_batch_arguments(parser: argparse.ArgumentParser) -> None:
+    """The model and the two batches' shape: ``--model``, ``--rows``, ``--tokens``, ``--repeats``, ``--threads``."""
     add_model_arguments(
         parser,
         rows_help="rows per batch (GRPO's group, SFT's micro-batch)",
         tokens_help="answer tokens per row",
     )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_batch_arguments(parser)
     add_arguments(parser, RESULTS / "performance" / "bench_lm_head.json", DOCS / "performance.md")
     args = parser.parse_args(argv)
     results = measured(args, lambda: measure(args.model, args.rows, args.tokens, args.repeats, args.threads))

@@ -23,8 +23,8 @@ import time
 
 import torch
 
-from bench_lm_head import _pass, batch_label, describe, training_batches
-from bench_results import DOCS, RESULTS, add_arguments, add_model_arguments, measured, publish
+from bench_lm_head import _pass, add_batch_arguments, batch_label, describe, training_batches
+from bench_results import DOCS, RESULTS, add_arguments, measured, publish
 from bpf_train.speedups.lm_head import labelled_positions_only
 
 
@@ -89,11 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    add_model_arguments(
-        parser,
-        rows_help="rows per batch (GRPO's group, SFT's micro-batch)",
-        tokens_help="answer tokens per row",
-    )
+    add_batch_arguments(parser)
     parser.set_defaults(rows=16, tokens=131)
     add_arguments(parser, RESULTS / "performance" / "bench_mixed_precision.json", DOCS / "performance.md")
     args = parser.parse_args(argv)
