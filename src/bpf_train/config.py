@@ -322,8 +322,8 @@ class RunConfig:
             "training",
             "Matrix products of the training passes: 'no' (the weights' dtype) or 'bf16' (bfloat16 under "
             "torch.autocast: SFT's loss and GRPO's log-probabilities; weights, gradients, optimizer state, "
-            "generation, evaluation and pruning's importance stay in the weights' dtype). Not exact; several times faster on CPUs "
-            "with bfloat16 instructions (benchmarks/bench_mixed_precision.py).",
+            "generation, evaluation and pruning's importance stay in the weights' dtype). Not exact: on the "
+            "main job it ran SFT 1.64x faster and cost score (docs/performance.md, 'Mixed precision').",
             ("no", "bf16"),
         ),
     )
