@@ -54,30 +54,33 @@ def _pass(model, batch) -> torch.Tensor:
 
 
 def training_batches(model_spec: str, rows: int, tokens: int, repeats: int, threads: int, temperature: float):
-    """The model in training mode with TRL's fused LM head, the two batches as ``(name, batch, prompt read
-    once)``, the record's header, and the function that stops reading the prompt once (call it before the
-    SFT micro-batch, the second batch)."""
+    """The model in training mode with TRL's fused LM head, the record's header, and the two batches as
+    ``(name, batch, prompt read once)``: the GRPO group while its prompt is read once, then the SFT
+    micro-batch after prompt sharing is undone."""
     torch.set_num_threads(threads)
     model, tokenizer = load_model(model_spec)
     model.train()
     add_fused_lm_head(model, temperature=temperature, outputs=("log_probs", "entropy"))
     pad = tokenizer.pad_token_id
-    group = _batch([training_prompt_ids(tokenizer, 0)] * rows, tokens, pad)
-    micro_batch = _batch([training_prompt_ids(tokenizer, seed) for seed in range(rows)], tokens, pad)
     header = {
         "model": model_spec, "params": sum(p.numel() for p in model.parameters()), "threads": threads,
         "rows": rows, "tokens": tokens, "repeats": repeats, "batches": [],
     }  # fmt: skip
-    unshare = share_prompt_forward(model.base_model)
-    return model, [("GRPO group", group, True), ("SFT micro-batch", micro_batch, False)], header, unshare
+
+    def batches():
+        unshare = share_prompt_forward(model.base_model)
+        yield "GRPO group", _batch([training_prompt_ids(tokenizer, 0)] * rows, tokens, pad), True
+        unshare()
+        micro_batch = _batch([training_prompt_ids(tokenizer, seed) for seed in range(rows)], tokens, pad)
+        yield "SFT micro-batch", micro_batch, False
+
+    return model, header, batches()
 
 
 def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int) -> dict:
     """Both batches' training-pass times with the head over every position and over the labelled ones."""
-    model, batches, results, unshare = training_batches(model_spec, rows, tokens, repeats, threads, 0.7)
+    model, results, batches = training_batches(model_spec, rows, tokens, repeats, threads, 0.7)
     for name, batch, shared in batches:
-        if not shared:
-            unshare()
         times = {False: [], True: []}
         log_probs = {}
         for _ in range(repeats):

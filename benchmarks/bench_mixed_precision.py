@@ -41,11 +41,9 @@ def _cosine(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
 
 def measure(model_spec: str, rows: int, tokens: int, repeats: int, threads: int) -> dict:
     """Both batches' training-pass times, log-probabilities and gradients in float32 and in bfloat16."""
-    model, batches, results, unshare = training_batches(model_spec, rows, tokens, repeats, threads, 1.0)
+    model, results, batches = training_batches(model_spec, rows, tokens, repeats, threads, 1.0)
     with labelled_positions_only():
         for name, batch, shared in batches:
-            if not shared:
-                unshare()
             times, log_probs, gradients = {False: [], True: []}, {}, {}
             for _ in range(repeats):
                 for bf16 in (False, True):

@@ -440,7 +440,7 @@ def _in_bfloat16(method):
 
 
 def _fit(
-    trainer, prune: list[BPFCallback], resume: Path | None, tokenizer, folder: Path, mixed_precision: str = "no"
+    trainer, prune: list[BPFCallback], resume: Path | None, tokenizer, folder: Path, mixed_precision: str
 ):
     """Train (resuming from ``resume``), then save the final model from the main process only (a save cut
     off, e.g. by a full disk, leaves no ``final`` folder, so the stage resumes from its last checkpoint).
