@@ -20,7 +20,8 @@ delay, start speed and track drawn per episode) and the evaluation commands (``s
   episode's prompt (greedy, in each run's prompt and answer style); the row pools the seeds' episodes, the note
   gives each seed's AvgImprove. ``--llm-only`` adds it to the saved table without driving the other rows again.
   A run's answers are kept in its folder (``headroom-answers.json``) and driven again, not generated again,
-  while the prompts and the final model's weights are unchanged.
+  while the prompts and the final model's weights are unchanged. ``--sb3-only`` likewise trains and drives the
+  sb3 row again (``--sb3-timesteps``) and keeps the others.
 
 The candidates are the reference rule, the defaults, and ``--candidates - 2`` seeded random edits of
 the reference rule (1 to 4 parameters each scaled by a log-uniform factor in [1/3, 3]; for refvel the
@@ -260,6 +261,39 @@ def llm_row(runs: list[Path], names, seeds, common: dict) -> tuple[dict, str, di
     return row(f"LLM: {', '.join(run.name for run in runs)}", "llm", pooled), sentence, speeds
 
 
+def sb3_row(timesteps: int, names, seeds, common: dict) -> tuple[dict, str]:
+    """The ``sb3`` row: PPO (:func:`sb3_tune_mpc.train`, seed 0) trained for ``timesteps`` one-episode steps
+    under the training conditions, then acting deterministically on the held-out episodes; and a sentence
+    with its budget and time."""
+    started = time.time()
+    model = sb3_tune_mpc.train("ppo", timesteps, seed=0, config={"conditions": "train", **common})
+    numeric = sb3_tune_mpc.numeric_env({"conditions": "held_out", "split": "eval", **common})
+    gains: dict[str, list[float]] = {b: [] for b in names}
+    for b in names:
+        for seed in seeds:
+            observation, _ = numeric.reset(seed=seed, options={"behavior": b})
+            gains[b].append(numeric.step(model.predict(observation, deterministic=True)[0])[4]["improvement"])
+    numeric.close()
+    sentence = (
+        f"PPO trained for {timesteps} steps (one episode each) under the training conditions, seed 0; "
+        f"trained and driven in {time.time() - started:.0f} s."
+    )
+    return row(f"SB3 PPO, {timesteps} steps", "sb3", {b: np.array(v) for b, v in gains.items()}), sentence
+
+
+KINDS = ("default", "reference", "single_answer", "oracle", "sb3", "llm")
+"""The rows' order in the table."""
+
+
+def replace_row(rows: list[dict], new: dict) -> list[dict]:
+    """``rows`` with ``new`` in place of the row of its kind (added if there is none), in :data:`KINDS` order."""
+    return sorted([*(r for r in rows if r["kind"] != new["kind"]), new], key=lambda r: KINDS.index(r["kind"]))
+
+
+def command_line() -> str:
+    return " ".join(["python benchmarks/headroom.py", *sys.argv[1:]])
+
+
 def markdown(rows: list[dict], note: str) -> str:
     names = list(rows[0]["per_behavior"])
     lines = [
@@ -296,6 +330,9 @@ def main() -> None:
     parser.add_argument("--llm", type=Path, nargs="+", default=[], help="trained run folders (one per seed): the llm row")
     parser.add_argument("--llm-only", action="store_true", help="add the llm row to the saved table, driving nothing else")
     parser.add_argument(
+        "--sb3-only", action="store_true", help="train and drive the sb3 row again into the saved table, nothing else"
+    )
+    parser.add_argument(
         "--out", type=Path, default=None,
         help="default: headroom.json, with -grid for grid and -paper for the paper's suite",
     )
@@ -309,15 +346,22 @@ def main() -> None:
     common = {"duration": args.duration, "warmup": args.warmup, "target_speeds": args.target_speeds, "behaviors": names}
     held_seeds = range(HELD_OUT_SEED, HELD_OUT_SEED + args.episodes)
     details_path = out.with_name(out.stem + "-episodes.json")
-    if args.llm_only:  # the saved table and note, the llm row measured again
-        if not args.llm:
+    if args.llm_only or args.sb3_only:  # the saved table and note, one row measured again
+        if args.llm_only and not args.llm:
             parser.error("--llm-only needs --llm RUN [RUN ...]")
-        rows = [r for r in json.loads(out.read_text()) if r["kind"] != "llm"]
+        if args.sb3_only and not args.sb3_timesteps:
+            parser.error("--sb3-only needs --sb3-timesteps N with N > 0")
+        rows = json.loads(out.read_text())
         details = json.loads(details_path.read_text())
         seeds = sorted({episode["seed"] for episode in details["held_out_episodes"]})  # the saved table's
-        llm, sentence, speeds = llm_row(args.llm, names, seeds, common)
-        details = {**details, "llm_note": sentence, "llm_speeds": speeds}
-        publish(args, out, details_path, suffix, [*rows, llm], details)
+        if args.sb3_only:
+            sb3, sentence = sb3_row(args.sb3_timesteps, names, seeds, common)
+            rows = replace_row(rows, sb3)
+            details["sb3_note"] = f"The SB3 row measured again by `{command_line()}`: {sentence}"
+        if args.llm_only:
+            llm, details["llm_note"], details["llm_speeds"] = llm_row(args.llm, names, seeds, common)
+            rows = replace_row(rows, llm)
+        publish(args, out, details_path, suffix, rows, details)
         return
     held_out = gym.make("RaceLLM-v0", conditions="held_out", split="eval", **common)
     train = gym.make("RaceLLM-v0", conditions="train", split="train", **common)
@@ -355,30 +399,22 @@ def main() -> None:
         row("best single answer per behaviour", "single_answer", gains["single"], done["single"]),
         row("per-situation oracle", "oracle", gains["oracle"], done["oracle"]),
     ]
-    if args.sb3_timesteps:
-        model = sb3_tune_mpc.train("ppo", args.sb3_timesteps, seed=0, config={"conditions": "train", **common})
-        numeric = sb3_tune_mpc.numeric_env({"conditions": "held_out", "split": "eval", **common})
-        sb3 = {b: [] for b in names}
-        for b in names:
-            for seed in held_seeds:
-                observation, _ = numeric.reset(seed=seed, options={"behavior": b})
-                info = numeric.step(model.predict(observation, deterministic=True)[0])[4]
-                sb3[b].append(info["improvement"])
-        rows.append(row(f"SB3 PPO, {args.sb3_timesteps} steps", "sb3", {b: np.array(v) for b, v in sb3.items()}))
-
     details = {"candidates": pool, "base_speeds": bases, "single_answers": chosen, "held_out_episodes": record}
+    if args.sb3_timesteps:
+        sb3, sentence = sb3_row(args.sb3_timesteps, names, held_seeds, common)
+        rows.append(sb3)
+        details["sb3_note"] = f"SB3 row: {sentence}"
     if args.llm:
         llm, details["llm_note"], details["llm_speeds"] = llm_row(args.llm, names, held_seeds, common)
         rows.append(llm)
     completion = float(np.mean([done["default"][b].mean() for b in names]))
     gap = rows[3]["avg_improve"] - rows[2]["avg_improve"]
-    command = " ".join(["python benchmarks/headroom.py", *sys.argv[1:]])
     details["note"] = (
-        f"`{command}`: commands with a speed {'relative to the current speed' if relative else 'naming it'}, "
+        f"`{command_line()}`: commands with a speed {'relative to the current speed' if relative else 'naming it'}, "
         f"{args.episodes} held-out episodes per behaviour, {args.train_episodes} training episodes "
         f"per behaviour for the single-answer search, {args.candidates} candidates, "
         f"{'one lap' if args.duration is None else f'{args.duration:g} s'} driven after a {args.warmup:g} s "
-        f"warm-up, PPO {args.sb3_timesteps} steps; {time.time() - started:.0f} s. "
+        f"warm-up; {time.time() - started:.0f} s. "
         f"Oracle - best single answer: {gap:+.1f} points (target >= {TARGET_GAP:g}: "
         f"{'met' if gap >= TARGET_GAP else 'missed'}). The default MPC finishes {completion:.0%} of the held-out "
         f"episodes on the track (target >= {TARGET_COMPLETION:.0%}: {'met' if completion >= TARGET_COMPLETION else 'missed'}). "
@@ -392,7 +428,7 @@ def publish(args, out: Path, details_path: Path, suffix: str, rows: list[dict], 
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=1) + "\n")
     details_path.write_text(json.dumps(details, indent=1) + "\n")
-    note = " ".join(filter(None, (details["note"], details.get("llm_note"))))
+    note = " ".join(filter(None, (details["note"], details.get("sb3_note"), details.get("llm_note"))))
     write_block(args.page, "conditions", conditions.markdown_table())
     write_block(args.page, f"headroom{suffix}", markdown(rows, note))
     print(markdown(rows, note))

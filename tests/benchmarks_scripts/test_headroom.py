@@ -19,3 +19,11 @@ def test_saved_answers_come_back_only_for_the_same_prompts_limit_and_weights(tmp
     assert headroom.saved_answers(tmp_path, prompts, 224) is None
     os.utime(weights, ns=(0, 0))  # the model was trained again
     assert headroom.saved_answers(tmp_path, prompts, 192) is None
+
+
+def test_a_row_measured_again_takes_its_kinds_place_and_the_table_keeps_its_order():
+    rows = [{"kind": k, "name": k} for k in ("default", "reference", "single_answer", "oracle", "sb3", "llm")]
+    again = headroom.replace_row(rows, {"kind": "sb3", "name": "sb3 again"})
+    assert [r["name"] for r in again] == ["default", "reference", "single_answer", "oracle", "sb3 again", "llm"]
+    without_sb3 = [r for r in rows if r["kind"] != "sb3"]
+    assert headroom.replace_row(without_sb3, {"kind": "sb3", "name": "new"})[4]["name"] == "new"

@@ -35,8 +35,8 @@ class LlamaCppRunner:
     ``logits_all`` keeps the logits of every position (needed by :meth:`logits`); ``exact_kv`` keeps the KV
     cache in F32 instead of llama.cpp's default F16, for comparisons against transformers. ``extra_buffers``
     lets llama.cpp move weights into its extra CPU layouts (AMX tiles, repacked blocks); it is off by default
-    because on this project's machine (a Xeon with AMX, in a VM) the AMX kernels crash the process with a
-    segmentation fault for Q8_0 and k-quant models. Use as a context manager or call :meth:`close`.
+    because on some of this project's machines (a Xeon with AMX, in a VM) the AMX kernels crash the process
+    with a segmentation fault for Q8_0 and k-quant models. Use as a context manager or call :meth:`close`.
     """
 
     def __init__(
