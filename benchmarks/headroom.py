@@ -60,6 +60,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
 
 import racellm_env  # noqa: F401  (registers RaceLLM-v0)
 from bpf_train.pages import write_block
@@ -261,12 +262,27 @@ def llm_row(runs: list[Path], names, seeds, common: dict) -> tuple[dict, str, di
     return row(f"LLM: {', '.join(run.name for run in runs)}", "llm", pooled), sentence, speeds
 
 
-def sb3_row(timesteps: int, names, seeds, common: dict) -> tuple[dict, str]:
+class RolloutRewards(BaseCallback):
+    """PPO's training curve: each rollout's mean reward (every step is one episode)."""
+
+    def __init__(self):
+        super().__init__()
+        self.means: list[float] = []
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.means.append(float(self.model.rollout_buffer.rewards.mean()))
+
+
+def sb3_row(timesteps: int, names, seeds, common: dict) -> tuple[dict, str, list[float]]:
     """The ``sb3`` row: PPO (:func:`sb3_tune_mpc.train`, seed 0) trained for ``timesteps`` one-episode steps
-    under the training conditions, then acting deterministically on the held-out episodes; and a sentence
-    with its budget and time."""
+    under the training conditions, then acting deterministically on the held-out episodes; a sentence with
+    its budget, training curve and time; and the curve (each rollout's mean training reward)."""
     started = time.time()
-    model = sb3_tune_mpc.train("ppo", timesteps, seed=0, config={"conditions": "train", **common})
+    curve = RolloutRewards()
+    model = sb3_tune_mpc.train("ppo", timesteps, seed=0, config={"conditions": "train", **common}, callback=curve)
     numeric = sb3_tune_mpc.numeric_env({"conditions": "held_out", "split": "eval", **common})
     gains: dict[str, list[float]] = {b: [] for b in names}
     for b in names:
@@ -275,10 +291,13 @@ def sb3_row(timesteps: int, names, seeds, common: dict) -> tuple[dict, str]:
             gains[b].append(numeric.step(model.predict(observation, deterministic=True)[0])[4]["improvement"])
     numeric.close()
     sentence = (
-        f"PPO trained for {timesteps} steps (one episode each) under the training conditions, seed 0; "
-        f"trained and driven in {time.time() - started:.0f} s."
+        f"PPO trained for {timesteps} steps (one episode each) under the training conditions, seed 0; its mean "
+        f"training reward per rollout of {model.n_steps} episodes (the "
+        f"driving term, stochastic actions) {curve.means[0]:+.2f} in the first, {curve.means[-1]:+.2f} in the "
+        f"last, {max(curve.means):+.2f} at best; trained and driven in {time.time() - started:.0f} s."
     )
-    return row(f"SB3 PPO, {timesteps} steps", "sb3", {b: np.array(v) for b, v in gains.items()}), sentence
+    gains = {b: np.array(v) for b, v in gains.items()}
+    return row(f"SB3 PPO, {timesteps} steps", "sb3", gains), sentence, curve.means
 
 
 KINDS = ("default", "reference", "single_answer", "oracle", "sb3", "llm")
@@ -355,7 +374,7 @@ def main() -> None:
         details = json.loads(details_path.read_text())
         seeds = sorted({episode["seed"] for episode in details["held_out_episodes"]})  # the saved table's
         if args.sb3_only:
-            sb3, sentence = sb3_row(args.sb3_timesteps, names, seeds, common)
+            sb3, sentence, details["sb3_training_reward"] = sb3_row(args.sb3_timesteps, names, seeds, common)
             rows = replace_row(rows, sb3)
             details["sb3_note"] = f"The SB3 row measured again by `{command_line()}`: {sentence}"
         if args.llm_only:
@@ -401,7 +420,7 @@ def main() -> None:
     ]
     details = {"candidates": pool, "base_speeds": bases, "single_answers": chosen, "held_out_episodes": record}
     if args.sb3_timesteps:
-        sb3, sentence = sb3_row(args.sb3_timesteps, names, held_seeds, common)
+        sb3, sentence, details["sb3_training_reward"] = sb3_row(args.sb3_timesteps, names, held_seeds, common)
         rows.append(sb3)
         details["sb3_note"] = f"SB3 row: {sentence}"
     if args.llm:

@@ -32,8 +32,9 @@ def numeric_env(config: dict) -> NumericParams:
     return NumericParams(gym.make("RaceLLM-v0", **config))
 
 
-def train(algo: str, timesteps: int, seed: int, config: dict):
-    """A PPO or SAC model trained for ``timesteps`` one-step episodes of :func:`numeric_env` (``config``)."""
+def train(algo: str, timesteps: int, seed: int, config: dict, callback=None):
+    """A PPO or SAC model trained for ``timesteps`` one-step episodes of :func:`numeric_env` (``config``);
+    ``callback`` is passed to ``learn``."""
     env = numeric_env(config)
     if algo == "ppo":
         model = PPO("MlpPolicy", env, n_steps=128, batch_size=64, learning_rate=1e-3, seed=seed, device="cpu")
@@ -41,7 +42,7 @@ def train(algo: str, timesteps: int, seed: int, config: dict):
         model = SAC("MlpPolicy", env, learning_starts=64, batch_size=64, seed=seed, device="cpu")
     else:
         raise ValueError(f"unknown algorithm {algo!r}; choose ppo or sac")
-    return model.learn(total_timesteps=timesteps)
+    return model.learn(total_timesteps=timesteps, callback=callback)
 
 
 def evaluate(policy, seeds: range, config: dict) -> dict[str, float]:
