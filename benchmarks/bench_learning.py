@@ -197,7 +197,8 @@ def seed_table(groups: dict[tuple[str, int], list[dict]]) -> str:
                 "sft": f"{variant}, {examples} SFT examples in {config['sft_steps']} steps of "
                 f"{config['sft_batch_size']}",
                 "rl": f"+ GRPO ({config['rl_steps']} steps of {config['rl_prompts_per_step']} prompt x "
-                f"{config['num_generations']}, lr {config['rl_learning_rate']:g})",
+                f"{config['num_generations']}, lr {config['rl_learning_rate']:g}"
+                f"{_iterations(config)})",
             }
         for stage, label in labels.items():
             by_seed = {p["seed"]: p[stage] for p in group if stage in p}
@@ -212,6 +213,12 @@ def seed_table(groups: dict[tuple[str, int], list[dict]]) -> str:
             mean = _mean_sd([e["avg_improve"] for e in by_seed.values()])
             rows.append(f"| {label} | {' | '.join(cells)} | {mean} |")
     return "\n".join(rows)
+
+
+def _iterations(config: dict) -> str:
+    """``, each generation trained N times`` where GRPO's ``num_iterations`` is above 1 (older results lack it)."""
+    iterations = config.get("num_iterations", 1)
+    return f", each generation trained {iterations} times" if iterations > 1 else ""
 
 
 def summary_table(groups: dict[tuple[str, int], list[dict]], lines: dict) -> str:

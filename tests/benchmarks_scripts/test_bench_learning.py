@@ -81,3 +81,15 @@ def test_report_of_grpo_runs_states_the_gain_targets_and_draws_the_reward_curve(
         "share of groups with no reward spread 0.00, 0.50; RL stage 10, 10 min (seeds 0, 1)."
     ) in page.read_text()
     assert curve.stat().st_size > 0 and not (tmp_path / "learning.png").exists()
+
+
+def test_report_says_how_many_times_grpo_trained_each_generation(tmp_path, capsys):
+    results = tmp_path / "learning"
+    write_points(results, [(0, 28.0, 50.0)])
+    point = json.loads((results / "sft-128-s0-b4.json").read_text())
+    point["config"] = {**CONFIG, "num_iterations": 2}
+    (results / "sft-128-s0-b4.json").write_text(json.dumps(point))
+    bench_learning.main(["report", "--results", str(results), "--no-page", "--figure", "none"])
+    assert "| + GRPO (8 steps of 1 prompt x 4, lr 1e-05, each generation trained 2 times) | +50.0 ± 0.6 |" in (
+        capsys.readouterr().out
+    )
