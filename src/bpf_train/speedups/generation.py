@@ -4,9 +4,10 @@ TRL's ``GRPOTrainer`` repeats every prompt ``num_generations`` times, hands the 
 ``generate``, which runs the prompt through the model for every copy, and then trains on the same batch,
 prompt rows and all. :func:`share_prompt_prefill` wraps ``generate``: identical rows of the batch are run
 through the model once, the key/value cache of their prompt (all but its last token) is copied to every row,
-and generation continues from it. :func:`share_prompt_forward` does the same for the training pass: a
-batch whose rows begin alike (a group's prompt) runs that prefix once and the rest of every row on top of
-its cache, so the gradient of the prompt's part is computed once instead of once per completion. Both are
+and generation continues from it. :func:`share_prompt_forward` does the same for the training pass (and for
+the old policy's log-probabilities that ``num_iterations`` > 1 scores without gradients): a batch whose rows
+begin alike (a group's prompt) runs that prefix once and the rest of every row on top of its cache, so the
+prompt's part, and its gradient, is computed once instead of once per completion. Both are
 exact: what is sampled is unchanged, and the log-probabilities and gradients agree with the plain pass to
 float rounding (tests/bpf_train/speedups/test_generation.py).
 """
@@ -98,9 +99,9 @@ def share_prompt_forward(backbone: torch.nn.Module) -> Callable[[], None]:
     """Make ``backbone`` (the decoder under the LM head: ``model.base_model``) run the prefixes the rows of a
     training batch share once; returns the function that undoes it.
 
-    Applies while gradients are on, to calls of ``backbone(input_ids=..., attention_mask=...)`` without a
-    cache (TRL's GRPO loss); anything else, and a batch whose rows share fewer than two tokens, goes straight
-    through. Rows that share a prefix (every row: the chat template; a group's rows: their prompt, see
+    Applies to calls of ``backbone(input_ids=..., attention_mask=...)`` without a cache, with gradients (TRL's
+    GRPO loss) or without (the old policy's log-probabilities, which TRL scores when ``num_iterations`` > 1);
+    anything else, and a batch whose rows share fewer than two tokens, goes straight through. Rows that share a prefix (every row: the chat template; a group's rows: their prompt, see
     :func:`_groups`) run it once, for one row with a cache; the cache is copied to each of them (a
     differentiable index), and the rest of the rows run on top of it with the positions the plain pass gives
     them.
@@ -126,7 +127,6 @@ def share_prompt_forward(backbone: torch.nn.Module) -> Callable[[], None]:
         given = {key for key, value in kwargs.items() if value is not None}
         plain = (
             args
-            or not torch.is_grad_enabled()
             or input_ids is None
             or attention_mask is None
             or len(input_ids) < 2

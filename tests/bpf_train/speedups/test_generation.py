@@ -145,12 +145,22 @@ def test_shared_prompt_forward_runs_each_prompt_of_a_mixed_batch_once(model_and_
     assert _shared_pass_calls(model, ids, mask, width) == [(1, prompt), (3, width)] * 2
 
 
+def test_shared_prompt_forward_scores_without_gradients_as_the_plain_pass(model_and_batch):
+    """The old policy's log-probabilities (``num_iterations`` > 1, no gradients) read the prompt once too."""
+    model, tokenizer, _ = model_and_batch
+    ids, mask, width = _group_batch(tokenizer, ["new_mpc_params = {'v_max': 3.5}", "I think", "Sure"])
+    with torch.no_grad():
+        plain = model(input_ids=ids, attention_mask=mask).logits
+        with _sharing(model.model) as calls:
+            shared = model(input_ids=ids, attention_mask=mask).logits
+    assert calls == [(1, ids.shape[1] - width), (3, width)]
+    torch.testing.assert_close(shared[mask.bool()], plain[mask.bool()], atol=1e-5, rtol=1e-5)
+
+
 def test_shared_prompt_forward_leaves_other_calls_alone(model_and_batch):
     model, tokenizer, _ = model_and_batch
     ids, mask, _ = _group_batch(tokenizer, ["a b", "a c"])
     with _sharing(model.model) as calls:
-        with torch.no_grad():
-            model(input_ids=ids, attention_mask=mask)  # generation and scoring: no gradient, no sharing
-        model(input_ids=ids, attention_mask=mask, use_cache=True)  # a cache asked for
+        model(input_ids=ids, attention_mask=mask, use_cache=True)  # a cache asked for (generation)
         model(input_ids=ids[:1], attention_mask=mask[:1])  # one row
-    assert calls == [ids.shape, ids.shape, (1, ids.shape[1])]
+    assert calls == [ids.shape, (1, ids.shape[1])]
