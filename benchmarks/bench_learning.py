@@ -15,9 +15,10 @@ standard error over the episodes, the parse rate and the distinct answers per be
 collapsed onto one answer).
 ``--rl`` goes on with the preset's GRPO from that SFT and evaluates again, and keeps the within-group
 reward spread of every term over the GRPO steps (``spread/<term>``: where the learning signal came from) and,
-per step, the share of groups whose rewards were all equal (``rl.frac_reward_zero_std``, counted on the
-groups as generated) with the mean reward and driving term per step (``rl.reward``, ``rl.driving_reward``:
-the reward curve ``report --curve`` draws). The reference-parameters rule (:func:`racellm_env.behaviors.reference_params`) and the
+per step that generated (every step; every ``num_iterations``-th where each generation trains several), the
+share of groups whose rewards were all equal (``rl.frac_reward_zero_std``, counted on the groups as
+generated) with the mean reward and driving term (``rl.reward``, ``rl.driving_reward``: the reward curve
+``report --curve`` draws). The reference-parameters rule (:func:`racellm_env.behaviors.reference_params`) and the
 preset's SFT teacher's own answers are evaluated on the same episodes, as the lines a trained model is
 compared with.
 
@@ -110,11 +111,11 @@ def run_point(args, examples: int, seed: int) -> None:
         }
         _write(out, result)
     if args.rl and examples > 0:
-        outcome = run(config)
-        if outcome is None:  # a finished run folder: read its results
-            outcome = json.loads((config.folder / RESULTS).read_text())
+        finished = config.folder / RESULTS  # a run folder that finished: read its results
+        outcome = json.loads(finished.read_text()) if finished.is_file() else run(config)
         log = json.loads((config.folder / "rl" / "log.json").read_text())
         steps = [entry for entry in log if "step_time" in entry]
+        generated = [entry for entry in steps if "reward" in entry]  # every num_iterations-th step
         spread = {
             key: float(np.mean([entry[key] for entry in steps if key in entry]))
             for key in sorted({k for entry in steps for k in entry if k.startswith("spread/")})
@@ -124,9 +125,9 @@ def run_point(args, examples: int, seed: int) -> None:
             **_summary(outcome["eval"]),
             "seconds": outcome["seconds"]["rl"],
             "spread": spread,
-            "frac_reward_zero_std": [entry[ZERO_STD] for entry in steps if ZERO_STD in entry],
-            "reward": [entry["reward"] for entry in steps],
-            "driving_reward": [entry["rewards/driving/mean"] for entry in steps],
+            "frac_reward_zero_std": [entry[ZERO_STD] for entry in generated if ZERO_STD in entry],
+            "reward": [entry["reward"] for entry in generated],
+            "driving_reward": [entry["rewards/driving/mean"] for entry in generated],
         }
         _write(out, result)
 
@@ -360,15 +361,16 @@ def _curve(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) -
     trained = {key: group for key, group in trained.items() if group}
     for number, ((tag, _), group) in enumerate(trained.items()):
         colour = colours[number % len(colours)]
-        steps = min(len(p["rl"]["driving_reward"]) for p in group)
+        steps = min(len(p["rl"]["driving_reward"]) for p in group)  # the steps that generated
+        every = group[0]["config"].get("num_iterations", 1)
         curves = np.array([p["rl"]["driving_reward"][:steps] for p in group])
         window = min(WINDOW, steps)
         smooth = np.array([np.convolve(c, np.ones(window) / window, "valid") for c in curves])
-        x = np.arange(window, steps + 1)
+        x = np.arange(window, steps + 1) * every
         mean = smooth.mean(axis=0)
         se = smooth.std(axis=0, ddof=1) / np.sqrt(len(group)) if len(group) > 1 else 0 * mean
         label = f"{tag or group[0]['preset']} ({len(group)} seed{'s' if len(group) > 1 else ''})"
-        left.plot(np.arange(1, steps + 1), curves.mean(axis=0), color=colour, alpha=0.25, linewidth=0.8)
+        left.plot(np.arange(1, steps + 1) * every, curves.mean(axis=0), color=colour, alpha=0.25, linewidth=0.8)
         left.plot(x, mean, color=colour, label=f"{label}: mean of the last {window} steps")
         left.fill_between(x, mean - se, mean + se, color=colour, alpha=0.2)
         for offset, stage in ((-0.1, "sft"), (0.1, "rl")):

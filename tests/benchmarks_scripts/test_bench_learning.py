@@ -93,3 +93,25 @@ def test_report_says_how_many_times_grpo_trained_each_generation(tmp_path, capsy
     assert "| + GRPO (8 steps of 1 prompt x 4, lr 1e-05, each generation trained 2 times) | +50.0 ± 0.6 |" in (
         capsys.readouterr().out
     )
+
+
+def test_a_grpo_point_keeps_the_steps_that_generated_when_each_generation_trains_twice(tmp_path, monkeypatch):
+    """With num_iterations 2 every other step reuses its batch and logs no reward: the point keeps the others."""
+    results, work = tmp_path / "results", tmp_path / "work"
+    write_points(results, [])
+    point = {"examples": 128, "seed": 0, "preset": "cpu-rl", "tag": "mu2", "config": CONFIG,
+             "sft": evaluation(28.0, 0.5)}  # fmt: skip
+    (results / "sft-128-s0-mu2.json").write_text(json.dumps(point))
+    folder = work / "sft-128-s0-mu2"
+    (folder / "rl").mkdir(parents=True)
+    (folder / "results.json").write_text(json.dumps({"eval": {**evaluation(5.7, 13.2), "tokens_per_answer": 126.0, "episodes": []},
+                                                           "seconds": {"rl": 60.0}}))
+    generated = {"reward": 3.1, "rewards/driving/mean": 0.3, "groups/frac_reward_zero_std": 0.0}
+    log = [{"step_time": 9.0, **generated}, {"step_time": 4.0}, {"step_time": 9.0, **generated}, {"step_time": 4.0}]
+    (folder / "rl" / "log.json").write_text(json.dumps(log))
+    monkeypatch.setattr(bench_learning, "run", lambda *a, **k: pytest.fail("the finished run is trained again"))
+    bench_learning.main(["run", "--preset", "cpu-rl", "--examples", "128", "--rl", "--tag", "mu2",
+                         "--set", "num_iterations=2", "--work", str(work), "--results", str(results)])  # fmt: skip
+    rl = json.loads((results / "sft-128-s0-mu2.json").read_text())["rl"]
+    assert (rl["reward"], rl["driving_reward"], rl["frac_reward_zero_std"]) == ([3.1, 3.1], [0.3, 0.3], [0.0, 0.0])
+    assert rl["avg_improve"] == 5.7

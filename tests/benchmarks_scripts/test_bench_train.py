@@ -16,9 +16,10 @@ def test_page_table_lists_each_runs_split_and_rates():
 
 def test_steps_that_reuse_a_generation_count_their_training_but_not_their_generation():
     def step(number, generated, seconds):
-        entry = {"step": number, "step_time": seconds, "num_tokens": 100 * ((number + 1) // 2)}
-        if generated:
-            entry |= {"completions/mean_length": 10.0, "time/generation": 6.0, "time/rewards": 1.0}
+        entry = {"step": number, "step_time": seconds}
+        if generated:  # TRL logs num_tokens, the generated batches' running total, on these steps only
+            entry |= {"completions/mean_length": 10.0, "time/generation": 6.0, "time/rewards": 1.0,
+                      "num_tokens": 100 * ((number + 1) // 2)}  # fmt: skip
         else:
             entry |= {"time/generation": 0.0, "time/rewards": 0.0}
         return entry
