@@ -371,7 +371,8 @@ def _curve(groups: dict[tuple[str, int], list[dict]], lines: dict, path: Path) -
         se = smooth.std(axis=0, ddof=1) / np.sqrt(len(group)) if len(group) > 1 else 0 * mean
         label = f"{tag or group[0]['preset']} ({len(group)} seed{'s' if len(group) > 1 else ''})"
         left.plot(np.arange(1, steps + 1) * every, curves.mean(axis=0), color=colour, alpha=0.25, linewidth=0.8)
-        left.plot(x, mean, color=colour, label=f"{label}: mean of the last {window} {'generations' if every > 1 else 'steps'}")
+        unit = "generations" if every > 1 else "steps"
+        left.plot(x, mean, color=colour, label=f"{label}: mean of the last {window} {unit}")
         left.fill_between(x, mean - se, mean + se, color=colour, alpha=0.2)
         for offset, stage in ((-0.1, "sft"), (0.1, "rl")):
             ys = [p[stage]["avg_improve"] for p in group]

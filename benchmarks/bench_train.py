@@ -58,8 +58,9 @@ def rates(log: list[dict], completions_per_step: int, num_iterations: int = 1) -
     batch trains ``num_iterations`` times."""
     steps = [entry for entry in log if "step_time" in entry]
     seconds = sum(entry["step_time"] for entry in steps)
-    generated = sum(e["completions/mean_length"] * completions_per_step for e in steps if "completions/mean_length" in e)
-    trained = [e["num_tokens"] for e in steps if "num_tokens" in e][-1] * num_iterations  # logged as it generates
+    generating = [e for e in steps if "completions/mean_length" in e]  # num_tokens is logged on these only
+    generated = sum(e["completions/mean_length"] * completions_per_step for e in generating)
+    trained = generating[-1]["num_tokens"] * num_iterations
     return {"generated tokens/s": generated / seconds, "trained tokens/s": trained / seconds}
 
 

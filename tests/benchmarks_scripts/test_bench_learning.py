@@ -104,8 +104,8 @@ def test_a_grpo_point_keeps_the_steps_that_generated_when_each_generation_trains
     (results / "sft-128-s0-mu2.json").write_text(json.dumps(point))
     folder = work / "sft-128-s0-mu2"
     (folder / "rl").mkdir(parents=True)
-    (folder / "results.json").write_text(json.dumps({"eval": {**evaluation(5.7, 13.2), "tokens_per_answer": 126.0, "episodes": []},
-                                                           "seconds": {"rl": 60.0}}))
+    finished = {"eval": {**evaluation(5.7, 13.2), "tokens_per_answer": 126.0, "episodes": []}, "seconds": {"rl": 60.0}}
+    (folder / "results.json").write_text(json.dumps(finished))
     generated = {"reward": 3.1, "rewards/driving/mean": 0.3, "groups/frac_reward_zero_std": 0.0}
     log = [{"step_time": 9.0, **generated}, {"step_time": 4.0}, {"step_time": 9.0, **generated}, {"step_time": 4.0}]
     (folder / "rl" / "log.json").write_text(json.dumps(log))

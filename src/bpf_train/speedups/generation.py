@@ -101,10 +101,10 @@ def share_prompt_forward(backbone: torch.nn.Module) -> Callable[[], None]:
 
     Applies to calls of ``backbone(input_ids=..., attention_mask=...)`` without a cache, with gradients (TRL's
     GRPO loss) or without (the old policy's log-probabilities, which TRL scores when ``num_iterations`` > 1);
-    anything else, and a batch whose rows share fewer than two tokens, goes straight through. Rows that share a prefix (every row: the chat template; a group's rows: their prompt, see
-    :func:`_groups`) run it once, for one row with a cache; the cache is copied to each of them (a
-    differentiable index), and the rest of the rows run on top of it with the positions the plain pass gives
-    them.
+    anything else, and a batch whose rows share fewer than two tokens, goes straight through. Rows that share
+    a prefix (every row: the chat template; a group's rows: their prompt, see :func:`_groups`) run it once,
+    for one row with a cache; the cache is copied to each of them (a differentiable index), and the rest of
+    the rows run on top of it with the positions the plain pass gives them.
     """
     forward, previous = backbone.forward, vars(backbone).get("forward")
 
